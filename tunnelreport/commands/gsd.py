@@ -1,0 +1,69 @@
+"""``tunnelreport gsd``: the paper's Table 1 for a rig, from Equation 1."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    app.command("gsd")(gsd)
+
+
+def gsd(
+    rig: Annotated[str, typer.Option(help="Rig preset name (paper) or a rig TOML file.")] = "paper",
+    distance: Annotated[float, typer.Option(help="Observation distance d in metres.", min=0.0)] = 2.0,
+    incidence: Annotated[
+        float, typer.Option(help="Incidence angle from the surface normal, degrees (0 = fronto-parallel).")
+    ] = 0.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the table as JSON instead.")] = False,
+) -> None:
+    """Print GSD (Equation 1) and the smallest detectable defect (2 px) for each camera of the rig."""
+    import math
+
+    from tunnelreport.errors import BadInput
+    from tunnelreport.gsd.equation import gsd_mm, gsd_oblique_mm, smallest_defect_mm
+    from tunnelreport.rig import load_rig
+
+    if not 0.0 <= incidence < 90.0:
+        raise BadInput(f"--incidence must be in [0, 90) degrees, got {incidence}")
+    r = load_rig(rig)
+    rows = []
+    for c in r.cameras:
+        g = float(gsd_mm(distance, c.sensor_width_mm, c.width_px, c.focal_length_mm))
+        go = float(gsd_oblique_mm(distance, math.radians(incidence), c.sensor_width_mm, c.width_px,
+                                  c.focal_length_mm))
+        rows.append(
+            {
+                "name": c.name,
+                "model": c.model,
+                "resolution_px": [c.width_px, c.height_px],
+                "fov_deg": [round(c.hfov_deg, 2), round(c.vfov_deg, 2)],
+                "focal_length_mm": c.focal_length_mm,
+                "distance_m": distance,
+                "gsd_mm": round(g, 4),
+                "gsd_oblique_mm": round(go, 4),
+                "smallest_defect_mm": round(float(smallest_defect_mm(go)), 4),
+            }
+        )
+    if json_out:
+        from tunnelreport.commands._common import emit_summary
+
+        emit_summary(rows, None, True)  # type: ignore[arg-type]
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"GSD at {distance:g} m" + (f", incidence {incidence:g} deg" if incidence else ""))
+    for col in ("camera", "model", "px", "FOV (deg)", "f (mm)", "GSD (mm)", "smallest defect (mm)"):
+        t.add_column(col)
+    for row in rows:
+        t.add_row(row["name"], row["model"], "{}x{}".format(*row["resolution_px"]),
+                  "{:.1f} x {:.1f}".format(*row["fov_deg"]), f"{row['focal_length_mm']:g}",
+                  f"{row['gsd_oblique_mm']:.3f}", f"{row['smallest_defect_mm']:.2f}")
+    Console().print(t)
+
+
+_ = Path  # keep the import for type checkers of other command modules

@@ -1,0 +1,1 @@
+"""Ground sampling distance (Equation 1) and per-voxel coverage."""
