@@ -1,0 +1,205 @@
+"""Bulk CDR encoding of fixed-layout ROS 2 messages with numpy, and a fast Odometry decoder.
+
+A 1750 s simulated flight holds ~700k odometry messages; serialising them one by one with rosbags
+(~30k msg/s) would dominate the simulator's run time. With fixed frame-id strings the CDR layout of
+``nav_msgs/Odometry``, ``sensor_msgs/Range`` and the custom ``AttitudeCommand`` is fixed, so a batch
+is a template row broadcast into an ``(N, L)`` byte array plus strided writes of the numeric fields
+through a structured view. Byte-for-byte equality with rosbags' ``serialize_cdr`` is tested.
+
+CDR (XCDR1, little endian): a 4-byte encapsulation header ``00 01 00 00``, then fields aligned to
+their size relative to the end of that header; strings are ``uint32 length`` (with the NUL) + bytes
++ NUL.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+
+ENCAPSULATION_CDR_LE = b"\x00\x01\x00\x00"
+_NS = 1_000_000_000
+
+
+def _align(n: int, a: int) -> int:
+    return (n + a - 1) // a * a
+
+
+class _Layout:
+    """Builds a CDR template; offsets returned are relative to the start of the whole message."""
+
+    def __init__(self) -> None:
+        self.buf = bytearray(ENCAPSULATION_CDR_LE)
+
+    @property
+    def pos(self) -> int:  # position relative to the CDR payload start (alignment origin)
+        return len(self.buf) - 4
+
+    def align(self, a: int) -> None:
+        self.buf.extend(b"\x00" * (_align(self.pos, a) - self.pos))
+
+    def reserve(self, nbytes: int, align: int) -> int:
+        self.align(align)
+        off = len(self.buf)
+        self.buf.extend(b"\x00" * nbytes)
+        return off
+
+    def string(self, s: str) -> None:
+        b = s.encode("utf-8")
+        self.align(4)
+        self.buf.extend(struct.pack("<I", len(b) + 1) + b + b"\x00")
+
+    def u8(self, v: int) -> None:
+        self.buf.append(v & 0xFF)
+
+
+def _stamp_fields(stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """builtin_interfaces/Time (int32 sec, uint32 nanosec) of integer nanosecond stamps (floor)."""
+    s = np.asarray(stamps_ns, dtype=np.int64)
+    sec, nsec = np.divmod(s, _NS)
+    if sec.size and (sec.min() < -(2**31) or sec.max() >= 2**31):
+        raise ValueError("stamp outside the int32 seconds range of builtin_interfaces/Time")
+    return sec.astype(np.int32), nsec.astype(np.uint32)
+
+
+def _fill(template: bytes, n: int, reserve: int, fields: dict[str, tuple[int, str, tuple[int, ...]]],
+          values: dict[str, np.ndarray]) -> np.ndarray:
+    """An ``(n, reserve + len(template))`` uint8 array: template rows with ``values`` written in."""
+    L = reserve + len(template)
+    rows = np.empty((n, L), dtype=np.uint8)
+    rows[:, reserve:] = np.frombuffer(template, dtype=np.uint8)
+    if reserve:
+        rows[:, :reserve] = 0
+    dt = np.dtype({
+        "names": list(fields),
+        "formats": [(f, shape) if shape else f for _, f, shape in fields.values()],
+        "offsets": [reserve + off for off, _, _ in fields.values()],
+        "itemsize": L,
+    })
+    view = rows.view(dt).reshape(n)
+    for name, v in values.items():
+        view[name] = v
+    return rows
+
+
+def _check_rows(name: str, a: np.ndarray, n: int, width: int) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float64)
+    if a.shape != (n, width):
+        raise ValueError(f"{name}: expected shape ({n}, {width}), got {a.shape}")
+    return a
+
+
+class OdometryLayout:
+    """Fixed CDR layout of nav_msgs/Odometry for given frame ids (covariances written as given)."""
+
+    def __init__(self, frame_id: str, child_frame_id: str) -> None:
+        lay = _Layout()
+        self.off_stamp = lay.reserve(8, 4)
+        lay.string(frame_id)
+        lay.string(child_frame_id)
+        # PoseWithCovariance: Point(3) + Quaternion(4) + covariance[36]; TwistWithCovariance: 3+3+36
+        self.off_f64 = lay.reserve(85 * 8, 8)
+        self.template = bytes(lay.buf)
+        self.size = len(self.template)
+
+    def encode(self, stamps_ns: np.ndarray, positions: np.ndarray, quats_xyzw: np.ndarray,
+               lin_vel: np.ndarray, ang_vel: np.ndarray, reserve: int = 0,
+               pose_covariance: np.ndarray | None = None,
+               twist_covariance: np.ndarray | None = None) -> np.ndarray:
+        """``(N, reserve + size)`` uint8 rows, one serialised message each (``reserve`` bytes free)."""
+        n = len(stamps_ns)
+        sec, nsec = _stamp_fields(stamps_ns)
+        o = self.off_f64
+        fields = {"sec": (self.off_stamp, "<i4", ()), "nsec": (self.off_stamp + 4, "<u4", ()),
+                  "p": (o, "<f8", (3,)), "q": (o + 3 * 8, "<f8", (4,)),
+                  "v": (o + 43 * 8, "<f8", (3,)), "w": (o + 46 * 8, "<f8", (3,))}
+        values = {"sec": sec, "nsec": nsec, "p": _check_rows("positions", positions, n, 3),
+                  "q": _check_rows("quats_xyzw", quats_xyzw, n, 4),
+                  "v": _check_rows("lin_vel", lin_vel, n, 3), "w": _check_rows("ang_vel", ang_vel, n, 3)}
+        if pose_covariance is not None:
+            fields["pc"] = (o + 7 * 8, "<f8", (36,))
+            values["pc"] = np.broadcast_to(np.asarray(pose_covariance, float).reshape(-1, 36), (n, 36))
+        if twist_covariance is not None:
+            fields["tc"] = (o + 49 * 8, "<f8", (36,))
+            values["tc"] = np.broadcast_to(np.asarray(twist_covariance, float).reshape(-1, 36), (n, 36))
+        return _fill(self.template, n, reserve, fields, values)
+
+
+class RangeLayout:
+    """Fixed CDR layout of sensor_msgs/Range (Humble: no variance field)."""
+
+    def __init__(self, frame_id: str, radiation_type: int) -> None:
+        lay = _Layout()
+        self.off_stamp = lay.reserve(8, 4)
+        lay.string(frame_id)
+        lay.u8(radiation_type)
+        self.off_f32 = lay.reserve(16, 4)  # field_of_view, min_range, max_range, range
+        self.template = bytes(lay.buf)
+        self.size = len(self.template)
+
+    def encode(self, stamps_ns: np.ndarray, ranges_m: np.ndarray, min_range_m: float, max_range_m: float,
+               field_of_view_rad: float, reserve: int = 0) -> np.ndarray:
+        n = len(stamps_ns)
+        sec, nsec = _stamp_fields(stamps_ns)
+        f = np.empty((n, 4), dtype=np.float32)
+        f[:, 0], f[:, 1], f[:, 2] = field_of_view_rad, min_range_m, max_range_m
+        f[:, 3] = np.asarray(ranges_m, dtype=np.float32).reshape(n)
+        return _fill(self.template, n, reserve,
+                     {"sec": (self.off_stamp, "<i4", ()), "nsec": (self.off_stamp + 4, "<u4", ()),
+                      "f": (self.off_f32, "<f4", (4,))},
+                     {"sec": sec, "nsec": nsec, "f": f})
+
+
+class AttitudeCommandLayout:
+    """Fixed CDR layout of tunnelreport_msgs/AttitudeCommand."""
+
+    def __init__(self, frame_id: str = "base_link") -> None:
+        lay = _Layout()
+        self.off_stamp = lay.reserve(8, 4)
+        lay.string(frame_id)
+        self.off_f64 = lay.reserve(32, 8)
+        self.template = bytes(lay.buf)
+        self.size = len(self.template)
+
+    def encode(self, stamps_ns: np.ndarray, roll_rad: np.ndarray, pitch_rad: np.ndarray,
+               yaw_rate_rad_s: np.ndarray, vertical_velocity_m_s: np.ndarray, reserve: int = 0) -> np.ndarray:
+        n = len(stamps_ns)
+        sec, nsec = _stamp_fields(stamps_ns)
+        f = np.empty((n, 4))
+        for i, v in enumerate((roll_rad, pitch_rad, yaw_rate_rad_s, vertical_velocity_m_s)):
+            f[:, i] = np.asarray(v, dtype=np.float64).reshape(n)
+        return _fill(self.template, n, reserve,
+                     {"sec": (self.off_stamp, "<i4", ()), "nsec": (self.off_stamp + 4, "<u4", ()),
+                      "f": (self.off_f64, "<f8", (4,))},
+                     {"sec": sec, "nsec": nsec, "f": f})
+
+
+def decode_odometry(raw: bytes | memoryview) -> tuple[int, str, str, np.ndarray] | None:
+    """Decode a little-endian CDR nav_msgs/Odometry without rosbags.
+
+    Returns ``(stamp_ns, frame_id, child_frame_id, f64 (85,))`` where the 85 float64 are position(3),
+    quaternion xyzw(4), pose covariance(36), linear(3), angular(3), twist covariance(36); or None when
+    the bytes are not little-endian CDR or too short (the caller then falls back to rosbags).
+    """
+    mv = memoryview(raw)
+    n = len(mv)
+    if n < 24 or mv[0] != 0 or mv[1] != 1:
+        return None
+    sec, nsec, len1 = struct.unpack_from("<iII", mv, 4)
+    p = 12 + 4  # payload offset 12 -> absolute 16
+    if len1 == 0 or p + len1 > n:
+        return None
+    frame_id = bytes(mv[p:p + len1 - 1]).decode("utf-8", "replace")
+    p = 4 + _align(p - 4 + len1, 4)
+    if p + 4 > n:
+        return None
+    (len2,) = struct.unpack_from("<I", mv, p)
+    p += 4
+    if len2 == 0 or p + len2 > n:
+        return None
+    child = bytes(mv[p:p + len2 - 1]).decode("utf-8", "replace")
+    p = 4 + _align(p - 4 + len2, 8)
+    if p + 85 * 8 > n:
+        return None
+    f = np.frombuffer(mv, dtype="<f8", count=85, offset=p)
+    return sec * _NS + nsec, frame_id, child, f
