@@ -583,6 +583,16 @@ class Tunnel:
             s[hit], u[hit] = su[:, 0], su[:, 1]
         return RayHits(t=t, s=s, u=u, normal=nrm, region=region, primitive=prim)
 
+    def cast_distance(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """Only the hit distance (N,) along unit rays, inf for no hit: the cheap path for depth sensors."""
+        import open3d as o3d
+
+        o = np.asarray(origins, np.float32).reshape(-1, 3)
+        d = np.asarray(dirs, np.float32).reshape(-1, 3)
+        o, d = np.broadcast_arrays(o, d)
+        rays = o3d.core.Tensor(np.ascontiguousarray(np.hstack([o, d])))
+        return self._scene.cast_rays(rays)["t_hit"].numpy()
+
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance (m) from points (N,3) to the nearest surface (lining, catenary, tags)."""
         import open3d as o3d

@@ -1,0 +1,1 @@
+"""Planners behind one small interface: the inspection RRT*, and the baselines."""

@@ -1,0 +1,1 @@
+"""The simulator: tunnel world, sensors, rendering, and the closed loop that drives the onboard stack."""

@@ -1,0 +1,363 @@
+"""The closed loop: sensors -> onboard stack (planner -> MPC) -> vehicle, written as time windows.
+
+Time is discretised by the MPC tick (default 50 Hz). Inside a tick the plant is integrated at the
+odometry rate (200 Hz, itself integrated with 1 kHz RK4 substeps by the vehicle model), so the true
+and the estimated odometry are sampled without interpolation. Every ``window_s`` the messages
+produced in the window are handed to the sink as bulk arrays (odometry, range, commands) plus a
+list of other messages; the sink merges them in time order. This keeps the per-message Python
+overhead out of the loop (a 1750 s flight holds ~700k odometry messages).
+
+The onboard side sees only what a real drone would: estimated odometry, depth points transformed
+with the estimated pose, the range reading. Ground truth is used for physics, sensor synthesis and
+the collision check, and is logged on ``/ground_truth/odometry`` for evaluation only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from tunnelreport import messages as M
+from tunnelreport.geometry.se3 import R_LINK_FROM_OPTICAL, rpy_to_quat_xyzw
+from tunnelreport.sim.sensors import DepthCamera, DriftingOdometry, Rangefinder
+from tunnelreport.sim.world import SimConfig
+
+
+@dataclass
+class Window:
+    """Messages of one time window, fixed-layout ones as arrays."""
+
+    t0_ns: int
+    odom_stamps: np.ndarray
+    odom_pos: np.ndarray
+    odom_quat: np.ndarray
+    odom_lin: np.ndarray
+    odom_ang: np.ndarray
+    gt_pos: np.ndarray
+    gt_quat: np.ndarray
+    gt_lin: np.ndarray
+    gt_ang: np.ndarray
+    range_stamps: np.ndarray
+    ranges: np.ndarray
+    cmd_stamps: np.ndarray
+    cmds: np.ndarray  # (N, 4) roll, pitch, yaw_rate, vz
+    other: list[Any] = field(default_factory=list)
+
+
+class Sink(Protocol):
+    def write_window(self, w: Window) -> None: ...
+
+
+@dataclass
+class Event:
+    stamp_ns: int
+    kind: str
+    detail: str
+
+
+@dataclass
+class FlightResult:
+    duration_s: float
+    wall_s: float
+    path_length_m: float
+    collisions: int
+    events: list[Event]
+    topics: dict[str, int]
+    true_positions: np.ndarray  # (K, 3) at the MPC rate, for quick checks
+    est_positions: np.ndarray
+    stats: dict[str, Any]
+
+
+def _quat_batch(roll, pitch, yaw) -> np.ndarray:
+    return rpy_to_quat_xyzw(np.asarray(roll), np.asarray(pitch), np.asarray(yaw))
+
+
+def _T_from(p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = p
+    return T
+
+
+def _R_batch(roll, pitch, yaw) -> np.ndarray:
+    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    R = np.empty(np.shape(roll) + (3, 3))
+    R[..., 0, 0] = cy * cp
+    R[..., 0, 1] = cy * sp * sr - sy * cr
+    R[..., 0, 2] = cy * sp * cr + sy * sr
+    R[..., 1, 0] = sy * cp
+    R[..., 1, 1] = sy * sp * sr + cy * cr
+    R[..., 1, 2] = sy * sp * cr - cy * sr
+    R[..., 2, 0] = -sp
+    R[..., 2, 1] = cp * sr
+    R[..., 2, 2] = cp * cr
+    return R
+
+
+def static_transforms(rig, cfg: SimConfig) -> M.TFMessage:
+    """Sensor mounts on /tf_static: base_link -> <sensor>_link -> <sensor>_optical_frame."""
+    from tunnelreport.geometry.se3 import matrix_to_quat_xyzw
+
+    tfs = []
+    q_opt = matrix_to_quat_xyzw(R_LINK_FROM_OPTICAL)
+    mounts = [(c.name, c.mount) for c in rig.cameras] + [("depth", rig.depth.mount)]
+    for name, mount in mounts:
+        q = matrix_to_quat_xyzw(mount.R_base_from_link())
+        tfs.append(M.Transform(0, "base_link", f"{name}_link", np.array(mount.xyz_m), q))
+        tfs.append(M.Transform(0, f"{name}_link", f"{name}_optical_frame", np.zeros(3), q_opt))
+    rf = rig.rangefinder.mount
+    tfs.append(M.Transform(0, "base_link", "rangefinder_link", np.array(rf.xyz_m),
+                           matrix_to_quat_xyzw(rf.R_base_from_link())))
+    return M.TFMessage(tuple(tfs), static=True, topic="/tf_static")
+
+
+def camera_infos(rig, cfg: SimConfig, stamp_ns: int) -> list[M.CameraInfo]:
+    out = []
+    for name in cfg.cameras:
+        cam = rig.camera(name)
+        w, h = cam.scaled_size(cfg.image_scale)
+        out.append(M.CameraInfo(stamp_ns, name, w, h, cam.K(cfg.image_scale), frame_id=f"{name}_optical_frame",
+                                topic=f"/cameras/{name}/camera_info"))
+    return out
+
+
+def run_flight(cfg: SimConfig, world: Any, sink: Sink,
+               progress: Callable[[float], None] | None = None) -> FlightResult:
+    """Fly ``cfg`` in ``world`` (tunnel, rig, defects, planner factory, mpc factory); see module doc.
+
+    ``world`` provides: ``tunnel``, ``rig``, ``defects`` (or None), ``planner`` (a Planner),
+    ``controller`` (an object with ``step(p, v, roll, pitch, yaw, ref_p, ref_v, ref_yaw) -> cmd``
+    and ``reset(state)``), ``vehicle`` (module with ``step``), ``vehicle_params``, and
+    ``render(camera_spec, T_map_from_optical, v_map, rng) -> Image`` or None, and optionally
+    ``command_schedule(t) -> cmd | None`` (identification flights: open-loop commands override the MPC).
+    """
+    wall0 = time.perf_counter()
+    rng = np.random.default_rng(cfg.seed)
+    rng_depth, rng_range, rng_odom, rng_img = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 4))
+    tunnel, rig = world.tunnel, world.rig
+    veh = world.vehicle
+    vp = world.vehicle_params
+    depth_cam = DepthCamera(rig.depth, cfg.depth_width_px, cfg.depth_height_px)
+    rangefinder = Rangefinder(rig.rangefinder)
+    odo = DriftingOdometry(cfg.drift, rng_odom)
+
+    c0, t0v, n0 = tunnel.centreline.frame(cfg.start_s)
+    yaw0 = math.atan2(t0v[0, 1], t0v[0, 0])
+    p0 = c0[0] + cfg.start_lateral_m * n0[0] + np.array([0.0, 0.0, cfg.start_height_m])
+    state = veh.hover_state(p0, yaw0)
+    world.controller.reset(state)
+
+    dt = 1.0 / cfg.mpc_rate_hz
+    n_sub = max(1, round(cfg.odometry_rate_hz / cfg.mpc_rate_hz))
+    dt_odom = dt / n_sub
+    n_ticks = int(round(cfg.duration_s / dt))
+    depth_every = max(1, round(cfg.mpc_rate_hz / cfg.depth_rate_hz))
+    plan_every = max(1, round(cfg.mpc_rate_hz / cfg.planner_rate_hz))
+    range_every = max(1, round(cfg.odometry_rate_hz / cfg.range_rate_hz))
+    img_period_ns = int(1e9 / cfg.image_rate_hz) if cfg.images and cfg.image_rate_hz > 0 else 0
+    next_img_ns = 0
+    win_ticks = max(1, int(round(cfg.window_s / dt)))
+
+    counts: dict[str, int] = {}
+    events: list[Event] = []
+    path_len = 0.0
+    true_log = np.zeros((n_ticks + 1, 3))
+    est_log = np.zeros((n_ticks + 1, 3))
+    true_log[0] = state[:3]
+    est_log[0] = state[:3]
+    setpoint = None
+    cmd = np.zeros(4)
+    est_p, est_yaw = state[:3].copy(), float(state[8])
+    stats: dict[str, Any] = {"mpc_step_s": [], "planner_s": [], "depth_s": [], "render_s": 0.0}
+    other: list[Any] = [static_transforms(rig, cfg)]
+    if cfg.images:
+        other += camera_infos(rig, cfg, 0)
+
+    buf: dict[str, list] = {k: [] for k in ("ts", "tp", "tr", "tv", "ep", "ey", "cs", "cm")}
+    crashed = False
+    pending_pts: list[np.ndarray] = []
+    win_start_tick = 0
+    for k in range(n_ticks):
+        t_ns = int(round(k * dt * 1e9))
+        # ---- onboard perception and planning (estimated pose only) ----
+        R_true = _R_batch(state[6], state[7], state[8])
+        dyaw = odo.yaw_error
+        if k % depth_every == 0:
+            tic = time.perf_counter()
+            T_true = _T_from(state[:3], R_true)
+            pts_opt = depth_cam.capture(tunnel, T_true, rng_depth)
+            other.append(M.PointCloud(t_ns, pts_opt, frame_id="depth_optical_frame"))
+            R_est = odo.estimate_rotation(R_true, dyaw)
+            T_est = _T_from(est_p, R_est) @ depth_cam.T_base_from_optical
+            pts_odom = pts_opt.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
+            pending_pts.append(pts_odom)
+            stats["depth_s"].append(time.perf_counter() - tic)
+        est_v = _yaw_rotate(state[3:6], dyaw) * odo.scale
+        if k % plan_every == 0 or setpoint is None:
+            tic = time.perf_counter()
+            from tunnelreport.planner.base import PlannerInput
+
+            pts = np.vstack(pending_pts) if pending_pts else None
+            pending_pts = []
+            setpoint = world.planner.plan(PlannerInput(t_ns, est_p.copy(), est_yaw, est_v, pts))
+            stats["planner_s"].append(time.perf_counter() - tic)
+            other.append(M.PlannerGoal(t_ns, setpoint.position.copy(), float(setpoint.yaw)))
+            other.append(M.Reference(t_ns, setpoint.position.copy(), setpoint.velocity.copy(), float(setpoint.yaw)))
+        # ---- control ----
+        tic = time.perf_counter()
+        override = world.command_schedule(k * dt) if getattr(world, "command_schedule", None) else None
+        if override is not None:
+            cmd = np.asarray(override, float)
+        else:
+            cmd = world.controller.step(est_p, est_v, float(state[6]), float(state[7]), est_yaw,
+                                        setpoint.position, setpoint.velocity, float(setpoint.yaw))
+        stats["mpc_step_s"].append(time.perf_counter() - tic)
+        buf["cs"].append(t_ns)
+        buf["cm"].append(np.asarray(cmd, float).copy())
+        # ---- physics at the odometry rate ----
+        sub_states = np.empty((n_sub, 10))
+        for j in range(n_sub):
+            state = veh.step(state, cmd, dt_odom, vp)
+            sub_states[j] = state
+        stamps = t_ns + np.round(np.arange(1, n_sub + 1) * dt_odom * 1e9).astype(np.int64)
+        ep, ey = odo.update(sub_states[:, :3], sub_states[:, 8])
+        est_p, est_yaw = ep[-1].copy(), float(ey[-1])
+        buf["ts"].append(stamps)
+        buf["tp"].append(sub_states)
+        buf["ep"].append(ep)
+        buf["ey"].append(ey)
+        seg = np.linalg.norm(np.diff(np.vstack([true_log[k], sub_states[:, :3]]), axis=0), axis=1).sum()
+        path_len += float(seg)
+        true_log[k + 1] = state[:3]
+        est_log[k + 1] = est_p
+        # ---- inspection images at the trigger rate ----
+        while img_period_ns and next_img_ns <= stamps[-1]:
+            tic = time.perf_counter()
+            if world.render is not None:
+                Rt = _R_batch(state[6], state[7], state[8])
+                for name in cfg.cameras:
+                    cam = rig.camera(name)
+                    T_opt = _T_from(state[:3], Rt) @ cam.mount.T_base_from_optical()
+                    img = world.render(cam, T_opt, state[3:6].copy(), rng_img, next_img_ns)
+                    other.append(img)
+                    other.append(M.CameraInfo(next_img_ns, name, *cam.scaled_size(cfg.image_scale),
+                                              cam.K(cfg.image_scale), frame_id=f"{name}_optical_frame",
+                                              topic=f"/cameras/{name}/camera_info"))
+            stats["render_s"] += time.perf_counter() - tic
+            next_img_ns += img_period_ns
+        # ---- window flush: collision check, range batch, write ----
+        last = k == n_ticks - 1
+        if (k + 1 - win_start_tick) >= win_ticks or last:
+            w, crash_ev = _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo.scale)
+            sink.write_window(w)
+            _count(counts, w)
+            other = []
+            buf = {kk: [] for kk in buf}
+            win_start_tick = k + 1
+            if progress is not None:
+                progress((k + 1) * dt)
+            if crash_ev is not None:
+                events.append(crash_ev)
+                crashed = True
+                true_log, est_log = true_log[: k + 2], est_log[: k + 2]
+                break
+    duration = (true_log.shape[0] - 1) * dt
+    wall = time.perf_counter() - wall0
+    return FlightResult(duration, wall, path_len, int(crashed), events, counts, true_log, est_log,
+                        _summarise_stats(stats))
+
+
+def _yaw_rotate(v: np.ndarray, a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
+
+
+def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_scale):
+    ts = np.concatenate(buf["ts"])
+    S = np.vstack(buf["tp"])
+    ep = np.vstack(buf["ep"])
+    ey = np.concatenate(buf["ey"])
+    roll, pitch, yaw = S[:, 6], S[:, 7], S[:, 8]
+    R = _R_batch(roll, pitch, yaw)
+    v_body = np.einsum("nji,nj->ni", R, S[:, 3:6])  # R^T v
+    # body rates: roll/pitch rates by finite differences of the sampled attitude; yaw rate is a state
+    dtn = 1.0 / cfg.odometry_rate_hz
+    droll = np.gradient(roll, dtn) if len(roll) > 1 else np.zeros_like(roll)
+    dpitch = np.gradient(pitch, dtn) if len(pitch) > 1 else np.zeros_like(pitch)
+    dyaw = S[:, 9]
+    w_body = np.column_stack([droll - np.sin(pitch) * dyaw,
+                              np.cos(roll) * dpitch + np.sin(roll) * np.cos(pitch) * dyaw,
+                              -np.sin(roll) * dpitch + np.cos(roll) * np.cos(pitch) * dyaw])
+    q_true = _quat_batch(roll, pitch, yaw)
+    q_est = _quat_batch(roll, pitch, ey)
+    # the VIO's velocity in its own (drifted) body frame equals the true one up to the scale error
+    # ranges at the rangefinder rate
+    ridx = np.arange(range_every - 1, len(ts), range_every)
+    T = np.zeros((len(ridx), 4, 4))
+    T[:, :3, :3] = R[ridx]
+    T[:, :3, 3] = S[ridx, :3]
+    T[:, 3, 3] = 1
+    ranges = rangefinder.measure_many(tunnel, T, rng_range)
+    # collision check on the true path: clearance to any surface smaller than the body radius,
+    # or outside the lining (e.g. having crossed a wall between two samples)
+    # (checked at 50 Hz: at <= 2 m/s the vehicle moves 4 cm between checks, far less than its radius,
+    # so it cannot cross the lining unseen; the costlier inside test runs at 10 Hz as a backstop)
+    every = max(1, len(ts) // max(1, int(round(len(ts) / cfg.odometry_rate_hz * 50))))
+    clear = np.full(len(ts), np.inf)
+    inside = np.ones(len(ts), dtype=bool)
+    chk = np.arange(every - 1, len(ts), every)
+    clear[chk] = tunnel.clearance(S[chk, :3])
+    chk10 = chk[:: 5]
+    inside[chk10] = tunnel.inside(S[chk10, :3])
+    bad = np.flatnonzero((clear < cfg.body_radius_m) | ~inside)
+    crash = None
+    if len(bad):
+        i = int(bad[0])
+        detail = (f"collision at t={ts[i] / 1e9:.2f} s, position ({S[i, 0]:.2f}, {S[i, 1]:.2f}, {S[i, 2]:.2f}) m, "
+                  f"clearance {clear[i]:.2f} m" + ("" if inside[i] else ", outside the lining"))
+        crash = Event(int(ts[i]), "collision", detail)
+        keep = ts <= ts[i]
+        ts, S, ep, q_true, q_est, v_body, w_body = (a[keep] for a in (ts, S, ep, q_true, q_est, v_body, w_body))
+        rk = ridx < keep.sum()
+        ridx, ranges = ridx[rk], ranges[rk]
+        other = [m for m in other if getattr(m, "stamp_ns", 0) <= ts[-1]]
+    cs = np.asarray(buf["cs"], dtype=np.int64)
+    cm = np.vstack(buf["cm"])
+    if crash is not None:
+        ck = cs <= ts[-1]
+        cs, cm = cs[ck], cm[ck]
+    w = Window(int(ts[0]), ts, ep, q_est, v_body * odo_scale, w_body, S[:, :3].copy(), q_true, v_body, w_body,
+               ts[ridx] if len(ridx) else np.zeros(0, np.int64), ranges, cs, cm, other)
+    return w, crash
+
+
+def _count(counts: dict[str, int], w: Window) -> None:
+    def add(t, n):
+        if n:
+            counts[t] = counts.get(t, 0) + int(n)
+
+    add("/odometry", len(w.odom_stamps))
+    add("/ground_truth/odometry", len(w.odom_stamps))
+    add("/range", len(w.range_stamps))
+    add("/control/command", len(w.cmd_stamps))
+    for m in w.other:
+        topic = getattr(m, "topic", None)
+        if isinstance(m, M.Image) and not topic:
+            topic = f"/cameras/{m.camera}/image_raw" + ("/compressed" if m.data is not None else "")
+        add(topic or type(m).__name__, 1)
+
+
+def _summarise_stats(stats: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key in ("mpc_step_s", "planner_s", "depth_s"):
+        a = np.asarray(stats[key])
+        if a.size:
+            out[key.replace("_s", "_ms_median")] = float(np.median(a) * 1e3)
+            out[key.replace("_s", "_total_s")] = float(a.sum())
+    out["render_total_s"] = float(stats["render_s"])
+    return out

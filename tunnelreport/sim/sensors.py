@@ -1,0 +1,156 @@
+"""Mapping and localisation sensors: depth camera, downward rangefinder, drifting odometry.
+
+- Depth camera (Orbbec Astra class, structured light): pixel rays cast on the tunnel mesh; depth
+  noise sigma_z = a * z^2 along the optical axis (Khoshelham & Elberink 2012, "Accuracy and
+  resolution of Kinect depth data", Sensors 12:1437 — a in 1.4e-3..2.85e-3 /m for that class);
+  pixels without a return inside [min, max] range give no point (PointCloud2 ``is_dense``).
+- Rangefinder (TeraRanger Evo 15 m): one ray along the link's x axis; +inf when no return (REP 117).
+- Odometry (RealSense T265 class): the estimate integrates the true motion with a scale error,
+  a yaw random walk, a position random walk and a z bias, all per metre travelled — the T265's
+  published drift is of the order of 1 % of the distance travelled.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tunnelreport.geometry.se3 import rot_z
+from tunnelreport.rig import DepthSpec, RangefinderSpec
+
+# ----------------------------------------------------------------------------------------------
+# Depth camera and rangefinder
+# ----------------------------------------------------------------------------------------------
+
+
+def pixel_rays_optical(K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Unit ray directions (H*W, 3) in the optical frame for pixel centres (row-major)."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    x = (u.ravel() - K[0, 2]) / K[0, 0]
+    y = (v.ravel() - K[1, 2]) / K[1, 1]
+    d = np.column_stack([x, y, np.ones_like(x)])
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+class DepthCamera:
+    """Renders depth clouds (points in the optical frame, float32) from the tunnel mesh."""
+
+    def __init__(self, spec: DepthSpec, width: int | None = None, height: int | None = None):
+        self.spec = spec
+        self.width = width or spec.width_px
+        self.height = height or spec.height_px
+        fx = self.width / 2 / math.tan(math.radians(spec.hfov_deg) / 2)
+        fy = self.height / 2 / math.tan(math.radians(spec.vfov_deg) / 2)
+        self.K = np.array([[fx, 0, self.width / 2 - 0.5], [0, fy, self.height / 2 - 0.5], [0, 0, 1.0]])
+        self.rays_optical = pixel_rays_optical(self.K, self.width, self.height)
+        self.T_base_from_optical = spec.mount.T_base_from_optical()
+
+    def capture(self, tunnel, T_map_from_base: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """One depth frame: (N, 3) float32 points in the optical frame (only valid returns)."""
+        T = T_map_from_base @ self.T_base_from_optical
+        dirs = self.rays_optical @ T[:3, :3].T
+        origin = np.broadcast_to(T[:3, 3], dirs.shape)
+        z = tunnel.cast_distance(origin, dirs) * self.rays_optical[:, 2]  # depth along the optical axis
+        ok = np.isfinite(z) & (z >= self.spec.min_range_m) & (z <= self.spec.max_range_m)
+        z = z[ok]
+        z_noisy = z + rng.standard_normal(z.size) * self.spec.noise_a_per_m * z * z
+        rays = self.rays_optical[ok]
+        pts = rays / rays[:, 2:3] * z_noisy[:, None]
+        return pts.astype(np.float32)
+
+
+class Rangefinder:
+    def __init__(self, spec: RangefinderSpec):
+        self.spec = spec
+        self.T_base_from_link = np.eye(4)
+        self.T_base_from_link[:3, :3] = spec.mount.R_base_from_link()
+        self.T_base_from_link[:3, 3] = spec.mount.xyz_m
+
+    def measure_many(self, tunnel, T_map_from_base: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Ranges (N,) for a batch of body poses (N,4,4); +inf for no return, -inf too close."""
+        T = T_map_from_base @ self.T_base_from_link
+        o = T[:, :3, 3]
+        d = T[:, :3, 0]
+        t = tunnel.cast_distance(o, d).astype(np.float64)
+        r = t + rng.standard_normal(t.size) * self.spec.noise_sigma_m
+        r = np.where(t > self.spec.max_range_m, np.inf, r)
+        r = np.where(t < self.spec.min_range_m, -np.inf, r)
+        return r
+
+
+# ----------------------------------------------------------------------------------------------
+# Odometry drift
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class OdometryDrift:
+    """Visual-inertial odometry drift per metre travelled (T265 class: ~1 % of distance).
+
+    scale_sigma: 1-sigma of the per-flight scale error (dimensionless).
+    position_rw_m_per_sqrt_m: position random walk, m per sqrt(m travelled), per axis.
+    yaw_rw_rad_per_sqrt_m: yaw random walk, rad per sqrt(m travelled).
+    z_bias_sigma_m_per_m: 1-sigma of the per-flight vertical bias rate, m per m travelled.
+    """
+
+    scale_sigma: float = 0.004
+    position_rw_m_per_sqrt_m: float = 0.02
+    yaw_rw_rad_per_sqrt_m: float = 0.0015
+    z_bias_sigma_m_per_m: float = 0.004
+    enabled: bool = True
+
+
+class DriftingOdometry:
+    """Turns true poses into drifting estimates; vectorised over batches of consecutive samples.
+
+    The estimate starts equal to the truth (odom == map at take-off). Increments of the true
+    position are rotated by the accumulated yaw error, scaled, and perturbed per metre travelled.
+    """
+
+    def __init__(self, params: OdometryDrift, rng: np.random.Generator):
+        self.p = params
+        self.rng = rng
+        self.scale = 1.0 + rng.standard_normal() * params.scale_sigma if params.enabled else 1.0
+        self.z_rate = rng.standard_normal() * params.z_bias_sigma_m_per_m if params.enabled else 0.0
+        self._last_true: np.ndarray | None = None
+        self._est = np.zeros(3)
+        self._dyaw = 0.0
+
+    @property
+    def yaw_error(self) -> float:
+        return self._dyaw
+
+    def update(self, p_true: np.ndarray, yaw_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Estimated positions (N,3) and yaws (N,) for consecutive true samples (N,3), (N,)."""
+        p_true = np.atleast_2d(p_true)
+        if self._last_true is None:
+            self._last_true = p_true[0].copy()
+            self._est = p_true[0].copy()
+        prev = np.vstack([self._last_true, p_true[:-1]])
+        dp = p_true - prev
+        dist = np.linalg.norm(dp, axis=1)
+        if not self.p.enabled:
+            est = self._est + np.cumsum(dp, axis=0)
+            self._est, self._last_true = est[-1].copy(), p_true[-1].copy()
+            return est, np.asarray(yaw_true, float).copy()
+        sq = np.sqrt(dist)
+        dyaw = self._dyaw + np.cumsum(self.rng.standard_normal(len(dist)) * self.p.yaw_rw_rad_per_sqrt_m * sq)
+        c, s = np.cos(dyaw), np.sin(dyaw)
+        dp_rot = np.column_stack([c * dp[:, 0] - s * dp[:, 1], s * dp[:, 0] + c * dp[:, 1], dp[:, 2]])
+        noise = self.rng.standard_normal((len(dist), 3)) * (self.p.position_rw_m_per_sqrt_m * sq)[:, None]
+        dp_est = self.scale * dp_rot + noise
+        dp_est[:, 2] += self.z_rate * dist
+        est = self._est + np.cumsum(dp_est, axis=0)
+        self._est, self._last_true, self._dyaw = est[-1].copy(), p_true[-1].copy(), float(dyaw[-1])
+        return est, np.asarray(yaw_true, float) + dyaw
+
+    def estimate_rotation(self, R_map_from_base: np.ndarray, dyaw: np.ndarray) -> np.ndarray:
+        """Estimated orientation(s): the true attitude with the accumulated yaw error applied."""
+        if np.ndim(dyaw) == 0:
+            return rot_z(float(dyaw)) @ R_map_from_base
+        c, s = np.cos(dyaw), np.sin(dyaw)
+        Rz = np.zeros((len(dyaw), 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
+        return Rz @ R_map_from_base
