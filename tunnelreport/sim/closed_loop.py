@@ -264,9 +264,12 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             if crash_ev is not None:
                 events.append(crash_ev)
                 crashed = True
-                true_log, est_log = true_log[: k + 2], est_log[: k + 2]
+                k_c = min(k + 1, int(crash_ev.stamp_ns // round(dt * 1e9)))
+                true_log, est_log = true_log[: k_c + 1], est_log[: k_c + 1]
                 break
     duration = (true_log.shape[0] - 1) * dt
+    if crashed:  # the path flown up to the contact, at the MPC rate
+        path_len = float(np.linalg.norm(np.diff(true_log, axis=0), axis=1).sum())
     wall = time.perf_counter() - wall0
     return FlightResult(duration, wall, path_len, int(crashed), events, counts, true_log, est_log,
                         _summarise_stats(stats))
