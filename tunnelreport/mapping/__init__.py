@@ -1,0 +1,33 @@
+"""Onboard voxel map: block-sparse occupancy + inspection bookkeeping (pure core, numba kernels)."""
+
+from tunnelreport.mapping.voxel_map import (
+    IntegrationStats,
+    MapParams,
+    RaycastResult,
+    SurfaceClass,
+    UnknownPolicy,
+    VoxelMap,
+    VoxelState,
+    WallEstimate,
+    WallParams,
+    detect_walls,
+    from_arrays,
+    integrate_cloud,
+    integrate_depth,
+    is_free_segment,
+    maps_equal,
+    mark_inspected,
+    raycast,
+    segments_free,
+    states_at,
+    to_arrays,
+    voxel_centres,
+    voxel_index,
+)
+
+__all__ = [
+    "IntegrationStats", "MapParams", "RaycastResult", "SurfaceClass", "UnknownPolicy", "VoxelMap", "VoxelState",
+    "WallEstimate", "WallParams", "detect_walls", "from_arrays", "integrate_cloud", "integrate_depth",
+    "is_free_segment", "maps_equal", "mark_inspected", "raycast", "segments_free", "states_at", "to_arrays",
+    "voxel_centres", "voxel_index",
+]

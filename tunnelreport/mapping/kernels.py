@@ -1,0 +1,1011 @@
+"""Numba kernels of the block-sparse voxel map (each has a plain-Python/numpy twin in ``reference.py``).
+
+Storage (see ``voxel_map.py`` for the owner object):
+
+* Blocks of ``8^3`` voxels (1.6 m at 0.2 m). A block is addressed by its integer block coordinates
+  through an open-addressing hash table (``hkeys`` int64, ``hvals`` int32, linear probing, load <= 0.5)
+  that maps the packed key to a *slot*; every per-voxel field is a flat array of ``capacity * 512``
+  entries and voxel ``(i, j, k)`` lives at ``slot * 512 + ((i & 7) << 6 | (j & 7) << 3 | (k & 7))``.
+* ``blk`` int32 ``(capacity, 6)``: block coordinates, number of occupied voxels, number of observed
+  voxels, dirty flag (the surface classes of the block must be recomputed).
+* ``meta`` int64 ``(4,)``: ``[n_blocks, n_dirty, 0, 0]``; ``dlist`` int32 ``(capacity,)``: dirty slots.
+* ``flags`` uint8 per voxel: bit 0 seen free, bit 1 occupied, bit 2 inspected (sensed within
+  ``d_sensed``), bits 3-4 surface class (0 none, 1 floor, 2 wall, 3 ceiling).
+* ``hits`` uint8 (frames whose cloud ended in the voxel, saturating), ``weight`` uint32 (TSDF-style
+  weight in units of 2^-16, saturating), ``min_mm`` uint16 (minimum inspection distance in mm, 65535 =
+  never), ``cam`` uint8 (camera index that achieved it, 255 = none), ``nviews`` uint8 (inspection calls
+  that hit the voxel, saturating).
+
+Every update is an OR of bits, a saturating sum of non-negative integers or an integer minimum, so the
+state after a set of frames does not depend on their order (``tests/test_mapping_analytic.py``).
+
+Kernels that need a new block and find the pool or the hash table full return a status instead of
+growing (numba cannot resize the caller's arrays); ``voxel_map.py`` grows and resumes. Resuming is exact
+because a ray does its only non-idempotent updates (hit count, weight) after every block it needs exists.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# --- layout constants -------------------------------------------------------------------------------
+BLOCK_SHIFT = 3
+BLOCK_SIDE = 1 << BLOCK_SHIFT
+BLOCK_VOXELS = BLOCK_SIDE**3
+LOCAL_MASK = BLOCK_SIDE - 1
+
+FREE = np.uint8(1)
+OCC = np.uint8(2)
+INSPECTED = np.uint8(4)
+CLASS_SHIFT = 3
+CLASS_MASK = np.uint8(0b11000)
+
+CLS_NONE = 0
+CLS_FLOOR = 1
+CLS_WALL = 2
+CLS_CEILING = 3
+
+STATE_UNKNOWN = 0
+STATE_FREE = 1
+STATE_OCCUPIED = 2
+
+MIN_MM_NEVER = 65535
+CAM_NONE = 255
+WEIGHT_ONE = 65536  # weight fixed point: 2^-16 units
+
+EMPTY = -1
+# Block keys pack 21 bits per axis (+-2^20 blocks); bundling keys pack 20 bits per axis (+-2^19 voxels,
+# +-104 km at 0.2 m), bit 60 tells a max-range (free-only) end from a hit end.
+_BOFF = 1 << 20
+_VOFF = 1 << 19
+VOXEL_LIMIT = _VOFF - 1
+_TRUNC_BIT = 1 << 60
+
+_M1 = np.uint64(0xFF51AFD7ED558CCD)
+_S33 = np.uint64(33)
+
+# status codes of kernels that may need more blocks
+ST_OK = 0
+ST_NEED_BLOCKS = 1
+
+UNKNOWN_FREE = 0  # unknown space is traversable
+UNKNOWN_CENTRELINE = 1  # the segment itself must run through observed free space (default)
+UNKNOWN_OCCUPIED = 2  # any unknown voxel within the collision radius blocks
+
+
+# --- small helpers ----------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def vidx(x, inv_vs):
+    """Voxel index of a coordinate (m): floor(x / voxel_size), computed as floor(x * (1/voxel))."""
+    return np.int64(math.floor(x * inv_vs))
+
+
+@njit(cache=True, inline="always")
+def _hmix(key, mask):
+    x = np.uint64(key)
+    x = x ^ (x >> _S33)
+    x = x * _M1
+    x = x ^ (x >> _S33)
+    return np.int64(x & np.uint64(mask))
+
+
+@njit(cache=True, inline="always")
+def bkey(bx, by, bz):
+    return ((bx + _BOFF) << 42) | ((by + _BOFF) << 21) | (bz + _BOFF)
+
+
+@njit(cache=True, inline="always")
+def vkey(i, j, k):
+    return ((i + _VOFF) << 40) | ((j + _VOFF) << 20) | (k + _VOFF)
+
+
+@njit(cache=True, inline="always")
+def local_index(i, j, k):
+    return ((i & LOCAL_MASK) << 6) | ((j & LOCAL_MASK) << 3) | (k & LOCAL_MASK)
+
+
+@njit(cache=True)
+def get_slot(hkeys, hvals, bx, by, bz):
+    """Slot of block (bx, by, bz) or -1 when the block is not allocated."""
+    key = bkey(bx, by, bz)
+    mask = hkeys.shape[0] - 1
+    h = _hmix(key, mask)
+    while True:
+        kk = hkeys[h]
+        if kk == key:
+            return np.int64(hvals[h])
+        if kk == EMPTY:
+            return np.int64(-1)
+        h = (h + 1) & mask
+
+
+@njit(cache=True)
+def hash_insert(hkeys, hvals, key, slot):
+    mask = hkeys.shape[0] - 1
+    h = _hmix(key, mask)
+    while hkeys[h] != EMPTY:
+        h = (h + 1) & mask
+    hkeys[h] = key
+    hvals[h] = slot
+
+
+@njit(cache=True)
+def rehash(blk, n_blocks, hkeys, hvals):
+    """Fill empty tables ``hkeys``/``hvals`` (all -1) with the ``n_blocks`` allocated blocks."""
+    for s in range(n_blocks):
+        hash_insert(hkeys, hvals, bkey(np.int64(blk[s, 0]), np.int64(blk[s, 1]), np.int64(blk[s, 2])), s)
+
+
+@njit(cache=True, inline="always")
+def _set_dirty(blk, dlist, meta, slot):
+    if blk[slot, 5] == 0:
+        blk[slot, 5] = 1
+        dlist[meta[1]] = slot
+        meta[1] += 1
+
+
+@njit(cache=True)
+def alloc_slot(hkeys, hvals, blk, dlist, meta, bx, by, bz):
+    """Slot of block (bx, by, bz), allocating it if needed; -2 when the pool or the table is full."""
+    key = bkey(bx, by, bz)
+    mask = hkeys.shape[0] - 1
+    h = _hmix(key, mask)
+    while True:
+        kk = hkeys[h]
+        if kk == key:
+            return np.int64(hvals[h])
+        if kk == EMPTY:
+            break
+        h = (h + 1) & mask
+    n = meta[0]
+    if n >= blk.shape[0] or 2 * (n + 1) > hkeys.shape[0]:
+        return np.int64(-2)
+    hkeys[h] = key
+    hvals[h] = n
+    blk[n, 0] = bx
+    blk[n, 1] = by
+    blk[n, 2] = bz
+    blk[n, 3] = 0
+    blk[n, 4] = 0
+    blk[n, 5] = 0
+    meta[0] = n + 1
+    _set_dirty(blk, dlist, meta, n)
+    return np.int64(n)
+
+
+@njit(cache=True)
+def _dirty_neighbourhood(hkeys, hvals, blk, dlist, meta, slot, i, j, k):
+    """Mark dirty every block holding a 26-neighbour of voxel (i, j, k) (their classes may change)."""
+    _set_dirty(blk, dlist, meta, slot)
+    li = i & LOCAL_MASK
+    lj = j & LOCAL_MASK
+    lk = k & LOCAL_MASK
+    if li == 0 or li == LOCAL_MASK or lj == 0 or lj == LOCAL_MASK or lk == 0 or lk == LOCAL_MASK:
+        for bx in range((i - 1) >> BLOCK_SHIFT, ((i + 1) >> BLOCK_SHIFT) + 1):
+            for by in range((j - 1) >> BLOCK_SHIFT, ((j + 1) >> BLOCK_SHIFT) + 1):
+                for bz in range((k - 1) >> BLOCK_SHIFT, ((k + 1) >> BLOCK_SHIFT) + 1):
+                    s = get_slot(hkeys, hvals, bx, by, bz)
+                    if s >= 0:
+                        _set_dirty(blk, dlist, meta, s)
+
+
+@njit(cache=True)
+def _dirty_column(hkeys, hvals, blk, dlist, meta, i, j, k, col_n):
+    """Mark dirty the blocks above (i, j, k) up to col_n voxels: their floor test scans down to k."""
+    bx = i >> BLOCK_SHIFT
+    by = j >> BLOCK_SHIFT
+    for bz in range((k + 1) >> BLOCK_SHIFT, ((k + col_n) >> BLOCK_SHIFT) + 1):
+        s = get_slot(hkeys, hvals, bx, by, bz)
+        if s >= 0:
+            _set_dirty(blk, dlist, meta, s)
+
+
+@njit(cache=True, inline="always")
+def _dda_axis(i, ie, o, d, vs):
+    """Per-axis DDA set-up: (step, t_max, t_delta, n_steps) with t in [0, 1] over the segment."""
+    if ie > i:
+        return 1, ((i + 1) * vs - o) / d, vs / d, ie - i
+    if ie < i:
+        return -1, (i * vs - o) / d, -vs / d, i - ie
+    return 0, np.inf, np.inf, 0
+
+
+@njit(cache=True, inline="always")
+def _dda_pick(nx, ny, nz, tmx, tmy, tmz):
+    """Axis of the next step: smallest t_max among axes with steps left (ties: x, then y, then z)."""
+    best = -1
+    bt = np.inf
+    if nx > 0 and tmx < bt:
+        best = 0
+        bt = tmx
+    if ny > 0 and tmy < bt:
+        best = 1
+        bt = tmy
+    if nz > 0 and tmz < bt:
+        best = 2
+        bt = tmz
+    if best == -1:  # only reachable with non-finite t (degenerate input): step any axis left
+        if nx > 0:
+            best = 0
+        elif ny > 0:
+            best = 1
+        else:
+            best = 2
+        bt = 0.0
+    return best, bt
+
+
+@njit(cache=True)
+def dda_voxels(o, e, vs, inv_vs):
+    """Voxels (K, 3) int64 crossed by the segment o -> e (3D-DDA, 6-connected), and entry t (K,) in [0,1].
+
+    The walk takes exactly |di| + |dj| + |dk| unit steps from the voxel of ``o`` to the voxel of ``e``
+    (the Voxblox ``castRay`` scheme), so it always ends in the end point's voxel whatever the rounding.
+    """
+    i = vidx(o[0], inv_vs)
+    j = vidx(o[1], inv_vs)
+    k = vidx(o[2], inv_vs)
+    ie = vidx(e[0], inv_vs)
+    je = vidx(e[1], inv_vs)
+    ke = vidx(e[2], inv_vs)
+    sx, tmx, tdx, nx = _dda_axis(i, ie, o[0], e[0] - o[0], vs)
+    sy, tmy, tdy, ny = _dda_axis(j, je, o[1], e[1] - o[1], vs)
+    sz, tmz, tdz, nz = _dda_axis(k, ke, o[2], e[2] - o[2], vs)
+    total = nx + ny + nz
+    out = np.empty((total + 1, 3), np.int64)
+    tt = np.empty(total + 1, np.float64)
+    out[0, 0] = i
+    out[0, 1] = j
+    out[0, 2] = k
+    tt[0] = 0.0
+    for s in range(1, total + 1):
+        ax, bt = _dda_pick(nx, ny, nz, tmx, tmy, tmz)
+        if ax == 0:
+            i += sx
+            tmx += tdx
+            nx -= 1
+        elif ax == 1:
+            j += sy
+            tmy += tdy
+            ny -= 1
+        else:
+            k += sz
+            tmz += tdz
+            nz -= 1
+        out[s, 0] = i
+        out[s, 1] = j
+        out[s, 2] = k
+        tt[s] = bt
+    return out, tt
+
+
+# --- integration: bundling (one ray per distinct end voxel) ------------------------------------------
+@njit(cache=True)
+def _bundle_insert(tkeys, tidx, key):
+    """Find-or-insert ``key`` in the bundling set; returns (position, is_new)."""
+    mask = tkeys.shape[0] - 1
+    h = _hmix(key, mask)
+    while True:
+        kk = tkeys[h]
+        if kk == key:
+            return h, False
+        if kk == EMPTY:
+            tkeys[h] = key
+            return h, True
+        h = (h + 1) & mask
+
+
+@njit(cache=True)
+def _bundle_grow(tkeys, tidx, ends, ends_hit, ends_count, used, m):
+    """Double the set and the entry arrays (called when the set passes load 0.5)."""
+    n2 = tkeys.shape[0] * 2
+    nk = np.full(n2, EMPTY, np.int64)
+    ni = np.empty(n2, np.int32)
+    nused = np.empty(n2 // 2, np.int64)
+    for q in range(m):
+        h, _ = _bundle_insert(nk, ni, tkeys[used[q]])
+        ni[h] = tidx[used[q]]
+        nused[q] = h
+    ne = np.empty((n2 // 2, 3), np.float64)
+    ne[:m] = ends[:m]
+    nh = np.empty(n2 // 2, np.uint8)
+    nh[:m] = ends_hit[:m]
+    nc = np.empty(n2 // 2, np.int32)
+    nc[:m] = ends_count[:m]
+    return nk, ni, ne, nh, nc, nused
+
+
+@njit(cache=True)
+def _bundle_add(x, y, z, ox, oy, oz, maxr2, max_range, inv_vs, state, tkeys, tidx, ends, ends_hit, ends_count,
+                used):
+    """Add one point; ``state`` = [m, prev_key, prev_entry]. Returns possibly grown arrays."""
+    dx = x - ox
+    dy = y - oy
+    dz = z - oz
+    r2 = dx * dx + dy * dy + dz * dz
+    hit = 1
+    if r2 > maxr2:
+        s = max_range / math.sqrt(r2)
+        x = ox + dx * s
+        y = oy + dy * s
+        z = oz + dz * s
+        hit = 0
+    key = vkey(vidx(x, inv_vs), vidx(y, inv_vs), vidx(z, inv_vs))
+    if hit == 0:
+        key |= _TRUNC_BIT
+    if key == state[1]:
+        ends_count[state[2]] += 1
+        return tkeys, tidx, ends, ends_hit, ends_count, used
+    h, new = _bundle_insert(tkeys, tidx, key)
+    if new:
+        m = state[0]
+        tidx[h] = m
+        used[m] = h
+        ends[m, 0] = x
+        ends[m, 1] = y
+        ends[m, 2] = z
+        ends_hit[m] = hit
+        ends_count[m] = 1
+        state[2] = m
+        state[0] = m + 1
+        if 2 * (m + 1) >= tkeys.shape[0]:
+            tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_grow(
+                tkeys, tidx, ends, ends_hit, ends_count, used, m + 1)
+    else:
+        e = tidx[h]
+        ends_count[e] += 1
+        state[2] = e
+    state[1] = key
+    return tkeys, tidx, ends, ends_hit, ends_count, used
+
+
+@njit(cache=True)
+def _bundle_alloc(n0):
+    cap = 1024
+    while cap < 2 * n0:
+        cap *= 2
+    tkeys = np.full(cap, EMPTY, np.int64)
+    tidx = np.empty(cap, np.int32)
+    ends = np.empty((cap // 2, 3), np.float64)
+    ends_hit = np.empty(cap // 2, np.uint8)
+    ends_count = np.empty(cap // 2, np.int32)
+    used = np.empty(cap // 2, np.int64)
+    state = np.array([0, -1, -1], np.int64)
+    return tkeys, tidx, ends, ends_hit, ends_count, used, state
+
+
+@njit(cache=True)
+def bundle_points(points, origin, max_range, inv_vs):
+    """Distinct end voxels of a cloud: one representative end point per (voxel, hit/max-range) pair.
+
+    Parameters
+    ----------
+    points : (N, 3) float32/float64, world frame (m). Non-finite rows are skipped.
+    origin : (3,) float64 sensor origin, world frame (m).
+    max_range : float (m); a farther point contributes a free-only ray cut at ``max_range``.
+
+    Returns
+    -------
+    ends (M, 3) float64 (first point of the cloud that fell in the voxel, or its cut end point),
+    ends_hit (M,) uint8 (1 = the ray ends on a surface), ends_count (M,) int32 (points bundled).
+    Entries are in order of first appearance.
+    """
+    tkeys, tidx, ends, ends_hit, ends_count, used, state = _bundle_alloc(256)
+    ox = origin[0]
+    oy = origin[1]
+    oz = origin[2]
+    maxr2 = max_range * max_range
+    for p in range(points.shape[0]):
+        x = np.float64(points[p, 0])
+        y = np.float64(points[p, 1])
+        z = np.float64(points[p, 2])
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            continue
+        tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_add(
+            x, y, z, ox, oy, oz, maxr2, max_range, inv_vs, state, tkeys, tidx, ends, ends_hit, ends_count, used)
+    m = state[0]
+    return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
+
+
+@njit(cache=True)
+def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
+    """``bundle_points`` fused with back-projection of a depth image (pinhole, optical frame z forward).
+
+    ``depth`` (H, W) float32/uint16, metres = depth * depth_scale, <= 0 or non-finite = invalid;
+    ``R`` (3, 3) and ``t`` (3,) = world_from_camera. Pixel (u, v) is back-projected at its centre
+    convention of OpenCV/Open3D: x = (u - cx) z / fx, y = (v - cy) z / fy.
+    """
+    H = depth.shape[0]
+    W = depth.shape[1]
+    tkeys, tidx, ends, ends_hit, ends_count, used, state = _bundle_alloc(256)
+    ox = t[0]
+    oy = t[1]
+    oz = t[2]
+    maxr2 = max_range * max_range
+    xr = np.empty(W, np.float64)
+    for u in range(W):
+        xr[u] = (u - cx) / fx
+    for v in range(H):
+        yr = (v - cy) / fy
+        for u in range(W):
+            zc = np.float64(depth[v, u]) * depth_scale
+            if not (zc > 0.0 and zc < np.inf):
+                continue
+            xc = xr[u] * zc
+            yc = yr * zc
+            x = R[0, 0] * xc + R[0, 1] * yc + R[0, 2] * zc + ox
+            y = R[1, 0] * xc + R[1, 1] * yc + R[1, 2] * zc + oy
+            z = R[2, 0] * xc + R[2, 1] * yc + R[2, 2] * zc + oz
+            tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_add(
+                x, y, z, ox, oy, oz, maxr2, max_range, inv_vs, state, tkeys, tidx, ends, ends_hit, ends_count,
+                used)
+    m = state[0]
+    return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
+
+
+# --- integration: ray casting into the map -----------------------------------------------------------
+@njit(cache=True)
+def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hit, ends_count, origin, vs,
+              inv_vs, start, min_hits, wmax_q, col_n, counters):
+    """Cast rays origin -> ends[start:]; free along, hit at the end of hit rays.
+
+    Returns (next_ray, status): status ST_NEED_BLOCKS means ray ``next_ray`` needs a block that does not
+    fit; grow and call again with ``start = next_ray``. ``counters`` int64 (4,) accumulates
+    [rays, voxel visits, newly observed voxels, newly occupied voxels].
+    """
+    ox = origin[0]
+    oy = origin[1]
+    oz = origin[2]
+    big = np.int64(1) << 40
+    for r in range(start, ends.shape[0]):
+        ex = ends[r, 0]
+        ey = ends[r, 1]
+        ez = ends[r, 2]
+        hit = ends_hit[r] == 1
+        i = vidx(ox, inv_vs)
+        j = vidx(oy, inv_vs)
+        k = vidx(oz, inv_vs)
+        sx, tmx, tdx, nx = _dda_axis(i, vidx(ex, inv_vs), ox, ex - ox, vs)
+        sy, tmy, tdy, ny = _dda_axis(j, vidx(ey, inv_vs), oy, ey - oy, vs)
+        sz, tmz, tdz, nz = _dda_axis(k, vidx(ez, inv_vs), oz, ez - oz, vs)
+        total = nx + ny + nz
+        cbx = big
+        cby = big
+        cbz = big
+        slot = np.int64(-1)
+        for s in range(total + 1):
+            bx = i >> BLOCK_SHIFT
+            by = j >> BLOCK_SHIFT
+            bz = k >> BLOCK_SHIFT
+            if bx != cbx or by != cby or bz != cbz:
+                slot = alloc_slot(hkeys, hvals, blk, dlist, meta, bx, by, bz)
+                if slot < 0:
+                    return r, ST_NEED_BLOCKS
+                cbx = bx
+                cby = by
+                cbz = bz
+            v = slot * BLOCK_VOXELS + local_index(i, j, k)
+            if s == total and hit:
+                h = np.int64(hits[v])
+                if h < 255:
+                    h += 1
+                    hits[v] = h
+                rr2 = (ex - ox) ** 2 + (ey - oy) ** 2 + (ez - oz) ** 2
+                # weight of the bundled points, 1/r^2 each (Voxblox use_const_weight=false), saturating
+                wq = wmax_q
+                if rr2 > 0.0:
+                    wqf = ends_count[r] * WEIGHT_ONE / rr2
+                    if wqf < wmax_q:
+                        wq = np.int64(wqf + 0.5)
+                w = np.int64(weight[v]) + wq
+                weight[v] = min(w, wmax_q)
+                f = flags[v]
+                if (f & OCC) == 0 and h >= min_hits:
+                    flags[v] = f | OCC
+                    blk[slot, 3] += 1
+                    if (f & FREE) == 0:
+                        blk[slot, 4] += 1
+                        counters[2] += 1
+                    counters[3] += 1
+                    _dirty_neighbourhood(hkeys, hvals, blk, dlist, meta, slot, i, j, k)
+                    _dirty_column(hkeys, hvals, blk, dlist, meta, i, j, k, col_n)
+                break
+            f = flags[v]
+            if (f & FREE) == 0:
+                flags[v] = f | FREE
+                if (f & OCC) == 0:
+                    blk[slot, 4] += 1
+                    counters[2] += 1
+                    _dirty_neighbourhood(hkeys, hvals, blk, dlist, meta, slot, i, j, k)
+            if s == total:
+                break
+            ax, _bt = _dda_pick(nx, ny, nz, tmx, tmy, tmz)
+            if ax == 0:
+                i += sx
+                tmx += tdx
+                nx -= 1
+            elif ax == 1:
+                j += sy
+                tmy += tdy
+                ny -= 1
+            else:
+                k += sz
+                tmz += tdz
+                nz -= 1
+        counters[0] += 1
+        counters[1] += total + 1
+    return ends.shape[0], ST_OK
+
+
+# --- neighbourhood helpers (classification, wall detection) ------------------------------------------
+@njit(cache=True)
+def neighbour_slots(hkeys, hvals, bx, by, bz, out):
+    """out[(dx+1)*9 + (dy+1)*3 + (dz+1)] = slot of block (bx+dx, by+dy, bz+dz) or -1."""
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            for dz in range(-1, 2):
+                out[(dx + 1) * 9 + (dy + 1) * 3 + (dz + 1)] = get_slot(hkeys, hvals, bx + dx, by + dy, bz + dz)
+
+
+@njit(cache=True, inline="always")
+def _flags_nb(flags, nb, bx, by, bz, i, j, k):
+    """Flags of voxel (i, j, k) known to lie in a block neighbouring (bx, by, bz); 0 if not allocated."""
+    q = ((i >> BLOCK_SHIFT) - bx + 1) * 9 + ((j >> BLOCK_SHIFT) - by + 1) * 3 + ((k >> BLOCK_SHIFT) - bz + 1)
+    s = nb[q]
+    if s < 0:
+        return np.uint8(0)
+    return flags[s * BLOCK_VOXELS + local_index(i, j, k)]
+
+
+@njit(cache=True)
+def free_side_normal(flags, nb, bx, by, bz, i, j, k):
+    """Unit vector towards the free side of voxel (i, j, k): normalised sum of unit offsets to its 26
+    neighbours that are free (and not occupied). Returns (nx, ny, nz, n_free); zeros if none is free."""
+    sx = 0.0
+    sy = 0.0
+    sz = 0.0
+    n = 0
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            for dz in range(-1, 2):
+                if dx == 0 and dy == 0 and dz == 0:
+                    continue
+                f = _flags_nb(flags, nb, bx, by, bz, i + dx, j + dy, k + dz)
+                if (f & FREE) != 0 and (f & OCC) == 0:
+                    inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+                    sx += dx * inv
+                    sy += dy * inv
+                    sz += dz * inv
+                    n += 1
+    norm = math.sqrt(sx * sx + sy * sy + sz * sz)
+    if norm < 1e-9:
+        return 0.0, 0.0, 0.0, n
+    return sx / norm, sy / norm, sz / norm, n
+
+
+@njit(cache=True)
+def voxel_flags(hkeys, hvals, flags, i, j, k):
+    s = get_slot(hkeys, hvals, i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
+    if s < 0:
+        return np.uint8(0)
+    return flags[s * BLOCK_VOXELS + local_index(i, j, k)]
+
+
+@njit(cache=True)
+def classify_voxel(hkeys, hvals, flags, nb, bx, by, bz, i, j, k, cos_floor, cos_ceiling, col_n, band_n):
+    """Surface class of occupied voxel (i, j, k).
+
+    Floor: free-side normal within acos(cos_floor) of +z and the lowest occupied voxel found scanning
+    down ``col_n`` voxels is at most ``band_n`` voxels below (roughly horizontal, near the bottom).
+    Ceiling: free-side normal within acos(cos_ceiling) of -z. Wall: everything else (also no free
+    neighbour: a surface seen only edge-on still gives gain).
+    """
+    nx, ny, nz, n = free_side_normal(flags, nb, bx, by, bz, i, j, k)
+    if n == 0:
+        return CLS_WALL
+    if nz >= cos_floor:
+        lowest = 0
+        for d in range(1, col_n + 1):
+            f = voxel_flags(hkeys, hvals, flags, i, j, k - d)
+            if (f & OCC) != 0:
+                lowest = d
+        if lowest <= band_n:
+            return CLS_FLOOR
+        return CLS_WALL
+    if nz <= -cos_ceiling:
+        return CLS_CEILING
+    return CLS_WALL
+
+
+@njit(cache=True)
+def classify_dirty(hkeys, hvals, blk, dlist, meta, flags, cos_floor, cos_ceiling, col_n, band_n):
+    """Recompute the surface class of every voxel of the dirty blocks; clears the dirty list."""
+    nb = np.empty(27, np.int64)
+    keep = ~CLASS_MASK
+    for q in range(meta[1]):
+        slot = dlist[q]
+        blk[slot, 5] = 0
+        bx = np.int64(blk[slot, 0])
+        by = np.int64(blk[slot, 1])
+        bz = np.int64(blk[slot, 2])
+        base = slot * BLOCK_VOXELS
+        if blk[slot, 3] == 0:
+            for lv in range(BLOCK_VOXELS):
+                flags[base + lv] &= keep
+            continue
+        neighbour_slots(hkeys, hvals, bx, by, bz, nb)
+        for li in range(BLOCK_SIDE):
+            for lj in range(BLOCK_SIDE):
+                for lk in range(BLOCK_SIDE):
+                    v = base + (li << 6) + (lj << 3) + lk
+                    f = flags[v]
+                    c = 0
+                    if (f & OCC) != 0:
+                        c = classify_voxel(hkeys, hvals, flags, nb, bx, by, bz, (bx << BLOCK_SHIFT) + li,
+                                           (by << BLOCK_SHIFT) + lj, (bz << BLOCK_SHIFT) + lk, cos_floor,
+                                           cos_ceiling, col_n, band_n)
+                    flags[v] = (f & keep) | np.uint8(c << CLASS_SHIFT)
+    meta[1] = 0
+
+
+# --- queries ---------------------------------------------------------------------------------------------
+@njit(cache=True)
+def states_at(hkeys, hvals, flags, points, inv_vs):
+    """Exposed state (0 unknown, 1 free, 2 occupied) of the voxels holding points (N, 3)."""
+    out = np.zeros(points.shape[0], np.uint8)
+    for p in range(points.shape[0]):
+        x = points[p, 0]
+        y = points[p, 1]
+        z = points[p, 2]
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            continue
+        f = voxel_flags(hkeys, hvals, flags, vidx(x, inv_vs), vidx(y, inv_vs), vidx(z, inv_vs))
+        if (f & OCC) != 0:
+            out[p] = STATE_OCCUPIED
+        elif (f & FREE) != 0:
+            out[p] = STATE_FREE
+    return out
+
+
+@njit(cache=True, inline="always")
+def _ray_setup(ox, oy, oz, dx, dy, dz, length, vs, inv_vs):
+    ex = ox + dx * length
+    ey = oy + dy * length
+    ez = oz + dz * length
+    i = vidx(ox, inv_vs)
+    j = vidx(oy, inv_vs)
+    k = vidx(oz, inv_vs)
+    sx, tmx, tdx, nx = _dda_axis(i, vidx(ex, inv_vs), ox, ex - ox, vs)
+    sy, tmy, tdy, ny = _dda_axis(j, vidx(ey, inv_vs), oy, ey - oy, vs)
+    sz, tmz, tdz, nz = _dda_axis(k, vidx(ez, inv_vs), oz, ez - oz, vs)
+    return i, j, k, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, nx, ny, nz
+
+
+@njit(cache=True)
+def raycast(hkeys, hvals, flags, origins, dirs, max_dist, vs, inv_vs):
+    """First occupied voxel along each ray (origins (R,3) or (1,3), dirs (R,3) any length).
+
+    Returns ijk (R, 3) int64, distance (R,) float64 = distance along the ray to where it enters the hit
+    voxel (0 if it starts inside), hit (R,) bool. Rays without a hit within max_dist get -1 / inf.
+    """
+    R = dirs.shape[0]
+    ijk = np.full((R, 3), -1, np.int64)
+    dist = np.full(R, np.inf)
+    hit = np.zeros(R, np.bool_)
+    big = np.int64(1) << 40
+    for r in range(R):
+        q = r if origins.shape[0] > 1 else 0
+        ox = origins[q, 0]
+        oy = origins[q, 1]
+        oz = origins[q, 2]
+        dx = dirs[r, 0]
+        dy = dirs[r, 1]
+        dz = dirs[r, 2]
+        nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if not nrm > 0.0:
+            continue
+        dx /= nrm
+        dy /= nrm
+        dz /= nrm
+        i, j, k, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, nx, ny, nz = _ray_setup(
+            ox, oy, oz, dx, dy, dz, max_dist, vs, inv_vs)
+        total = nx + ny + nz
+        cbx = big
+        cby = big
+        cbz = big
+        slot = np.int64(-1)
+        bt = 0.0
+        for s in range(total + 1):
+            bx = i >> BLOCK_SHIFT
+            by = j >> BLOCK_SHIFT
+            bz = k >> BLOCK_SHIFT
+            if bx != cbx or by != cby or bz != cbz:
+                slot = get_slot(hkeys, hvals, bx, by, bz)
+                cbx = bx
+                cby = by
+                cbz = bz
+            if slot >= 0 and (flags[slot * BLOCK_VOXELS + local_index(i, j, k)] & OCC) != 0:
+                ijk[r, 0] = i
+                ijk[r, 1] = j
+                ijk[r, 2] = k
+                dist[r] = max(bt, 0.0) * max_dist
+                hit[r] = True
+                break
+            if s == total:
+                break
+            ax, bt = _dda_pick(nx, ny, nz, tmx, tmy, tmz)
+            if ax == 0:
+                i += sx
+                tmx += tdx
+                nx -= 1
+            elif ax == 1:
+                j += sy
+                tmy += tdy
+                ny -= 1
+            else:
+                k += sz
+                tmz += tdz
+                nz -= 1
+    return ijk, dist, hit
+
+
+@njit(cache=True, inline="always")
+def _set_find_insert(skeys, sused, nused, key):
+    """Per-call voxel set (open addressing); returns (is_new, nused)."""
+    mask = skeys.shape[0] - 1
+    h = _hmix(key, mask)
+    while True:
+        kk = skeys[h]
+        if kk == key:
+            return False, nused
+        if kk == EMPTY:
+            skeys[h] = key
+            sused[nused] = h
+            return True, nused + 1
+        h = (h + 1) & mask
+
+
+@njit(cache=True)
+def mark_inspected(hkeys, hvals, flags, min_mm, cam, nviews, origins, dirs, cam_idx, max_dist, d_sensed,
+                   count_only, vs, inv_vs, skeys, sused):
+    """Gain (paper Eq. 5-6) of inspection rays, and optionally record the sensing in the map.
+
+    Each ray (unit-normalised here) walks to its first occupied voxel within ``max_dist`` (unknown and
+    free voxels are passed through). The hit distance d (m, where the ray enters the voxel) is rounded to
+    mm. A voxel gives gain 1 - once per call - if it is not floor, d <= d_sensed and its stored minimum
+    sensing distance is > d_sensed (it was not sensed before). Unless ``count_only``, every hit voxel
+    gets min distance / camera (ties: lower camera index), the inspected flag if d <= d_sensed, and one
+    more view per call. ``skeys`` (S,) int64 all -1 and ``sused`` (S//2,) int64 are scratch (S >= 2 R,
+    power of two); they are left all -1 on return. Returns the gain (int).
+    """
+    d_sensed_mm = np.int64(d_sensed * 1000.0 + 0.5)
+    length = max_dist
+    if count_only and d_sensed + vs < max_dist:
+        length = d_sensed + vs  # hits farther than d_sensed give no gain: stop early
+    R = dirs.shape[0]
+    big = np.int64(1) << 40
+    gain = 0
+    nused = 0
+    for r in range(R):
+        q = r if origins.shape[0] > 1 else 0
+        ox = origins[q, 0]
+        oy = origins[q, 1]
+        oz = origins[q, 2]
+        c = cam_idx[r if cam_idx.shape[0] > 1 else 0]
+        dx = dirs[r, 0]
+        dy = dirs[r, 1]
+        dz = dirs[r, 2]
+        nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if not nrm > 0.0:
+            continue
+        dx /= nrm
+        dy /= nrm
+        dz /= nrm
+        i, j, k, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, nx, ny, nz = _ray_setup(
+            ox, oy, oz, dx, dy, dz, length, vs, inv_vs)
+        total = nx + ny + nz
+        cbx = big
+        cby = big
+        cbz = big
+        base = np.int64(-1)
+        bt = 0.0
+        for s in range(total + 1):
+            bx = i >> BLOCK_SHIFT
+            by = j >> BLOCK_SHIFT
+            bz = k >> BLOCK_SHIFT
+            if bx != cbx or by != cby or bz != cbz:
+                base = get_slot(hkeys, hvals, bx, by, bz) * BLOCK_VOXELS
+                cbx = bx
+                cby = by
+                cbz = bz
+            if base >= 0:
+                v = base + local_index(i, j, k)
+                f = flags[v]
+                if (f & OCC) != 0:
+                    d_mm = np.int64(max(bt, 0.0) * length * 1000.0 + 0.5)
+                    if d_mm <= d_sensed_mm or not count_only:
+                        if count_only:
+                            if ((f & CLASS_MASK) >> CLASS_SHIFT) != CLS_FLOOR and min_mm[v] > d_sensed_mm:
+                                new, nused = _set_find_insert(skeys, sused, nused, v)
+                                if new:
+                                    gain += 1
+                        else:
+                            if (d_mm <= d_sensed_mm and ((f & CLASS_MASK) >> CLASS_SHIFT) != CLS_FLOOR
+                                    and min_mm[v] > d_sensed_mm):
+                                gain += 1
+                            new, nused = _set_find_insert(skeys, sused, nused, v)
+                            if new and nviews[v] < 255:
+                                nviews[v] += 1
+                            dm = min(d_mm, MIN_MM_NEVER - 1)
+                            if dm < min_mm[v] or (dm == min_mm[v] and c < cam[v]):
+                                min_mm[v] = dm
+                                cam[v] = c
+                            if d_mm <= d_sensed_mm:
+                                flags[v] = f | INSPECTED
+                    break
+            if s == total:
+                break
+            ax, bt = _dda_pick(nx, ny, nz, tmx, tmy, tmz)
+            if ax == 0:
+                i += sx
+                tmx += tdx
+                nx -= 1
+            elif ax == 1:
+                j += sy
+                tmy += tdy
+                ny -= 1
+            else:
+                k += sz
+                tmz += tdz
+                nz -= 1
+    for u in range(nused):
+        skeys[sused[u]] = EMPTY
+    return gain
+
+
+@njit(cache=True, inline="always")
+def _seg_d2(px, py, pz, ax, ay, az, ux, uy, uz, uu):
+    """Squared distance from p to the segment a + t u, t in [0, 1] (uu = |u|^2)."""
+    wx = px - ax
+    wy = py - ay
+    wz = pz - az
+    t = 0.0
+    if uu > 0.0:
+        t = (wx * ux + wy * uy + wz * uz) / uu
+        t = min(max(t, 0.0), 1.0)
+    qx = wx - t * ux
+    qy = wy - t * uy
+    qz = wz - t * uz
+    return qx * qx + qy * qy + qz * qz
+
+
+@njit(cache=True)
+def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_vs):
+    """Collision check of segments A[s] -> B[s] (K, 3) against voxels whose centre lies within ``radius``.
+
+    A segment is blocked by an occupied voxel whose centre is within ``radius`` of it, and depending on
+    ``unknown_mode`` by unknown voxels: UNKNOWN_FREE never, UNKNOWN_CENTRELINE when a voxel the segment
+    itself crosses is unknown, UNKNOWN_OCCUPIED when any voxel within ``radius`` is unknown.
+    Returns (K,) bool (True = free).
+    """
+    K = A.shape[0]
+    out = np.ones(K, np.bool_)
+    r2 = radius * radius
+    half_diag = 0.5 * BLOCK_SIDE * vs * math.sqrt(3.0)
+    for s in range(K):
+        ax = A[s, 0]
+        ay = A[s, 1]
+        az = A[s, 2]
+        ux = B[s, 0] - ax
+        uy = B[s, 1] - ay
+        uz = B[s, 2] - az
+        uu = ux * ux + uy * uy + uz * uz
+        free = True
+        if unknown_mode == UNKNOWN_CENTRELINE:
+            path, _tt = dda_voxels(A[s], B[s], vs, inv_vs)
+            for q in range(path.shape[0]):
+                f = voxel_flags(hkeys, hvals, flags, path[q, 0], path[q, 1], path[q, 2])
+                if (f & (FREE | OCC)) == 0 or (f & OCC) != 0:
+                    free = False
+                    break
+        if free:
+            i0 = vidx(min(ax, ax + ux) - radius, inv_vs)
+            i1 = vidx(max(ax, ax + ux) + radius, inv_vs)
+            j0 = vidx(min(ay, ay + uy) - radius, inv_vs)
+            j1 = vidx(max(ay, ay + uy) + radius, inv_vs)
+            k0 = vidx(min(az, az + uz) - radius, inv_vs)
+            k1 = vidx(max(az, az + uz) + radius, inv_vs)
+            bsz = BLOCK_SIDE * vs
+            for bx in range(i0 >> BLOCK_SHIFT, (i1 >> BLOCK_SHIFT) + 1):
+                if not free:
+                    break
+                for by in range(j0 >> BLOCK_SHIFT, (j1 >> BLOCK_SHIFT) + 1):
+                    if not free:
+                        break
+                    for bz in range(k0 >> BLOCK_SHIFT, (k1 >> BLOCK_SHIFT) + 1):
+                        cxb = (bx + 0.5) * bsz
+                        cyb = (by + 0.5) * bsz
+                        czb = (bz + 0.5) * bsz
+                        db = math.sqrt(_seg_d2(cxb, cyb, czb, ax, ay, az, ux, uy, uz, uu))
+                        if db > radius + half_diag:
+                            continue
+                        slot = get_slot(hkeys, hvals, bx, by, bz)
+                        if slot < 0:
+                            if unknown_mode != UNKNOWN_OCCUPIED:
+                                continue
+                        elif blk[slot, 3] == 0 and (unknown_mode != UNKNOWN_OCCUPIED
+                                                    or blk[slot, 4] == BLOCK_VOXELS):
+                            continue
+                        for i in range(max(i0, bx << BLOCK_SHIFT), min(i1, (bx << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                            for j in range(max(j0, by << BLOCK_SHIFT),
+                                           min(j1, (by << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                                for k in range(max(k0, bz << BLOCK_SHIFT),
+                                               min(k1, (bz << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                                    if _seg_d2((i + 0.5) * vs, (j + 0.5) * vs, (k + 0.5) * vs, ax, ay, az,
+                                               ux, uy, uz, uu) > r2:
+                                        continue
+                                    if slot < 0:
+                                        free = False
+                                        break
+                                    f = flags[slot * BLOCK_VOXELS + local_index(i, j, k)]
+                                    if (f & OCC) != 0 or (unknown_mode == UNKNOWN_OCCUPIED and (f & FREE) == 0):
+                                        free = False
+                                        break
+                                if not free:
+                                    break
+                            if not free:
+                                break
+                        if not free:
+                            break
+        out[s] = free
+    return out
+
+
+@njit(cache=True)
+def gather_surface(hkeys, hvals, blk, flags, lo, hi):
+    """Occupied voxels with lo <= ijk <= hi (inclusive, (3,) int64): ijk (K,3), free-side normals (K,3),
+    surface class (K,) uint8."""
+    cap = 1024
+    ijk = np.empty((cap, 3), np.int64)
+    nrm = np.empty((cap, 3), np.float64)
+    cls = np.empty(cap, np.uint8)
+    m = 0
+    nb = np.empty(27, np.int64)
+    for bx in range(lo[0] >> BLOCK_SHIFT, (hi[0] >> BLOCK_SHIFT) + 1):
+        for by in range(lo[1] >> BLOCK_SHIFT, (hi[1] >> BLOCK_SHIFT) + 1):
+            for bz in range(lo[2] >> BLOCK_SHIFT, (hi[2] >> BLOCK_SHIFT) + 1):
+                slot = get_slot(hkeys, hvals, bx, by, bz)
+                if slot < 0 or blk[slot, 3] == 0:
+                    continue
+                neighbour_slots(hkeys, hvals, bx, by, bz, nb)
+                for i in range(max(lo[0], bx << BLOCK_SHIFT), min(hi[0], (bx << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                    for j in range(max(lo[1], by << BLOCK_SHIFT), min(hi[1], (by << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                        for k in range(max(lo[2], bz << BLOCK_SHIFT),
+                                       min(hi[2], (bz << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                            f = flags[slot * BLOCK_VOXELS + local_index(i, j, k)]
+                            if (f & OCC) == 0:
+                                continue
+                            if m == cap:
+                                cap *= 2
+                                a = np.empty((cap, 3), np.int64)
+                                a[:m] = ijk[:m]
+                                ijk = a
+                                b = np.empty((cap, 3), np.float64)
+                                b[:m] = nrm[:m]
+                                nrm = b
+                                c = np.empty(cap, np.uint8)
+                                c[:m] = cls[:m]
+                                cls = c
+                            gx, gy, gz, _n = free_side_normal(flags, nb, bx, by, bz, i, j, k)
+                            ijk[m, 0] = i
+                            ijk[m, 1] = j
+                            ijk[m, 2] = k
+                            nrm[m, 0] = gx
+                            nrm[m, 1] = gy
+                            nrm[m, 2] = gz
+                            cls[m] = (f & CLASS_MASK) >> CLASS_SHIFT
+                            m += 1
+    return ijk[:m].copy(), nrm[:m].copy(), cls[:m].copy()
