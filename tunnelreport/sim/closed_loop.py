@@ -357,10 +357,10 @@ def _count(counts: dict[str, int], w: Window) -> None:
 
 def _summarise_stats(stats: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for key in ("mpc_step_s", "planner_s", "depth_s"):
+    for key, name in (("mpc_step_s", "mpc_step"), ("planner_s", "planner"), ("depth_s", "depth")):
         a = np.asarray(stats[key])
         if a.size:
-            out[key.replace("_s", "_ms_median")] = float(np.median(a) * 1e3)
-            out[key.replace("_s", "_total_s")] = float(a.sum())
+            out[f"{name}_ms_median"] = float(np.median(a) * 1e3)
+            out[f"{name}_total_s"] = float(a.sum())
     out["render_total_s"] = float(stats["render_s"])
     return out
