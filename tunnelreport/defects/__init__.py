@@ -1,0 +1,1 @@
+"""Defect detection: cracks (segmentation + measurement); water inlets come later."""

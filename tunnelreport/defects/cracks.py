@@ -1,0 +1,485 @@
+"""Crack segmentation and measurement on single images.
+
+Two methods behind one call, :func:`detect_cracks`:
+
+``classical``
+    illumination normalisation -> multi-scale black-hat (dark thin structures) -> robust z-score
+    (median + k * MAD) -> hysteresis -> connected-component shape filter (long, thin) -> rejection of
+    straight, continuous lines (formwork / segment joints, cable edges).
+``learned``
+    a tiny U-Net trained only on the project's own synthetic images (``training/``), run through
+    OpenCV's DNN module from ``models/crack_unet.onnx``; its probability map is thresholded with
+    hysteresis and passed through the same shape filter and joint rejection.
+
+``auto`` uses the learned model when its file is present, else the classical chain.
+:func:`measure_cracks` turns a result into per-crack length and width in mm from a (per-pixel) GSD.
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tunnelreport.defects.preprocess import normalise_illumination, to_gray
+
+MODEL_DIR = Path(__file__).resolve().parent / "models"
+MODEL_PATH = MODEL_DIR / "crack_unet.onnx"
+MODEL_META_PATH = MODEL_DIR / "crack_unet.json"
+
+
+class Method(enum.StrEnum):
+    AUTO = "auto"
+    CLASSICAL = "classical"
+    LEARNED = "learned"
+
+
+@dataclass(frozen=True)
+class ClassicalParams:
+    """Parameters of the classical chain (defaults tuned on CrackForest 001-072, 2 px tolerance).
+
+    blackhat_sizes_px : side of the square structuring elements of the black-hat, px; a crack up to
+        about size - 2 px wide responds.
+    smooth_sigma_px : Gaussian pre-smoothing of the normalised image, px.
+    hi_k, lo_k : hysteresis thresholds on the black-hat response as median + k * 1.4826 * MAD.
+    line_length_px : if > 0, the response is averaged along line segments of this length in
+        ``n_orientations`` directions and the best direction kept: elongated structures add up,
+        isolated pits and aggregate speckle do not (0 = off).
+    """
+
+    blackhat_sizes_px: tuple[int, ...] = (7, 11)
+    smooth_sigma_px: float = 1.5
+    hi_k: float = 3.5
+    lo_k: float = 1.0
+    line_length_px: int = 0
+    n_orientations: int = 12
+
+
+@dataclass(frozen=True)
+class ShapeParams:
+    """Component shape filter and straight-joint rejection, shared by both methods.
+
+    min_length_px : a component's extent (long side of its rotated bounding box) must reach this.
+    max_fill : area / (length * length) above this is a blob (stain, pit), not a line.
+    joint_min_length_px : a straight run at least this long ...
+    joint_max_offset_px : ... whose pixels stay within this distance of one line is a joint.
+    joint_band_px : half-width of the band removed around a detected joint, px.
+    grow_px : dilation of the final mask, px (0 = none).
+    """
+
+    min_length_px: float = 40.0
+    max_fill: float = 0.12
+    joint_min_length_px: float = 120.0
+    joint_max_offset_px: float = 1.5
+    joint_min_support: float = 0.9
+    joint_band_px: int = 3
+    grow_px: int = 0
+
+
+@dataclass(frozen=True)
+class LearnedParams:
+    """Hysteresis on the network's crack probability (thresholds chosen on CrackForest 001-072)."""
+
+    hi_prob: float = 0.6
+    lo_prob: float = 0.35
+
+
+@dataclass(frozen=True)
+class CrackResult:
+    """Segmentation of one image.
+
+    mask : (H, W) uint8, 255 = crack.
+    polylines : centre-lines, each a (K, 2) float array of (x_px, y_px).
+    probability : (H, W) float32 crack evidence in [0, 1] (network probability, or the classical
+        response scaled so that the high hysteresis threshold maps to 0.5).
+    method : the method that produced it.
+    """
+
+    mask: np.ndarray
+    polylines: list[np.ndarray]
+    probability: np.ndarray
+    method: Method = Method.CLASSICAL
+    labels: np.ndarray | None = field(default=None, repr=False)
+
+
+@dataclass(frozen=True)
+class Crack:
+    """One connected crack.
+
+    length_mm : centre-line length (all branches), mm.
+    max_width_mm, mean_width_mm : width across the crack along its centre-line, mm.
+    polyline_px : (K, 2) (x_px, y_px) of its longest branch.
+    branches_px : every branch of its centre-line.
+    bbox : (x0, y0, x1, y1) px, inclusive-exclusive.
+    """
+
+    length_mm: float
+    max_width_mm: float
+    mean_width_mm: float
+    polyline_px: np.ndarray
+    bbox: tuple[int, int, int, int]
+    branches_px: tuple[np.ndarray, ...] = ()
+    length_px: float = 0.0
+    max_width_px: float = 0.0
+    mean_width_px: float = 0.0
+
+
+# ---------------------------------------------------------------------------------------------- stages
+
+
+def _robust_z(r: np.ndarray) -> np.ndarray:
+    med = float(np.median(r))
+    mad = float(np.median(np.abs(r - med))) * 1.4826
+    return (r - med) / max(mad, 1e-6)
+
+
+def classical_response(gray: np.ndarray, p: ClassicalParams = ClassicalParams()) -> np.ndarray:
+    """Robust z-score of the multi-scale black-hat of the normalised image, (H, W) float32."""
+    z = normalise_illumination(gray)
+    if p.smooth_sigma_px > 0:
+        z = cv2.GaussianBlur(z, (0, 0), p.smooth_sigma_px)
+    resp = np.zeros_like(z)
+    for s in p.blackhat_sizes_px:
+        k = cv2.getStructuringElement(cv2.MORPH_RECT, (s, s))
+        resp = np.maximum(resp, cv2.morphologyEx(z, cv2.MORPH_BLACKHAT, k))
+    if p.line_length_px > 1:
+        resp = oriented_line_mean(resp, p.line_length_px, p.n_orientations)
+    return _robust_z(resp).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=16)
+def _line_kernels(length_px: int, n: int) -> tuple[np.ndarray, ...]:
+    ks = []
+    c = length_px // 2
+    for i in range(n):
+        t = np.pi * i / n
+        k = np.zeros((2 * c + 1, 2 * c + 1), np.float32)
+        d = np.array([np.cos(t), np.sin(t)]) * (length_px - 1) / 2
+        cv2.line(k, (int(round(c - d[0] * 1)), int(round(c - d[1]))), (int(round(c + d[0])), int(round(c + d[1]))),
+                 1.0, 1, cv2.LINE_AA)
+        ks.append(k / k.sum())
+    return tuple(ks)
+
+
+def oriented_line_mean(resp: np.ndarray, length_px: int, n_orientations: int = 12) -> np.ndarray:
+    """Max over ``n_orientations`` directions of the mean of ``resp`` along a centred segment, (H, W)."""
+    out = np.full(resp.shape, -np.inf, np.float32)
+    for k in _line_kernels(int(length_px), int(n_orientations)):
+        out = np.maximum(out, cv2.filter2D(resp, cv2.CV_32F, k, borderType=cv2.BORDER_REFLECT))
+    return out
+
+
+def hysteresis(resp: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """(H, W) bool: 8-connected components of ``resp > lo`` that contain a pixel ``> hi``."""
+    weak = (resp > lo).astype(np.uint8)
+    n, lab = cv2.connectedComponents(weak, connectivity=8)
+    if n <= 1:
+        return np.zeros(resp.shape, bool)
+    keep = np.zeros(n, bool)
+    keep[np.unique(lab[resp > hi])] = True
+    keep[0] = False
+    return keep[lab]
+
+
+def shape_filter(mask: np.ndarray, p: ShapeParams = ShapeParams()) -> np.ndarray:
+    """Keep components that are long and thin, (H, W) bool."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    for i in range(1, n):
+        area = stats[i, cv2.CC_STAT_AREA]
+        if max(stats[i, cv2.CC_STAT_WIDTH], stats[i, cv2.CC_STAT_HEIGHT]) < p.min_length_px * 0.7:
+            continue
+        x, y, w, h = stats[i, :4]
+        ys, xs = np.nonzero(lab[y:y + h, x:x + w] == i)
+        (_, _), (rw, rh), _ = cv2.minAreaRect(np.stack([xs, ys], 1).astype(np.float32))
+        length = max(rw, rh)
+        if length >= p.min_length_px and area / (length * length) <= p.max_fill:
+            keep[i] = True
+    return keep[lab]
+
+
+def reject_joints(mask: np.ndarray, p: ShapeParams = ShapeParams()) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Remove long straight runs (formwork / segment joints, cable edges) from a crack mask.
+
+    A real crack meanders: over ``joint_min_length_px`` its centre-line leaves any one straight line
+    by more than ``joint_max_offset_px``. Joints do not. Straight candidates come from a
+    probabilistic Hough transform of the skeleton; a candidate is a joint when at least
+    ``joint_min_support`` of its length lies on the skeleton (within the offset).
+
+    Returns
+    -------
+    mask : (H, W) bool with joint bands removed.
+    joints : list of (2, 2) float arrays, the end points (x_px, y_px) of each rejected joint.
+    """
+    from tunnelreport.defects.kernels import thin
+
+    m = mask.astype(bool)
+    if not m.any():
+        return m, []
+    skel = thin(m)
+    L = p.joint_min_length_px
+    lines = cv2.HoughLinesP(skel * 255, rho=1, theta=np.pi / 360, threshold=int(L * 0.5),
+                            minLineLength=int(L), maxLineGap=int(max(2, L * 0.03)))
+    if lines is None:
+        return m, []
+    near = cv2.dilate(skel, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
+                                                      (2 * int(p.joint_max_offset_px) + 1,) * 2))
+    band = np.zeros(m.shape, np.uint8)
+    joints = []
+    h, w = m.shape
+    for x0, y0, x1, y1 in lines[:, 0]:
+        n = int(np.hypot(x1 - x0, y1 - y0)) + 1
+        xs = np.clip(np.round(np.linspace(x0, x1, n)).astype(int), 0, w - 1)
+        ys = np.clip(np.round(np.linspace(y0, y1, n)).astype(int), 0, h - 1)
+        if near[ys, xs].mean() >= p.joint_min_support:
+            cv2.line(band, (int(x0), int(y0)), (int(x1), int(y1)), 1, 2 * p.joint_band_px + 1)
+            joints.append(np.array([[x0, y0], [x1, y1]], float))
+    if not joints:
+        return m, []
+    return m & (band == 0), joints
+
+
+# ---------------------------------------------------------------------------------------------- model
+
+
+@functools.lru_cache(maxsize=2)
+def _load_net(path: str):
+    if not Path(path).exists():
+        raise FileNotFoundError(f"crack model not found: {path}")
+    return cv2.dnn.readNetFromONNX(path)
+
+
+@functools.lru_cache(maxsize=2)
+def _model_meta(path: str) -> dict:
+    p = Path(path)
+    return json.loads(p.read_text()) if p.exists() else {}
+
+
+def learned_probability(gray: np.ndarray, model_path: Path = MODEL_PATH) -> np.ndarray:
+    """Crack probability of the tiny U-Net, (H, W) float32 in [0, 1]."""
+    net = _load_net(str(model_path))
+    scale = float(_model_meta(str(MODEL_META_PATH)).get("input_scale", 3.0))
+    z = normalise_illumination(gray) / scale
+    h, w = z.shape
+    # The U-Net pools three times: pad to multiples of 8 by reflection, crop the output back.
+    ph, pw = (-h) % 8, (-w) % 8
+    zp = cv2.copyMakeBorder(z, 0, ph, 0, pw, cv2.BORDER_REFLECT)
+    net.setInput(zp[None, None].astype(np.float32))
+    logit = net.forward()[0, 0, :h, :w]
+    return (1.0 / (1.0 + np.exp(-logit))).astype(np.float32)
+
+
+def model_available(model_path: Path = MODEL_PATH) -> bool:
+    return Path(model_path).exists()
+
+
+# ---------------------------------------------------------------------------------------------- API
+
+
+def detect_cracks(
+    image: np.ndarray,
+    method: Method | str = Method.AUTO,
+    classical: ClassicalParams = ClassicalParams(),
+    shape: ShapeParams | None = None,
+    learned: LearnedParams = LearnedParams(),
+    model_path: Path = MODEL_PATH,
+) -> CrackResult:
+    """Segment cracks in one image.
+
+    Parameters
+    ----------
+    image : (H, W) grey or (H, W, 3) BGR uint8.
+    method : "auto", "classical" or "learned".
+
+    Returns
+    -------
+    CrackResult with a uint8 mask (255 = crack), centre-line polylines and a probability map.
+    """
+    method = Method(method)
+    if method is Method.AUTO:
+        method = Method.LEARNED if model_available(model_path) else Method.CLASSICAL
+    gray = to_gray(image)
+    if method is Method.CLASSICAL:
+        resp = classical_response(gray, classical)
+        raw = hysteresis(resp, classical.lo_k, classical.hi_k)
+        prob = (1.0 / (1.0 + np.exp(-(resp - classical.hi_k) / max(classical.hi_k - classical.lo_k, 1e-3))))
+        shape = shape if shape is not None else ShapeParams()
+    else:
+        prob = learned_probability(gray, model_path)
+        raw = hysteresis(prob, learned.lo_prob, learned.hi_prob)
+        shape = shape if shape is not None else LEARNED_SHAPE
+    m = shape_filter(raw, shape)
+    m, _ = reject_joints(m, shape)
+    m = shape_filter(m, shape)  # pieces left after cutting a joint out must still look like cracks
+    if shape.grow_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * shape.grow_px + 1,) * 2)
+        m = cv2.dilate(m.astype(np.uint8), k).astype(bool)
+    mask = m.astype(np.uint8) * 255
+    return CrackResult(mask=mask, polylines=trace_polylines(mask), probability=prob.astype(np.float32),
+                       method=method)
+
+
+LEARNED_SHAPE = ShapeParams(min_length_px=20.0, max_fill=0.25)
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+
+_NBR = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+def _trace_skeleton(skel: np.ndarray) -> list[list[tuple[int, int]]]:
+    """Split an 8-connected skeleton into branches between end points and junctions; (y, x) lists."""
+    ys, xs = np.nonzero(skel)
+    pix = set(zip(ys.tolist(), xs.tolist(), strict=True))
+    if not pix:
+        return []
+
+    def nbrs(p):
+        return [(p[0] + dy, p[1] + dx) for dy, dx in _NBR if (p[0] + dy, p[1] + dx) in pix]
+
+    deg = {p: len(nbrs(p)) for p in pix}
+    nodes = {p for p, d in deg.items() if d != 2}
+    visited_edges: set[frozenset] = set()
+    paths = []
+    for start in nodes:
+        for q in nbrs(start):
+            e = frozenset((start, q))
+            if e in visited_edges:
+                continue
+            path = [start, q]
+            visited_edges.add(e)
+            prev, cur = start, q
+            while cur not in nodes:
+                nxt = [r for r in nbrs(cur) if r != prev and frozenset((cur, r)) not in visited_edges]
+                if not nxt:
+                    break
+                # Prefer 4-neighbours so a diagonal shortcut does not skip a pixel of the branch.
+                nxt.sort(key=lambda r: abs(r[0] - cur[0]) + abs(r[1] - cur[1]))
+                r = nxt[0]
+                visited_edges.add(frozenset((cur, r)))
+                path.append(r)
+                prev, cur = cur, r
+            paths.append(path)
+    # Closed loops without any node.
+    on_path = {p for path in paths for p in path}
+    rest = pix - on_path
+    while rest:
+        start = next(iter(rest))
+        path = [start]
+        prev, cur = None, start
+        while True:
+            nxt = [r for r in nbrs(cur) if r != prev and r in rest and r not in path]
+            if not nxt:
+                break
+            prev, cur = cur, nxt[0]
+            path.append(cur)
+        rest -= set(path)
+        paths.append(path)
+    return paths
+
+
+def trace_polylines(mask: np.ndarray, min_branch_px: float = 3.0) -> list[np.ndarray]:
+    """Centre-line polylines of a crack mask.
+
+    Parameters
+    ----------
+    mask : (H, W), non-zero = crack.
+    min_branch_px : spurs shorter than this (skeleton noise) are dropped unless they are all there is.
+
+    Returns
+    -------
+    list of (K, 2) float arrays (x_px, y_px), simplified with Douglas-Peucker at 0.75 px (removes
+    the staircase of the pixel grid so lengths are not inflated by up to 8 %).
+    """
+    from tunnelreport.defects.kernels import thin
+
+    skel = thin(mask)
+    out = []
+    for path in _trace_skeleton(skel):
+        a = np.array([[x, y] for y, x in path], np.float32)
+        if len(a) >= 2:
+            a = cv2.approxPolyDP(a[:, None, :], 0.75, False)[:, 0, :]
+        if len(path) < min_branch_px and len(path) > 1:
+            continue
+        out.append(a.astype(float))
+    return out
+
+
+def _polyline_length(pl: np.ndarray) -> float:
+    return float(np.hypot(*np.diff(pl, axis=0).T).sum()) if len(pl) > 1 else 0.0
+
+
+def _gsd_at(gsd: float | np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    if np.ndim(gsd) == 0:
+        return np.full(len(xs), float(gsd))
+    g = np.asarray(gsd, float)
+    return g[np.clip(ys, 0, g.shape[0] - 1), np.clip(xs, 0, g.shape[1] - 1)]
+
+
+def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray) -> list[Crack]:
+    """Length and width of each connected crack in mm.
+
+    Length: the centre-line (skeleton) polylines, each segment scaled by the GSD at its midpoint.
+    Width: twice the Euclidean distance transform of the mask at the skeleton pixels, less 1 px (the
+    distance to the nearest background pixel centre over-counts half a pixel on each side), scaled
+    by the GSD at that pixel.
+
+    Parameters
+    ----------
+    result : from :func:`detect_cracks` (or any CrackResult with a mask).
+    gsd_mm_per_px : scalar or (H, W) ground sampling distance in mm per pixel.
+
+    Returns
+    -------
+    list of Crack, longest first.
+    """
+    from tunnelreport.defects.kernels import thin
+
+    mask = (np.asarray(result.mask) != 0).astype(np.uint8)
+    if np.ndim(gsd_mm_per_px) != 0 and np.shape(gsd_mm_per_px) != mask.shape:
+        raise ValueError(f"GSD map {np.shape(gsd_mm_per_px)} does not match mask {mask.shape}")
+    if not mask.any():
+        return []
+    dist = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    skel = thin(mask)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    polylines = result.polylines if result.polylines else trace_polylines(mask)
+    by_comp: dict[int, list[np.ndarray]] = {}
+    for pl in polylines:
+        c = np.round(pl).astype(int)
+        ids = lab[np.clip(c[:, 1], 0, mask.shape[0] - 1), np.clip(c[:, 0], 0, mask.shape[1] - 1)]
+        ids = ids[ids > 0]
+        if len(ids):
+            by_comp.setdefault(int(np.bincount(ids).argmax()), []).append(pl)
+    cracks = []
+    for i in range(1, n):
+        x, y, w, h = (int(v) for v in stats[i, :4])
+        sy, sx = np.nonzero((skel[y:y + h, x:x + w] > 0) & (lab[y:y + h, x:x + w] == i))
+        if len(sx) == 0:
+            sy, sx = np.nonzero(lab[y:y + h, x:x + w] == i)
+        sx, sy = sx + x, sy + y
+        wpx = np.maximum(2.0 * dist[sy, sx] - 1.0, 1.0)
+        g = _gsd_at(gsd_mm_per_px, sx, sy)
+        branches = by_comp.get(i, [])
+        length_mm = 0.0
+        length_px = 0.0
+        for pl in branches:
+            if len(pl) < 2:
+                continue
+            seg = np.hypot(*np.diff(pl, axis=0).T)
+            mid = (pl[1:] + pl[:-1]) / 2
+            length_mm += float((seg * _gsd_at(gsd_mm_per_px, np.round(mid[:, 0]).astype(int),
+                                               np.round(mid[:, 1]).astype(int))).sum())
+            length_px += float(seg.sum())
+        longest = max(branches, key=_polyline_length) if branches else np.stack([sx, sy], 1).astype(float)[:1]
+        cracks.append(Crack(length_mm=length_mm, max_width_mm=float((wpx * g).max()),
+                            mean_width_mm=float((wpx * g).mean()), polyline_px=longest,
+                            bbox=(x, y, x + w, y + h), branches_px=tuple(branches), length_px=length_px,
+                            max_width_px=float(wpx.max()), mean_width_px=float(wpx.mean())))
+    cracks.sort(key=lambda c: -c.length_mm)
+    return cracks
