@@ -25,6 +25,7 @@ import numpy as np
 from tunnelreport import messages as m
 from tunnelreport.replay import contract as C
 from tunnelreport.replay.cdr import AttitudeCommandLayout, OdometryLayout, RangeLayout
+from tunnelreport.replay.kernels import scatter_rows
 from tunnelreport.replay.mcapio import MESSAGE_RECORD_PREFIX, McapChunkWriter, fill_message_prefix, message_record
 
 _NS = 1_000_000_000
@@ -200,12 +201,10 @@ class FlightLogWriter:
         blob = np.empty(int(sizes.sum()), dtype=np.uint8)
         i = 0
         for b, k in out_blocks:
-            d = dest[i:i + k]
             if b.rows is not None:
-                L = b.rows.shape[1]
-                blob[(d[:, None] + np.arange(L)).ravel()] = b.rows[:k].ravel()
+                scatter_rows(blob, b.rows[:k], dest[i:i + k])
             else:
-                blob[d[0]:d[0] + len(b.rec)] = np.frombuffer(b.rec, dtype=np.uint8)
+                blob[dest[i]:dest[i] + len(b.rec)] = np.frombuffer(b.rec, dtype=np.uint8)
             i += k
         self._mcap.write_records(blob, logs[order], chans[order], sorted_sizes)
         self._emitted_until = max(self._emitted_until, int(logs.max()))
