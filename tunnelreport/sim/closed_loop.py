@@ -71,6 +71,7 @@ class FlightResult:
     true_positions: np.ndarray  # (K, 3) at the MPC rate, for quick checks
     est_positions: np.ndarray
     stats: dict[str, Any]
+    sensed_series: list[tuple[int, int]] = field(default_factory=list)  # (trigger stamp, newly sensed voxels)
 
 
 def _quat_batch(roll, pitch, yaw) -> np.ndarray:
@@ -161,6 +162,11 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     range_every = max(1, round(cfg.odometry_rate_hz / cfg.range_rate_hz))
     img_period_ns = int(1e9 / cfg.image_rate_hz) if cfg.images and cfg.image_rate_hz > 0 else 0
     next_img_ns = 0
+    trig_period_ns = int(1e9 / rig.trigger_rate_hz)
+    next_trig_ns = 0
+    vmap = getattr(world, "onboard_map", None)
+    sensed_series: list[tuple[int, int]] = []
+    from tunnelreport.mapping.voxel_map import integrate_cloud
     win_ticks = max(1, int(round(cfg.window_s / dt)))
 
     counts: dict[str, int] = {}
@@ -173,7 +179,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     setpoint = None
     cmd = np.zeros(4)
     est_p, est_yaw = state[:3].copy(), float(state[8])
-    stats: dict[str, Any] = {"mpc_step_s": [], "planner_s": [], "depth_s": [], "render_s": 0.0}
+    stats: dict[str, Any] = {"mpc_step_s": [], "planner_s": [], "depth_s": [], "map_s": [], "mark_s": [],
+                             "render_s": 0.0}
     other: list[Any] = [static_transforms(rig, cfg)]
     if cfg.images:
         other += camera_infos(rig, cfg, 0)
@@ -197,6 +204,10 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             pts_odom = pts_opt.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
             pending_pts.append(pts_odom)
             stats["depth_s"].append(time.perf_counter() - tic)
+            if vmap is not None:
+                tic = time.perf_counter()
+                integrate_cloud(vmap, pts_odom, T_est[:3, 3], rig.depth.max_range_m)
+                stats["map_s"].append(time.perf_counter() - tic)
         est_v = _yaw_rotate(state[3:6], dyaw) * odo.scale
         if k % plan_every == 0 or setpoint is None:
             tic = time.perf_counter()
@@ -204,7 +215,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
 
             pts = np.vstack(pending_pts) if pending_pts else None
             pending_pts = []
-            setpoint = world.planner.plan(PlannerInput(t_ns, est_p.copy(), est_yaw, est_v, pts))
+            setpoint = world.planner.plan(PlannerInput(t_ns, est_p.copy(), est_yaw, est_v, pts, onboard_map=vmap))
             stats["planner_s"].append(time.perf_counter() - tic)
             other.append(M.PlannerGoal(t_ns, setpoint.position.copy(), float(setpoint.yaw)))
             other.append(M.Reference(t_ns, setpoint.position.copy(), setpoint.velocity.copy(), float(setpoint.yaw)))
@@ -235,7 +246,15 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         path_len += float(seg)
         true_log[k + 1] = state[:3]
         est_log[k + 1] = est_p
-        # ---- inspection images at the trigger rate ----
+        # ---- inspection triggers: mark what the cameras sense (onboard, estimated pose); images ----
+        while next_trig_ns <= stamps[-1]:
+            if vmap is not None and world.inspection_gain is not None:
+                tic = time.perf_counter()
+                Re = odo.estimate_rotation(_R_batch(state[6], state[7], state[8]), odo.yaw_error)
+                sensed = world.inspection_gain.mark(vmap, _T_from(est_p, Re))
+                sensed_series.append((next_trig_ns, sensed))
+                stats["mark_s"].append(time.perf_counter() - tic)
+            next_trig_ns += trig_period_ns
         while img_period_ns and next_img_ns <= stamps[-1]:
             tic = time.perf_counter()
             if world.render is not None:
@@ -271,8 +290,10 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     if crashed:  # the path flown up to the contact, at the MPC rate
         path_len = float(np.linalg.norm(np.diff(true_log, axis=0), axis=1).sum())
     wall = time.perf_counter() - wall0
-    return FlightResult(duration, wall, path_len, int(crashed), events, counts, true_log, est_log,
-                        _summarise_stats(stats))
+    st = _summarise_stats(stats)
+    if hasattr(world.planner, "stats"):
+        st.update(world.planner.stats())
+    return FlightResult(duration, wall, path_len, int(crashed), events, counts, true_log, est_log, st, sensed_series)
 
 
 def _yaw_rotate(v: np.ndarray, a: float) -> np.ndarray:
@@ -357,7 +378,8 @@ def _count(counts: dict[str, int], w: Window) -> None:
 
 def _summarise_stats(stats: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    for key, name in (("mpc_step_s", "mpc_step"), ("planner_s", "planner"), ("depth_s", "depth")):
+    for key, name in (("mpc_step_s", "mpc_step"), ("planner_s", "planner"), ("depth_s", "depth"),
+                      ("map_s", "map_integrate"), ("mark_s", "coverage_mark")):
         a = np.asarray(stats[key])
         if a.size:
             out[f"{name}_ms_median"] = float(np.median(a) * 1e3)

@@ -44,6 +44,9 @@ class SimConfig:
     body_radius_m: float = 0.45  # DJI Matrice 100: about 90 cm across
     limits: Limits = field(default_factory=Limits)
     drift: OdometryDrift = field(default_factory=OdometryDrift)
+    voxel_size_m: float = 0.2  # Table 3
+    coverage_rays_x: int = 20  # inspection rays per camera used to mark what was sensed
+    coverage_rays_y: int = 15
     window_s: float = 1.0  # messages are produced and written in time-ordered windows of this length
 
 
@@ -60,6 +63,8 @@ class World:
     vehicle_params: object
     render: object = None
     command_schedule: object = None
+    onboard_map: object = None
+    inspection_gain: object = None
 
 
 def build_world(cfg: SimConfig, rig_name: str = "paper") -> World:
@@ -86,6 +91,13 @@ def build_world(cfg: SimConfig, rig_name: str = "paper") -> World:
     _, t0, _ = tunnel.centreline.frame(cfg.start_s)
     axis_yaw = math.atan2(t0[0, 1], t0[0, 0])
     extent = max(5.0, tunnel.length - cfg.start_s - 8.0)
-    planner = make_planner(cfg.planner, d_sensed=cfg.d_sensed_m, limits=lim, extent_m=extent, axis_yaw=axis_yaw)
+    planner = make_planner(cfg.planner, d_sensed=cfg.d_sensed_m, limits=lim, extent_m=extent, axis_yaw=axis_yaw,
+                           rig=rig, mission=cfg.mission, goal_distance_m=cfg.goal_distance_m, seed=cfg.seed)
+    from tunnelreport.mapping.voxel_map import MapParams, VoxelMap
+    from tunnelreport.planner.gain import InspectionGain, make_bundle
+
+    onboard_map = VoxelMap(MapParams(voxel_size_m=cfg.voxel_size_m))
+    # what the inspection cameras actually sensed, marked on the onboard map at every trigger
+    gain = InspectionGain(make_bundle(rig.visual, cfg.coverage_rays_x, cfg.coverage_rays_y), cfg.d_sensed_m)
     return World(tunnel=tunnel, rig=rig, defects=None, planner=planner, controller=controller,
-                 vehicle=vehicle, vehicle_params=vp)
+                 vehicle=vehicle, vehicle_params=vp, onboard_map=onboard_map, inspection_gain=gain)

@@ -1,0 +1,92 @@
+"""Inspection-camera ray bundles and the paper's gain (Eq. 4-6) on the onboard voxel map.
+
+Each camera's field of view is discretised into a grid of rays (``rays_x`` x ``rays_y``, pixel-centre
+spacing over the FOV) in its optical frame, moved into ``base_link`` through the mount. A viewpoint
+is a base_link position and yaw (roll and pitch ~ 0 in hover). The gain of a viewpoint is the number
+of occupied, non-floor voxels first hit by a ray within d_sensed and not sensed before (Eq. 5-6);
+the gain of a trajectory sums it over N points along it (Eq. 4).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tunnelreport.rig import CameraSpec
+
+
+@dataclass(frozen=True)
+class RayBundle:
+    """All inspection rays of a rig in base_link: origins (R,3), unit dirs (R,3), camera index (R,)."""
+
+    origins_base: np.ndarray
+    dirs_base: np.ndarray
+    camera_idx: np.ndarray
+    names: tuple[str, ...]
+
+    def world(self, p: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+        """Ray origins and directions in the map for base_link at ``p`` with ``yaw`` (level attitude)."""
+        c, s = math.cos(yaw), math.sin(yaw)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        return self.origins_base @ R.T + p, self.dirs_base @ R.T
+
+    def world_pose(self, T_map_from_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R, t = T_map_from_base[:3, :3], T_map_from_base[:3, 3]
+        return self.origins_base @ R.T + t, self.dirs_base @ R.T
+
+
+def camera_rays_optical(cam: CameraSpec, nx: int, ny: int) -> np.ndarray:
+    """(nx*ny, 3) unit rays over the camera's FOV in its optical frame (pixel-centre grid)."""
+    K = cam.K(1.0)
+    u = (np.arange(nx) + 0.5) / nx * cam.width_px - 0.5
+    v = (np.arange(ny) + 0.5) / ny * cam.height_px - 0.5
+    uu, vv = np.meshgrid(u, v)
+    d = np.column_stack([(uu.ravel() - K[0, 2]) / K[0, 0], (vv.ravel() - K[1, 2]) / K[1, 1], np.ones(uu.size)])
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def make_bundle(cameras: tuple[CameraSpec, ...], rays_x: int = 16, rays_y: int = 12) -> RayBundle:
+    origins, dirs, idx = [], [], []
+    for i, cam in enumerate(cameras):
+        T = cam.mount.T_base_from_optical()
+        d = camera_rays_optical(cam, rays_x, rays_y) @ T[:3, :3].T
+        dirs.append(d)
+        origins.append(np.broadcast_to(T[:3, 3], d.shape))
+        idx.append(np.full(len(d), i, dtype=np.int64))
+    return RayBundle(np.ascontiguousarray(np.vstack(origins)), np.ascontiguousarray(np.vstack(dirs)),
+                     np.concatenate(idx), tuple(c.name for c in cameras))
+
+
+class InspectionGain:
+    """Eq. 4-6 on a VoxelMap: ``viewpoint(p, yaw)`` and ``trajectory(a, b, yaw, n_points)``."""
+
+    def __init__(self, bundle: RayBundle, d_sensed: float, p_sensed: float = 1.0):
+        self.bundle = bundle
+        self.d_sensed = d_sensed
+        self.p_sensed = p_sensed
+        self.evaluations = 0
+
+    def viewpoint(self, vmap, p: np.ndarray, yaw: float) -> float:
+        from tunnelreport.mapping.voxel_map import mark_inspected
+
+        o, d = self.bundle.world(p, yaw)
+        self.evaluations += 1
+        n = mark_inspected(vmap, o, d, self.d_sensed + vmap.voxel_size_m, self.d_sensed, self.bundle.camera_idx,
+                           count_only=True)
+        return self.p_sensed * float(n)
+
+    def trajectory(self, vmap, a: np.ndarray, b: np.ndarray, yaw: float, n_points: int = 2) -> float:
+        """Sum of viewpoint gains at ``n_points`` equally spaced points after ``a`` up to ``b`` (Eq. 4)."""
+        g = 0.0
+        for k in range(1, n_points + 1):
+            g += self.viewpoint(vmap, a + (b - a) * (k / n_points), yaw)
+        return g
+
+    def mark(self, vmap, T_map_from_base: np.ndarray) -> int:
+        """Record an actual inspection capture (all cameras) on the map; returns newly sensed voxels."""
+        from tunnelreport.mapping.voxel_map import mark_inspected
+
+        o, d = self.bundle.world_pose(T_map_from_base)
+        return mark_inspected(vmap, o, d, max(4.0, self.d_sensed + 0.5), self.d_sensed, self.bundle.camera_idx)

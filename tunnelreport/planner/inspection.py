@@ -1,0 +1,490 @@
+"""The paper's inspection planner: a single RRT* tree in receding horizon with guided sampling.
+
+PAPER.md section 2. One tree is kept across iterations; its root is the vehicle's current goal.
+Each iteration draws a sample from the guided sampler, steers it 1-4 m from its nearest node,
+checks the segment against the onboard map with the collision radius, connects it to the
+neighbour with the lowest cost-to-come (RRT*), evaluates its gain (Eq. 4-6) along the segment,
+and rewires neighbours whose cost-to-come drops through it. The value of a node is
+``V = G - C`` (Eq. 3) with ``C = p_distance * length`` (Eq. 7); the value of a branch is the sum of
+its nodes' values, and the next goal is the root child whose subtree holds the best branch (the
+"first node of the best branch"). The tree is re-rooted there and the rest of it kept: the old
+root becomes a child of the new root. Gains go stale as the map fills in, so a few of the oldest
+gains are re-evaluated every iteration.
+
+Guided sampling (section 2 of the paper): samples are drawn in a box around the vehicle aligned
+with the local tunnel axis — along the axis within ``sample_ahead_m``/``sample_behind_m``, across it
+within the tunnel width (a rough guess until both walls are seen, then the measured width minus
+the collision radius, re-measured continuously), and vertically within the height limits. Across
+the width the density is a discrete distribution over I = 50 bins. Our reading of Eq. 8: each bin
+accumulates the gain gamma_i of the samples evaluated in it (weighted by p_update); the sampling
+probability is the normalised accumulated weight; when a bin's accumulated gain exceeds P_thr the
+distribution is reset to uniform (documented in PAPER.md "Our reading").
+
+The parts (sampler, gain, cost, value, selector) are small classes so the reconstruction-gain
+baseline shares the tree and the harness with only another gain.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from tunnelreport.planner.base import Limits, PlannerInput, Setpoint, register
+
+
+@dataclass(frozen=True)
+class InspectionParams:
+    """Planner parameters (paper Table 3 and section 2); units in the names."""
+
+    d_sensed: float = 2.5
+    p_sensed: float = 1.0
+    p_distance: float = 1.0
+    p_update: float = 1.0
+    P_thr: float = 500.0
+    n_bins: int = 50  # I
+    max_sample_dist_m: float = 4.0
+    min_sample_dist_m: float = 1.0
+    rewire_radius_m: float = 4.0
+    n_traj_points: int = 2  # N in Eq. 4
+    rays_x: int = 16
+    rays_y: int = 12
+    samples_per_plan: int = 4
+    refresh_per_plan: int = 2
+    max_nodes: int = 400
+    prune_distance_m: float = 25.0
+    sample_ahead_m: float = 6.0
+    sample_behind_m: float = 6.0
+    rough_width_m: float = 10.0
+    min_height_m: float = 1.0
+    rough_height_m: float = 8.0
+    goal_reached_m: float = 0.3
+    clearing_radius_m: float = 1.5
+    takeoff_height_m: float = 2.5
+    min_node_spacing_m: float = 0.5
+    p_goal: float = 2.0  # goal-return missions: value per metre of progress towards the mission goal
+    seed: int = 0
+
+
+class Sampler(Protocol):
+    def sample(self, rng: np.random.Generator) -> tuple[np.ndarray, int]: ...
+
+    def update(self, bin_idx: int, gain: float) -> None: ...
+
+
+@dataclass
+class GuidedSampler:
+    """Box around the vehicle, aligned with the tunnel axis; I lateral bins weighted by Eq. 8."""
+
+    params: InspectionParams
+    centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    axis: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))
+    lateral_lo_m: float = -5.0  # relative to the centre, along left = z x axis
+    lateral_hi_m: float = 5.0
+    z_lo_m: float = 1.0
+    z_hi_m: float = 8.0
+    weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    resets: int = 0
+    guided: bool = False
+
+    def __post_init__(self) -> None:
+        self.weights = np.zeros(self.params.n_bins)
+
+    def set_volume(self, centre, axis, lat_lo, lat_hi, z_lo, z_hi) -> None:
+        self.centre, self.axis = np.asarray(centre, float), np.asarray(axis, float)
+        self.lateral_lo_m, self.lateral_hi_m = float(lat_lo), float(min(lat_hi, lat_lo + 50.0))
+        self.z_lo_m, self.z_hi_m = float(z_lo), float(max(z_hi, z_lo + 0.1))
+
+    def probabilities(self) -> np.ndarray:
+        w = self.weights
+        total = w.sum()
+        if not self.guided or total <= 0:
+            return np.full(len(w), 1.0 / len(w))
+        return w / total
+
+    def sample(self, rng: np.random.Generator) -> tuple[np.ndarray, int]:
+        p = self.params
+        b = int(rng.choice(len(self.weights), p=self.probabilities())) if self.guided else int(
+            rng.integers(len(self.weights)))
+        width = self.lateral_hi_m - self.lateral_lo_m
+        lat = self.lateral_lo_m + (b + rng.random()) * width / len(self.weights)
+        along = rng.uniform(-p.sample_behind_m, p.sample_ahead_m)
+        z = rng.uniform(self.z_lo_m, self.z_hi_m)
+        left = np.array([-self.axis[1], self.axis[0], 0.0])
+        x = self.centre + along * self.axis + lat * left
+        x[2] = z
+        return x, b
+
+    def update(self, bin_idx: int, gain: float) -> None:
+        """Eq. 8, accumulated form: add the bin's gain; reset to uniform when a bin passes P_thr."""
+        if gain <= 0 or bin_idx < 0:
+            return
+        self.guided = True
+        self.weights[bin_idx] += self.params.p_update * gain
+        if self.weights[bin_idx] > self.params.P_thr:
+            self.weights[:] = 0.0
+            self.guided = False
+            self.resets += 1
+
+
+class Tree:
+    """Nodes in flat arrays; node 0 is the root."""
+
+    def __init__(self, capacity: int):
+        self.pos = np.zeros((capacity, 3))
+        self.yaw = np.zeros(capacity)
+        self.parent = np.full(capacity, -1, dtype=np.int64)
+        self.gain = np.zeros(capacity)
+        self.seg_len = np.zeros(capacity)
+        self.cost_to_come = np.zeros(capacity)
+        self.gain_iter = np.zeros(capacity, dtype=np.int64)
+        self.goal_progress = np.zeros(capacity)
+        self.n = 0
+
+    def add(self, p, yaw, parent, gain, seg_len, it, progress=0.0) -> int:
+        i = self.n
+        if i >= len(self.yaw):
+            raise IndexError("tree full")
+        self.pos[i], self.yaw[i], self.parent[i], self.gain[i] = p, yaw, parent, gain
+        self.seg_len[i] = seg_len
+        self.cost_to_come[i] = (self.cost_to_come[parent] + seg_len) if parent >= 0 else 0.0
+        self.gain_iter[i] = it
+        self.goal_progress[i] = progress
+        self.n += 1
+        return i
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Drop nodes where mask is False (and their subtrees); reindex parents."""
+        n = self.n
+        alive = mask[:n].copy()
+        changed = True
+        while changed:  # a node whose parent died dies too
+            par = self.parent[:n]
+            dead_parent = (par >= 0) & ~alive[np.clip(par, 0, n - 1)]
+            newly = alive & dead_parent
+            changed = bool(newly.any())
+            alive &= ~newly
+        idx = np.flatnonzero(alive)
+        remap = np.full(n, -1, dtype=np.int64)
+        remap[idx] = np.arange(len(idx))
+        for a in (self.pos, self.yaw, self.gain, self.seg_len, self.cost_to_come, self.gain_iter, self.goal_progress):
+            a[: len(idx)] = a[idx]
+        par = self.parent[idx]
+        self.parent[: len(idx)] = np.where(par >= 0, remap[np.clip(par, 0, n - 1)], -1)
+        self.n = len(idx)
+
+    def recompute_costs(self) -> None:
+        order = self.topological()
+        for i in order:
+            p = self.parent[i]
+            self.cost_to_come[i] = 0.0 if p < 0 else self.cost_to_come[p] + self.seg_len[i]
+
+    def topological(self) -> list[int]:
+        children: dict[int, list[int]] = {}
+        for i in range(1, self.n):
+            children.setdefault(int(self.parent[i]), []).append(i)
+        out, stack = [], [0]
+        while stack:
+            i = stack.pop()
+            out.append(i)
+            stack.extend(children.get(i, []))
+        return out
+
+    def is_ancestor(self, a: int, b: int) -> bool:
+        """True if a is an ancestor of b (or b itself)."""
+        while b >= 0:
+            if b == a:
+                return True
+            b = int(self.parent[b])
+        return False
+
+
+class InspectionPlanner:
+    """RRT*-inspired receding-horizon inspection planner (see module docstring)."""
+
+    name = "ours"
+
+    def __init__(self, rig, params: InspectionParams | None = None, limits: Limits | None = None,
+                 axis_yaw: float = 0.0, gain=None, mission: str = "explore", goal_distance_m: float = 25.0,
+                 initial_turn: bool = False):
+        from tunnelreport.planner.gain import InspectionGain, make_bundle
+
+        self.p = params or InspectionParams()
+        self.limits = limits or Limits()
+        self.rng = np.random.default_rng(self.p.seed)
+        self.bundle = make_bundle(rig.visual, self.p.rays_x, self.p.rays_y)
+        self.gain = gain or InspectionGain(self.bundle, self.p.d_sensed, self.p.p_sensed)
+        self.sampler = GuidedSampler(self.p)
+        self.tree = Tree(self.p.max_nodes + 64)
+        self.axis = np.array([math.cos(axis_yaw), math.sin(axis_yaw), 0.0])
+        self.mission = mission
+        self.goal_distance_m = goal_distance_m
+        self.mission_goal: np.ndarray | None = None
+        self.takeoff: np.ndarray | None = None
+        self.returning = False
+        self.goal_idx = 0
+        self.iteration = 0
+        self.iter_times: list[float] = []
+        self.gain_times: list[float] = []
+        self.walls = None
+        self.done = False
+        self._robot: np.ndarray | None = None
+        self.phase = "takeoff"
+        self._turned = 0.0 if initial_turn else 2 * math.pi
+        self.backtracks = 0
+        self.explore_sign = 1.0
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _free(self, vmap, a: np.ndarray, b: np.ndarray) -> bool:
+        """Collision-free with the collision radius, and through observed free space — except within
+        ``clearing_radius_m`` of the vehicle, where unknown counts as free (the depth camera cannot see
+        the vehicle's own surroundings; MA3P's ``clearing_radius`` does the same)."""
+        from tunnelreport.mapping.voxel_map import UnknownPolicy, is_free_segment
+
+        r = self.limits.collision_radius_m
+        if not is_free_segment(vmap, a, b, r, UnknownPolicy.FREE):
+            return False
+        start = a
+        if self._robot is not None:
+            d = b - a
+            L = float(np.linalg.norm(d))
+            if L > 1e-9:
+                # leave the clearing sphere: the largest t in [0, 1] with |a + t d - robot| <= R
+                f = a - self._robot
+                A, B, C = L * L, 2 * float(f @ d), float(f @ f) - self.p.clearing_radius_m**2
+                disc = B * B - 4 * A * C
+                if C <= 0 and disc >= 0:
+                    t_exit = (-B + math.sqrt(disc)) / (2 * A)
+                    if t_exit >= 1.0:
+                        return True
+                    start = a + max(0.0, t_exit) * d
+        return is_free_segment(vmap, start, b, 0.0, UnknownPolicy.CENTRELINE)
+
+    def _yaw_for(self, a: np.ndarray, b: np.ndarray) -> float:
+        """Face along the tunnel axis in the direction of motion (so the depth camera looks ahead)."""
+        fwd = 1.0 if (b - a) @ self.axis >= 0 else -1.0
+        return math.atan2(fwd * self.axis[1], fwd * self.axis[0])
+
+    def _progress(self, a: np.ndarray, b: np.ndarray) -> float:
+        if self.mission_goal is None:
+            return 0.0
+        return float(np.linalg.norm(self.mission_goal[:2] - a[:2]) - np.linalg.norm(self.mission_goal[:2] - b[:2]))
+
+    def _update_volume(self, vmap, p: np.ndarray) -> None:
+        from tunnelreport.mapping.voxel_map import detect_walls
+
+        w = detect_walls(vmap, p, self.axis)
+        self.walls = w
+        if w.seen_left or w.seen_right:
+            self.axis = w.axis_dir / np.linalg.norm(w.axis_dir)
+        margin = self.limits.collision_radius_m
+        half = self.p.rough_width_m / 2
+        lo = -(w.right_offset_m - margin) if w.seen_right else -half
+        hi = (w.left_offset_m - margin) if w.seen_left else half
+        if hi <= lo:
+            lo, hi = -0.1, 0.1
+        z_hi = min(self.limits.max_height_m, self.p.rough_height_m)
+        self.sampler.set_volume(p, self.axis, lo, hi, self.p.min_height_m, z_hi)
+
+    # -- tree operations ----------------------------------------------------------------------
+    def _expand(self, vmap) -> None:
+        t0 = time.perf_counter()
+        tr, p = self.tree, self.p
+        if tr.n >= p.max_nodes:
+            return
+        x, b = self.sampler.sample(self.rng)
+        pos = tr.pos[: tr.n]
+        d = np.linalg.norm(pos - x, axis=1)
+        j = int(np.argmin(d))
+        if d[j] < p.min_sample_dist_m:
+            return
+        if d[j] > p.max_sample_dist_m:
+            x = pos[j] + (x - pos[j]) * (p.max_sample_dist_m / d[j])
+        if np.min(np.linalg.norm(pos - x, axis=1)) < p.min_node_spacing_m:
+            return
+        # RRT*: lowest cost-to-come parent among collision-free neighbours
+        dn = np.linalg.norm(pos - x, axis=1)
+        cand = np.flatnonzero(dn <= p.rewire_radius_m)
+        cand = cand[np.argsort(tr.cost_to_come[cand] + dn[cand])]
+        parent = -1
+        for c in cand[:8]:
+            if self._free(vmap, pos[c], x):
+                parent = int(c)
+                break
+        if parent < 0:
+            self.iter_times.append(time.perf_counter() - t0)
+            return
+        yaw = self._yaw_for(pos[parent], x)
+        tg = time.perf_counter()
+        g = self.gain.trajectory(vmap, pos[parent], x, yaw, p.n_traj_points)
+        self.gain_times.append((time.perf_counter() - tg) / max(1, p.n_traj_points))
+        i = tr.add(x, yaw, parent, g, float(dn[parent]), self.iteration, self._progress(pos[parent], x))
+        self.sampler.update(b, g)
+        # rewire: neighbours whose cost-to-come drops through the new node
+        for c in cand[:8]:
+            c = int(c)
+            if c == parent or c == 0 or tr.is_ancestor(c, i):
+                continue
+            new_cost = tr.cost_to_come[i] + dn[c]
+            if new_cost + 1e-9 < tr.cost_to_come[c] and self._free(vmap, x, pos[c]):
+                tr.parent[c] = i
+                tr.seg_len[c] = float(dn[c])
+                tr.cost_to_come[c] = new_cost
+        self.iter_times.append(time.perf_counter() - t0)
+
+    def _refresh(self, vmap) -> None:
+        tr = self.tree
+        if tr.n <= 1:
+            return
+        oldest = np.argsort(tr.gain_iter[1: tr.n])[: self.p.refresh_per_plan] + 1
+        for i in oldest:
+            par = tr.parent[i]
+            tr.gain[i] = self.gain.trajectory(vmap, tr.pos[par], tr.pos[i], tr.yaw[i], self.p.n_traj_points)
+            tr.gain_iter[i] = self.iteration
+
+    def branch_values(self) -> np.ndarray:
+        """Accumulated value (sum of G - C, Eq. 3 and 7) from the root to each node."""
+        tr = self.tree
+        own = tr.gain[: tr.n] - self.p.p_distance * tr.seg_len[: tr.n]
+        if self.mission_goal is not None:
+            own = own + self.p.p_goal * tr.goal_progress[: tr.n]
+        own[0] = 0.0
+        acc = np.zeros(tr.n)
+        for i in tr.topological()[1:]:
+            acc[i] = acc[tr.parent[i]] + own[i]
+        return acc
+
+    def _next_best(self) -> int:
+        """The root child on the path to the best node, or -1 if no branch has positive value."""
+        tr = self.tree
+        if tr.n <= 1:
+            return -1
+        acc = self.branch_values()
+        best = int(np.argmax(acc[1:]) + 1)
+        if acc[best] <= 0:
+            return -1
+        while tr.parent[best] != 0:
+            best = int(tr.parent[best])
+        return best
+
+    def _reroot(self, new_root: int) -> None:
+        """Make ``new_root`` the root; the old root becomes its child (the edge is reversed)."""
+        tr = self.tree
+        old = 0
+        tr.parent[old] = new_root
+        tr.seg_len[old] = tr.seg_len[new_root]
+        tr.gain[old] = 0.0
+        tr.parent[new_root] = -1
+        tr.seg_len[new_root] = 0.0
+        tr.gain[new_root] = 0.0
+        order = np.arange(tr.n)
+        order[0], order[new_root] = new_root, 0
+        remap = np.empty(tr.n, dtype=np.int64)
+        remap[order] = np.arange(tr.n)
+        for a in (tr.pos, tr.yaw, tr.gain, tr.seg_len, tr.gain_iter, tr.goal_progress):
+            a[: tr.n] = a[order]
+        par = tr.parent[order]
+        tr.parent[: tr.n] = np.where(par >= 0, remap[np.clip(par, 0, tr.n - 1)], -1)
+        tr.recompute_costs()
+        # progress values change with the new root only through the mission goal, kept per edge
+
+    def _backtrack(self, p: np.ndarray, yaw: float) -> Setpoint | None:
+        """No branch has positive value: rotate in place to map the surroundings (MA3P's RotateReverse
+        back-tracker turns at 1.6 rad/s), and after a full turn without gain, advance to the tree node
+        farthest along the exploration direction."""
+        tr = self.tree
+        if self._turned < 2 * math.pi:
+            step = 0.6  # rad per planner call; the MPC's yaw loop limits the rate to 1.6 rad/s
+            self._turned += step
+            self.backtracks += 1
+            return Setpoint(tr.pos[0].copy(), yaw=yaw + step, info={"phase": "rotate"})
+        if tr.n > 1:
+            along = (tr.pos[1: tr.n] - p) @ (self.axis * self.explore_sign)
+            k = int(np.argmax(along)) + 1
+            if along[k - 1] > 0.5:
+                while tr.parent[k] != 0:
+                    k = int(tr.parent[k])
+                self._reroot(k)
+                self._turned = 0.0
+                return None
+        return None
+
+    def _prune(self, p: np.ndarray) -> None:
+        tr = self.tree
+        far = np.linalg.norm(tr.pos[: tr.n] - p, axis=1) > self.p.prune_distance_m
+        far[0] = False
+        if far.any():
+            tr.keep(~far)
+
+    # -- the planner interface ----------------------------------------------------------------
+    def plan(self, inp: PlannerInput) -> Setpoint:
+        vmap = inp.onboard_map
+        p = np.asarray(inp.position, float)
+        tr = self.tree
+        if self.takeoff is None:
+            self.takeoff = p.copy()
+            if self.mission == "goal-return":
+                self.mission_goal = p + self.axis * self.goal_distance_m
+        self._robot = p
+        if self.phase == "takeoff":  # climb vertically clear of the floor before planning
+            h = min(self.p.takeoff_height_m, self.limits.max_height_m)
+            if abs(p[2] - h) > 0.2 or vmap is None:
+                return Setpoint(np.array([self.takeoff[0], self.takeoff[1], h]), yaw=inp.yaw,
+                                info={"phase": "takeoff"})
+            self.phase = "inspect"
+        if tr.n == 0:
+            tr.add(p, inp.yaw, -1, 0.0, 0.0, 0)
+        self.iteration += 1
+        self._update_volume(vmap, p)
+        for _ in range(self.p.samples_per_plan):
+            self._expand(vmap)
+        self._refresh(vmap)
+        # mission goal switching (goal-return): towards the goal, then back to take-off
+        if self.mission_goal is not None and np.linalg.norm(p[:2] - self.mission_goal[:2]) < 1.5:
+            if not self.returning:
+                self.returning = True
+                self.mission_goal = self.takeoff.copy()
+                self.axis = -self.axis
+            else:
+                self.done = True
+        root = tr.pos[0]
+        if np.linalg.norm(p - root) < self.p.goal_reached_m or self.iteration == 1:
+            nb = self._next_best()
+            if nb > 0:
+                self._reroot(nb)
+                self._prune(p)
+                self._turned = 0.0
+            else:
+                bt = self._backtrack(p, inp.yaw)
+                if bt is not None:
+                    return bt
+        goal = tr.pos[0].copy()
+        goal[2] = min(goal[2], self.limits.max_height_m)
+        if self.done:
+            goal = self.takeoff.copy()
+        return Setpoint(goal, np.zeros(3), float(tr.yaw[0]), done=self.done,
+                        info={"nodes": int(tr.n), "resets": self.sampler.resets})
+
+    def stats(self) -> dict:
+        it = np.asarray(self.iter_times)
+        gt = np.asarray(self.gain_times)
+        return {"planner_iteration_ms_median": float(np.median(it) * 1e3) if it.size else None,
+                "gain_eval_us_median": float(np.median(gt) * 1e6) if gt.size else None,
+                "sampler_resets": int(self.sampler.resets), "tree_nodes": int(self.tree.n),
+                "backtrack_steps": int(self.backtracks)}
+
+
+@register("ours")
+def _make(d_sensed: float = 2.5, limits: Limits | None = None, rig=None, axis_yaw: float = 0.0,
+          mission: str = "explore", goal_distance_m: float = 25.0, seed: int = 0, initial_turn: bool = False,
+          **kw) -> InspectionPlanner:
+    import dataclasses
+
+    from tunnelreport.rig import load_rig
+
+    params = dataclasses.replace(InspectionParams(), d_sensed=d_sensed, seed=seed)
+    return InspectionPlanner(rig or load_rig(), params, limits, axis_yaw, mission=mission,
+                             goal_distance_m=goal_distance_m, initial_turn=initial_turn)
