@@ -72,6 +72,9 @@ class FlightResult:
     est_positions: np.ndarray
     stats: dict[str, Any]
     sensed_series: list[tuple[int, int]] = field(default_factory=list)  # (trigger stamp, newly sensed voxels)
+    trigger_stamps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    trigger_T_true: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    trigger_T_est: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
 
 
 def _quat_batch(roll, pitch, yaw) -> np.ndarray:
@@ -166,6 +169,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     next_trig_ns = 0
     vmap = getattr(world, "onboard_map", None)
     sensed_series: list[tuple[int, int]] = []
+    trig_log: list[tuple[int, np.ndarray, np.ndarray]] = []  # (stamp, T_map_from_base true, estimated)
     from tunnelreport.mapping.voxel_map import integrate_cloud
     win_ticks = max(1, int(round(cfg.window_s / dt)))
 
@@ -248,9 +252,12 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         est_log[k + 1] = est_p
         # ---- inspection triggers: mark what the cameras sense (onboard, estimated pose); images ----
         while next_trig_ns <= stamps[-1]:
+            Rt_trig = _R_batch(state[6], state[7], state[8])
+            trig_log.append((next_trig_ns, _T_from(state[:3], Rt_trig),
+                             _T_from(est_p, odo.estimate_rotation(Rt_trig, odo.yaw_error))))
             if vmap is not None and world.inspection_gain is not None:
                 tic = time.perf_counter()
-                Re = odo.estimate_rotation(_R_batch(state[6], state[7], state[8]), odo.yaw_error)
+                Re = odo.estimate_rotation(Rt_trig, odo.yaw_error)
                 sensed = world.inspection_gain.mark(vmap, _T_from(est_p, Re))
                 sensed_series.append((next_trig_ns, sensed))
                 stats["mark_s"].append(time.perf_counter() - tic)
@@ -293,7 +300,12 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     st = _summarise_stats(stats)
     if hasattr(world.planner, "stats"):
         st.update(world.planner.stats())
-    return FlightResult(duration, wall, path_len, int(crashed), events, counts, true_log, est_log, st, sensed_series)
+    t_end = int(round(duration * 1e9))
+    trig_log = [x for x in trig_log if x[0] <= t_end]
+    return FlightResult(duration, wall, path_len, int(crashed), events, counts, true_log, est_log, st, sensed_series,
+                        np.array([x[0] for x in trig_log], dtype=np.int64),
+                        np.array([x[1] for x in trig_log]).reshape(-1, 4, 4),
+                        np.array([x[2] for x in trig_log]).reshape(-1, 4, 4))
 
 
 def _yaw_rotate(v: np.ndarray, a: float) -> np.ndarray:

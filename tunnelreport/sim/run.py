@@ -35,6 +35,7 @@ def simulate_to_log(cfg: SimConfig, out: Path, on_progress: Callable[[float], No
         w.add_metadata("flight", {"duration_s": f"{result.duration_s:.3f}", "collisions": str(result.collisions),
                                   "events": json.dumps([e.__dict__ for e in result.events])})
     wall = time.perf_counter() - wall0
+    metrics = flight_metrics(cfg, world, result)
     return {
         "log": str(out),
         "file_bytes": out.stat().st_size,
@@ -46,7 +47,55 @@ def simulate_to_log(cfg: SimConfig, out: Path, on_progress: Callable[[float], No
         "collisions": result.collisions,
         "events": [e.__dict__ for e in result.events],
         "topics": dict(sorted(result.topics.items())),
+        **metrics,
         "final_drift_m": round(float(((result.true_positions[-1] - result.est_positions[-1]) ** 2).sum() ** 0.5), 3),
         "timing": result.stats,
         "config": config,
     }
+
+
+def flight_metrics(cfg: SimConfig, world, result) -> dict[str, Any]:
+    """Inspection figures of a simulated flight (issue 3's definitions; docs/metrics.md).
+
+    - ``voxels_sensed``: occupied, non-floor voxels of the onboard map first hit by an inspection-camera
+      ray from <= d_sensed (the paper's count, on the map built from drifting odometry);
+    - ``exploration_pct``: lining area (walls + ceiling) seen from <= d_sensed on the true surface, in %
+      of half the lining area of the tunnel (the paper's "complete inspection = half the tunnel"),
+      capped at 100;
+    - ``wall_sensed_pct_within``: % of the wall area (floor and ceiling excluded, both sides) of the
+      chainage section flown, seen from <= 2.5 m and <= 3.0 m (Figure 11's 67 % / 80 %).
+    """
+    import numpy as np
+
+    from tunnelreport.gsd.coverage import SurfaceCoverage, cumulative_pct_by_distance, observe
+    from tunnelreport.mapping.voxel_map import to_arrays
+
+    out: dict[str, Any] = {}
+    vmap = world.onboard_map
+    if vmap is not None:
+        a = to_arrays(vmap)
+        occ = a["state"] == 2
+        not_floor = a["surface_class"] != 1
+        out["voxels_sensed"] = int((occ & not_floor & (a["min_dist_m"] <= cfg.d_sensed_m)).sum())
+        out["voxels_occupied"] = int(occ.sum())
+    tunnel = world.tunnel
+    cams = world.rig.visual
+    cov = SurfaceCoverage.empty(tunnel, cams, cell_m=cfg.voxel_size_m)
+    if len(result.trigger_T_true):
+        observe(cov, tunnel, cams, result.trigger_T_true, rays_x=24, rays_y=18)
+    lining_area = tunnel.surface_area(None) - tunnel.surface_area(__import__(
+        "tunnelreport.geometry.tunnel", fromlist=["Region"]).Region.FLOOR)
+    sensed = float((cov.cell_area_m2() * (cov.mask("lining") & (cov.min_dist_m <= cfg.d_sensed_m))).sum())
+    out["exploration_pct"] = round(min(100.0, 100.0 * sensed / (0.5 * lining_area)), 3)
+    s_true, _, _ = tunnel.local_coordinates(result.true_positions)
+    s_mid = 0.5 * (cov.s_edges[:-1] + cov.s_edges[1:])
+    section = (s_mid >= max(0.0, s_true.min() - 1.0)) & (s_mid <= min(tunnel.length, s_true.max() + 1.0))
+    out["wall_sensed_pct_within"] = {f"{d:.1f}": round(cov.pct_within(d, "wall", s_mask=section), 3)
+                                     for d in (2.5, 3.0)}
+    out["section_m"] = [round(float(s_mid[section].min()), 2), round(float(s_mid[section].max()), 2)] \
+        if section.any() else None
+    out["cumulative_pct_by_distance"] = cumulative_pct_by_distance(cov, "wall", s_mask=section)
+    if len(result.trigger_T_true):
+        err = np.linalg.norm(result.trigger_T_true[:, :3, 3] - result.trigger_T_est[:, :3, 3], axis=1)
+        out["odometry_error_m"] = {"final": round(float(err[-1]), 4), "max": round(float(err.max()), 4)}
+    return out
