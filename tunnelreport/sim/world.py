@@ -92,7 +92,8 @@ def build_world(cfg: SimConfig, rig_name: str = "paper") -> World:
     axis_yaw = math.atan2(t0[0, 1], t0[0, 0])
     extent = max(5.0, tunnel.length - cfg.start_s - 8.0)
     planner = make_planner(cfg.planner, d_sensed=cfg.d_sensed_m, limits=lim, extent_m=extent, axis_yaw=axis_yaw,
-                           rig=rig, mission=cfg.mission, goal_distance_m=cfg.goal_distance_m, seed=cfg.seed)
+                           rig=rig, mission=cfg.mission, goal_distance_m=cfg.goal_distance_m, seed=cfg.seed,
+                           tunnel=tunnel)
     from tunnelreport.mapping.voxel_map import MapParams, VoxelMap
     from tunnelreport.planner.gain import InspectionGain, make_bundle
 
