@@ -159,8 +159,13 @@ def _conv_range(o: Any, topic: str) -> list[m.Message]:
     r = float(o.range)
     if math.isnan(r):
         raise _Skip("nonfinite")
-    return [m.Range(_stamp(o.header), r, float(o.min_range), float(o.max_range), float(o.field_of_view),
+    return [m.Range(_stamp(o.header), _f32(r), _f32(o.min_range), _f32(o.max_range), _f32(o.field_of_view),
                     o.header.frame_id, topic)]
+
+
+def _f32(x: Any) -> float:
+    """The shortest decimal that rounds to this float32 (0.035, not 0.03500000014901161)."""
+    return float(repr(np.float32(x)).removeprefix("np.float32(").removesuffix(")"))
 
 
 def _conv_command(o: Any, topic: str) -> list[m.Message]:
