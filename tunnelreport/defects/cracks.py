@@ -98,13 +98,15 @@ class CrackResult:
     probability : (H, W) float32 crack evidence in [0, 1] (network probability, or the classical
         response scaled so that the high hysteresis threshold maps to 0.5).
     method : the method that produced it.
+    darkness : (H, W) float32, how much darker than its closed (crack-free) surroundings each pixel
+        is, grey levels; used to measure width at half depth (None: width from the mask alone).
     """
 
     mask: np.ndarray
     polylines: list[np.ndarray]
     probability: np.ndarray
     method: Method = Method.CLASSICAL
-    labels: np.ndarray | None = field(default=None, repr=False)
+    darkness: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -223,16 +225,19 @@ def reject_joints(mask: np.ndarray, p: ShapeParams = ShapeParams()) -> tuple[np.
         return m, []
     skel = thin(m)
     L = p.joint_min_length_px
-    lines = cv2.HoughLinesP(skel * 255, rho=1, theta=np.pi / 360, threshold=int(L * 0.5),
-                            minLineLength=int(L), maxLineGap=int(max(2, L * 0.03)))
-    if lines is None:
-        return m, []
     near = cv2.dilate(skel, cv2.getStructuringElement(cv2.MORPH_ELLIPSE,
                                                       (2 * int(p.joint_max_offset_px) + 1,) * 2))
+    # Hough on the widened skeleton: the one-pixel staircase of a slightly tilted joint otherwise
+    # breaks the probabilistic Hough's segment walk into short pieces.
+    lines = cv2.HoughLinesP(near * 255, rho=1, theta=np.pi / 360, threshold=int(L * 0.5),
+                            minLineLength=int(L), maxLineGap=int(max(2, L * 0.03)))
+    if lines is None or len(lines) == 0:
+        return m, []
+    lines = np.asarray(lines).reshape(-1, 4)  # OpenCV 4 gives (N, 1, 4), OpenCV 5 (N, 4)
     band = np.zeros(m.shape, np.uint8)
     joints = []
     h, w = m.shape
-    for x0, y0, x1, y1 in lines[:, 0]:
+    for x0, y0, x1, y1 in lines:
         n = int(np.hypot(x1 - x0, y1 - y0)) + 1
         xs = np.clip(np.round(np.linspace(x0, x1, n)).astype(int), 0, w - 1)
         ys = np.clip(np.round(np.linspace(y0, y1, n)).astype(int), 0, h - 1)
@@ -321,7 +326,31 @@ def detect_cracks(
         m = cv2.dilate(m.astype(np.uint8), k).astype(bool)
     mask = m.astype(np.uint8) * 255
     return CrackResult(mask=mask, polylines=trace_polylines(mask), probability=prob.astype(np.float32),
-                       method=method)
+                       method=method, darkness=darkness(gray))
+
+
+WIDTH_CLOSING_PX = 21  # closing wider than the widest crack we measure (~19 px), so it fills cracks
+
+
+def darkness(gray: np.ndarray) -> np.ndarray:
+    """Grey-level depth below the morphological closing (a crack-free surface estimate), (H, W)."""
+    k = cv2.getStructuringElement(cv2.MORPH_RECT, (WIDTH_CLOSING_PX, WIDTH_CLOSING_PX))
+    return cv2.morphologyEx(np.asarray(gray, np.float32), cv2.MORPH_BLACKHAT, k)
+
+
+def half_depth_mask(mask: np.ndarray, dark: np.ndarray, skel: np.ndarray, reach_px: int = 10) -> np.ndarray:
+    """Pixels near the crack at least half as dark as the crack's centre-line there (FWHM width).
+
+    The detection mask is wider than the crack (smoothing, tolerance-friendly training labels), so
+    width is measured on this mask instead: full width at half maximum of the darkness profile,
+    the usual definition for a blurred line. The peak is the darkness of the nearest centre-line
+    pixels within ``reach_px`` (a grey dilation of the darkness sampled on the skeleton).
+    """
+    peak_on_skel = np.where(skel > 0, dark, 0).astype(np.float32)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * reach_px + 1,) * 2)
+    peak = cv2.dilate(peak_on_skel, k)
+    near = cv2.dilate((mask > 0).astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    return ((near > 0) & (peak > 0) & (dark >= 0.5 * peak)) | (skel > 0)
 
 
 LEARNED_SHAPE = ShapeParams(min_length_px=20.0, max_fill=0.25)
@@ -340,7 +369,18 @@ def _trace_skeleton(skel: np.ndarray) -> list[list[tuple[int, int]]]:
         return []
 
     def nbrs(p):
-        return [(p[0] + dy, p[1] + dx) for dy, dx in _NBR if (p[0] + dy, p[1] + dx) in pix]
+        # A diagonal step counts only where no 4-neighbour bridges it: the staircase of a skeleton
+        # is then a simple path, and only true junctions have three or more neighbours.
+        y, x = p
+        out = []
+        for dy, dx in _NBR:
+            q = (y + dy, x + dx)
+            if q not in pix:
+                continue
+            if dy and dx and ((y + dy, x) in pix or (y, x + dx) in pix):
+                continue
+            out.append(q)
+        return out
 
     deg = {p: len(nbrs(p)) for p in pix}
     nodes = {p for p, d in deg.items() if d != 2}
@@ -425,9 +465,11 @@ def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray) -> li
     """Length and width of each connected crack in mm.
 
     Length: the centre-line (skeleton) polylines, each segment scaled by the GSD at its midpoint.
-    Width: twice the Euclidean distance transform of the mask at the skeleton pixels, less 1 px (the
-    distance to the nearest background pixel centre over-counts half a pixel on each side), scaled
-    by the GSD at that pixel.
+    Width: twice the Euclidean distance transform at the skeleton pixels, less 1 px (the distance to
+    the nearest background pixel centre over-counts half a pixel on each side), scaled by the GSD at
+    that pixel. The distance transform is taken of the half-depth mask (:func:`half_depth_mask`)
+    when the result carries a darkness image, else of the mask itself; its maximum over a 5 x 5
+    neighbourhood is used, so a skeleton pixel one off the true centre still sees the full width.
 
     Parameters
     ----------
@@ -445,8 +487,10 @@ def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray) -> li
         raise ValueError(f"GSD map {np.shape(gsd_mm_per_px)} does not match mask {mask.shape}")
     if not mask.any():
         return []
-    dist = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     skel = thin(mask)
+    wmask = mask if result.darkness is None else half_depth_mask(mask, result.darkness, skel).astype(np.uint8)
+    dist = cv2.distanceTransform(wmask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    dist = cv2.dilate(dist, np.ones((5, 5), np.uint8))
     n, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     polylines = result.polylines if result.polylines else trace_polylines(mask)
     by_comp: dict[int, list[np.ndarray]] = {}

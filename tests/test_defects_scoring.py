@@ -1,0 +1,53 @@
+"""Tolerant pixel scoring against hand-counted examples."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tunnelreport.defects.scoring import TolerantCounts, score_split, tolerant_counts
+
+
+def test_hand_made_example():
+    truth = np.zeros((10, 20), np.uint8)
+    truth[5, 2:12] = 255  # 10 true pixels, columns 2..11
+    pred = np.zeros((10, 20), np.uint8)
+    pred[7, 0:8] = 1  # 2 rows below: within 2 px for columns 0..8 -> columns 0, 1 are sqrt(5), sqrt(8) away
+    pred[1, 15] = 1  # far away: FP
+    c = tolerant_counts(pred, truth, 2.0)
+    # Predicted: columns 2..7 at distance 2 (TP); column 1 at sqrt(5) > 2 and 0 at sqrt(8): FP; (1,15) FP.
+    assert (c.tp_pred, c.n_pred) == (6, 9)
+    # Truth found: columns 2..7 at distance 2 directly below; 8, 9 are sqrt(5), sqrt(8) from (7, 7): missed.
+    assert (c.tp_true, c.n_true) == (6, 10)
+    assert c.precision == pytest.approx(6 / 9)
+    assert c.recall == pytest.approx(0.6)
+    assert c.f1 == pytest.approx(2 * (6 / 9) * 0.6 / (6 / 9 + 0.6))
+
+
+def test_tolerance_zero_is_exact_overlap():
+    truth = np.zeros((5, 5), bool)
+    truth[2, :] = True
+    pred = np.zeros((5, 5), bool)
+    pred[2, :3] = True
+    pred[3, 4] = True
+    c = tolerant_counts(pred, truth, 0.0)
+    assert (c.tp_pred, c.n_pred, c.tp_true, c.n_true) == (3, 4, 3, 5)
+
+
+def test_split_sums_counts_before_ratios():
+    t = np.zeros((4, 4), bool)
+    t[1, 1] = True
+    a = tolerant_counts(t, t)  # perfect, 1 pixel
+    empty = np.zeros((4, 4), bool)
+    b = tolerant_counts(np.ones((4, 4), bool), empty)  # 16 false positives, no truth
+    s = score_split([(t, t), (np.ones((4, 4), bool), empty)])
+    assert s == a + b == TolerantCounts(1, 17, 1, 1)
+    assert s.precision == pytest.approx(1 / 17) and s.recall == 1.0
+
+
+def test_empty_prediction_and_truth():
+    z = np.zeros((3, 3), bool)
+    c = tolerant_counts(z, z)
+    assert c.precision == 1.0 and c.recall == 1.0
+    with pytest.raises(ValueError):
+        tolerant_counts(np.zeros((3, 3)), np.zeros((3, 4)))
