@@ -1,0 +1,232 @@
+"""Damaged and awkward logs: truncation, corruption, unknown types, NaN poses, out-of-order records,
+missing topics, topic remapping, absurd image sizes."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from tunnelreport import messages as m
+from tunnelreport.errors import BadInput, LogError
+from tunnelreport.replay import contract as C
+from tunnelreport.replay.reader import LogDamageError, decode_image, open_log
+from tunnelreport.replay.writer import FlightLogWriter
+
+NS = 1_000_000_000
+T0 = 10 * NS
+
+
+def _odo_log(path, n=2000, chunk_size=16 << 10, **kw):
+    rng = np.random.default_rng(0)
+    st = T0 + np.arange(n) * (NS // 200)
+    with FlightLogWriter(path, {"preset": "p"}, chunk_size=chunk_size, **kw) as w:
+        w.add_attachment("tunnel.toml", b"x = 1\n", "application/toml", log_time_ns=T0)
+        for a in range(0, n, 200):
+            s = slice(a, a + 200)
+            q = np.tile([0, 0, 0, 1.0], (len(st[s]), 1))
+            w.write_odometry_batch("/odometry", st[s], rng.normal(size=(len(st[s]), 3)), q, q[:, :3], q[:, :3])
+            w.write_range_batch("/range", st[s][::4], np.full(len(st[s][::4]), 2.0))
+    return st
+
+
+def test_truncated_log_keeps_everything_before_the_cut(tmp_path):
+    p = tmp_path / "f.mcap"
+    _odo_log(p)
+    full = [t for t, _ in open_log(p).messages()]
+    data = p.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    log = open_log(cut)
+    got = []
+    with pytest.raises(LogDamageError) as ei:
+        for t, _ in log.messages():
+            got.append(t)
+    e = ei.value
+    assert isinstance(e, LogError) and e.exit_code == 2
+    assert 0 < e.offset < int(len(data) * 0.6)
+    assert got and got == full[: len(got)] and e.last_good_ns == got[-1]
+    assert len(got) > 0.4 * len(full)
+    assert "truncated" in str(e) and str(e.offset) in str(e)
+    with pytest.raises(LogDamageError):
+        log.topics()
+    # allow_partial: same messages, a warning instead of an exception
+    part = open_log(cut, allow_partial=True)
+    assert [t for t, _ in part.messages()] == got
+    assert part.stats.damage == (e.offset, got[-1]) and "truncated" in part.stats.warnings[0]
+    assert part.metadata()["tunnelreport"]["preset"] == "p"
+    assert part.attachment("tunnel.toml") == b"x = 1\n"
+    counts = {t.name: t.count for t in part.topics()}
+    assert counts["/odometry"] + counts["/range"] == len(got)
+
+
+def test_cut_inside_a_record_header_and_before_any_chunk(tmp_path):
+    p = tmp_path / "f.mcap"
+    _odo_log(p, n=400)
+    data = p.read_bytes()
+    for n_bytes in (12, 40, 200):
+        q = tmp_path / f"c{n_bytes}.mcap"
+        q.write_bytes(data[:n_bytes])
+        with pytest.raises(LogDamageError) as ei:
+            list(open_log(q).messages())
+        assert ei.value.last_good_ns is None and ei.value.offset <= n_bytes
+
+
+def test_corrupt_chunk_is_reported_with_its_offset(tmp_path):
+    p = tmp_path / "f.mcap"
+    _odo_log(p)
+    data = bytearray(p.read_bytes())
+    i = len(data) // 2
+    data[i] ^= 0xFF
+    bad = tmp_path / "flip.mcap"
+    bad.write_bytes(bytes(data))
+    got = []
+    with pytest.raises(LogDamageError) as ei:
+        for t, _ in open_log(bad).messages():
+            got.append(t)
+    assert ei.value.offset <= i and got and ei.value.last_good_ns == got[-1]
+
+
+def test_unknown_types_are_counted_and_nan_poses_skipped(tmp_path):
+    from mcap.writer import Writer
+
+    p = tmp_path / "u.mcap"
+    ts = C.typestore()
+    T = ts.types
+    # a type our reader does not know (sensor_msgs/Temperature) next to odometry with a NaN pose
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="test")
+        s_t = w.register_schema("sensor_msgs/msg/Temperature", "ros2msg",
+                                C.typestore().generate_msgdef("sensor_msgs/msg/Temperature", ros_version=2)[0].encode())
+        s_o = w.register_schema(C.T_ODOMETRY, "ros2msg", C.msgdef(C.T_ODOMETRY).encode())
+        c_t = w.register_channel("/temperature", "cdr", s_t)
+        c_o = w.register_channel("/odometry", "cdr", s_o)
+        hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="x")
+        temp = ts.serialize_cdr(T["sensor_msgs/msg/Temperature"](header=hdr, temperature=20.0, variance=0.0),
+                                "sensor_msgs/msg/Temperature")
+        from tunnelreport.replay.cdr import OdometryLayout
+
+        lay = OdometryLayout("odom", "base_link")
+        pos = np.array([[0, 0, 0], [np.nan, 0, 0], [1, 2, 3], [np.inf, 0, 0.0]])
+        rows = lay.encode(np.arange(4) * 10 + NS, pos, np.tile([0, 0, 0, 1.0], (4, 1)), np.zeros((4, 3)),
+                          np.zeros((4, 3)))
+        for i in range(4):
+            t = NS + i * 10
+            w.add_message(c_t, t, bytes(temp), t)
+            w.add_message(c_o, t + 1, rows[i].tobytes(), t + 1)
+        w.finish()
+    log = open_log(p)
+    got = list(log.messages())
+    assert [x.position.tolist() for _, x in got] == [[0, 0, 0], [1, 2, 3]]
+    assert log.stats.unknown == 4 and log.stats.unknown_types == {"sensor_msgs/msg/Temperature": 4}
+    assert log.stats.nonfinite == 2
+    assert {t.name for t in log.topics()} == {"/temperature", "/odometry"}
+
+
+def test_out_of_order_records_are_reordered_and_counted(tmp_path):
+    from mcap.writer import Writer
+
+    from tunnelreport.replay.cdr import RangeLayout
+
+    p = tmp_path / "ooo.mcap"
+    # one chunk, records in this file order; 600 ns comes after 6.5 s was delivered: beyond the window
+    times = [100, 300, 200, 400, 350, 500, 5 * NS, 6500 * NS // 1000, 600]
+    lay = RangeLayout("r", 1)
+    rows = lay.encode(np.array(times), np.ones(len(times)), 0.5, 15.0, 0.03)
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="test")
+        sid = w.register_schema(C.T_RANGE, "ros2msg", C.msgdef(C.T_RANGE).encode())
+        cid = w.register_channel("/range", "cdr", sid)
+        for t, r in zip(times, rows, strict=True):
+            w.add_message(cid, T0 + t, r.tobytes(), T0 + t)
+        w.finish()
+    log = open_log(p, reorder_window_ns=NS)
+    got = [t - T0 for t, _ in log.messages()]
+    assert got == [100, 200, 300, 350, 400, 500, 5 * NS, 6500 * NS // 1000]
+    assert log.stats.reordered == 3 and log.stats.late_dropped == 1
+
+
+def test_require_topics_lists_what_is_present(tmp_path):
+    p = tmp_path / "f.mcap"
+    _odo_log(p, n=200)
+    log = open_log(p)
+    log.require_topics(["/odometry", "/range"])
+    with pytest.raises(LogError, match=r"missing required topic\(s\) /depth/points; present: /odometry, /range"):
+        log.require_topics(["/odometry", "/depth/points"])
+
+
+def test_topic_map_file_renames_topics(tmp_path):
+    p = tmp_path / "f.mcap"
+    with FlightLogWriter(p, {}) as w:
+        z = np.zeros((3, 3))
+        w.write_odometry_batch("/mavros/odom", T0 + np.arange(3), z, np.tile([0, 0, 0, 1.0], (3, 1)), z, z)
+        w.write(m.Range(T0, 1.0, topic="/lidar_lite/range"))
+    tm = tmp_path / "topics.toml"
+    tm.write_text('[topics]\n"/mavros/odom" = "/odometry"\n"/lidar_lite/range" = "/range"\n')
+    tmap = C.load_topic_map(tm)
+    assert tmap == {"/mavros/odom": "/odometry", "/lidar_lite/range": "/range"}
+    log = open_log(p, tmap)
+    assert {(t.name, t.file_topic) for t in log.topics()} == {("/odometry", "/mavros/odom"),
+                                                              ("/range", "/lidar_lite/range")}
+    got = list(log.messages(topics=["/odometry"]))
+    assert len(got) == 3 and all(x.topic == "/odometry" for _, x in got)
+    log.require_topics(["/odometry", "/range"])
+
+
+@pytest.mark.parametrize("text, what", [
+    ("[topics]\n\"/a\" = 3\n", "must map to a string"),
+    ("[topics]\n\"a\" = \"/b\"\n", "not an absolute topic"),
+    ("[topics]\n\"/a\" = \"/c\"\n\"/b\" = \"/c\"\n", "both map to"),
+    ("[other]\n", "unknown table"),
+    ("topics = 3\n", "needs a [topics] table"),
+    ("[topics\n", "not valid TOML"),
+])
+def test_bad_topic_map_files(tmp_path, text, what):
+    f = tmp_path / "t.toml"
+    f.write_text(text)
+    with pytest.raises(BadInput, match=what.replace("[", r"\[")):
+        C.load_topic_map(f)
+    with pytest.raises(BadInput, match="not found"):
+        C.load_topic_map(tmp_path / "missing.toml")
+
+
+def test_topic_map_conflict_with_existing_topic(tmp_path):
+    p = tmp_path / "f.mcap"
+    with FlightLogWriter(p, {}) as w:
+        w.write(m.Range(T0, 1.0, topic="/range"))
+        w.write(m.Range(T0, 2.0, topic="/other/range"))
+    with pytest.raises(BadInput, match="also has /range"):
+        open_log(p, {"/other/range": "/range"}).topics()
+
+
+def _png_header(w: int, h: int) -> bytes:
+    ihdr = struct.pack(">IIBBBBB", w, h, 16, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+
+
+def test_decode_image_rejects_absurd_sizes_before_decoding():
+    bomb = m.Image(0, "thermal", "mono16", data=_png_header(100_000, 100_000) + b"\x00" * 16, format="png")
+    with pytest.raises(BadInput, match="100000x100000"):
+        decode_image(bomb)
+    jpeg = b"\xff\xd8\xff\xc0\x00\x11\x08" + struct.pack(">HH", 60000, 60000) + b"\x03" + b"\x00" * 9
+    with pytest.raises(BadInput, match="60000x60000"):
+        decode_image(m.Image(0, "front", "rgb8", data=jpeg, format="jpeg"))
+    with pytest.raises(BadInput, match="unsupported or corrupt"):
+        decode_image(m.Image(0, "front", "rgb8", data=b"GIF89a....", format="gif"))
+    with pytest.raises(BadInput, match="do not decode"):
+        decode_image(m.Image(0, "t", "mono16", data=_png_header(4, 4), format="png"))
+
+
+def test_missing_and_unrecognised_files(tmp_path):
+    with pytest.raises(LogError, match="not found"):
+        open_log(tmp_path / "nope.mcap")
+    (tmp_path / "x.mcap").write_bytes(b"hello world, not mcap")
+    with pytest.raises(LogError, match="not a flight log"):
+        open_log(tmp_path / "x.mcap")
+    (tmp_path / "e.mcap").write_bytes(b"")
+    with pytest.raises(LogError, match="empty"):
+        open_log(tmp_path / "e.mcap")
