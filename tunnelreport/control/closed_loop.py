@@ -62,7 +62,8 @@ def simulate(
 ) -> ClosedLoopLog:
     """Run the closed loop for ``duration_s`` at the MPC rate.
 
-    ``reference(t) -> (ref_p (3,) or (N+1, 3), ref_yaw)``; ``disturbance(t) -> (3,)`` world acceleration.
+    ``reference(t) -> (ref_p (3,) or (N+1, 3), ref_yaw[, ref_v like ref_p])``;
+    ``disturbance(t) -> (3,)`` world acceleration.
     Measurement noise is white Gaussian on p and v from ``numpy.random.default_rng(seed)``.
     """
     pp = plant_params or mpc.vehicle_params
@@ -84,13 +85,15 @@ def simulate(
     noisy = pos_noise_m > 0 or vel_noise_m_s > 0
     for i in range(n):
         t = T[i]
-        rp, ry = reference(t)
+        out = reference(t)
+        rp, ry = out[0], out[1]
+        rv = out[2] if len(out) > 2 else None
         if noisy:
             pm = s[:3] + rng.normal(0.0, pos_noise_m, 3)
             vm = s[3:6] + rng.normal(0.0, vel_noise_m_s, 3)
         else:
             pm, vm = s[:3], s[3:6]
-        cmd = mpc.step(pm, vm, s[6], s[7], s[8], rp, None, ry)
+        cmd = mpc.step(pm, vm, s[6], s[7], s[8], rp, rv, ry)
         dist = zero if disturbance is None else np.asarray(disturbance(t), dtype=float)
         S[i] = s
         C[i] = cmd
@@ -103,17 +106,25 @@ def simulate(
     return ClosedLoopLog(T, S, C, RP, RY, acc, D)
 
 
-def step_metrics(t: np.ndarray, y: np.ndarray, y0: float, y1: float, band_abs: float = 0.05,
-                 band_rel: float = 0.02) -> dict:
+def step_metrics(
+    t: np.ndarray, y: np.ndarray, y0: float, y1: float, band_abs: float = 0.05, band_rel: float = 0.02
+) -> dict:
     """Overshoot (%), settling time (s, into ``max(band_abs, band_rel |step|)``), 10-90 % rise time (s)."""
     step = y1 - y0
     e = (y - y0) / step
     overshoot = max(0.0, float(e.max() - 1.0)) * 100.0
     band = max(band_abs, band_rel * abs(step))
     outside = np.nonzero(np.abs(y - y1) > band)[0]
-    settle = float(t[outside[-1] + 1] - t[0]) if outside.size and outside[-1] + 1 < t.size else (
-        0.0 if not outside.size else float("inf"))
+    settle = (
+        float(t[outside[-1] + 1] - t[0])
+        if outside.size and outside[-1] + 1 < t.size
+        else (0.0 if not outside.size else float("inf"))
+    )
     i10 = np.argmax(e >= 0.1)
     i90 = np.argmax(e >= 0.9)
-    return {"overshoot_pct": overshoot, "settle_s": settle, "rise_s": float(t[i90] - t[i10]),
-            "final_error": float(y[-1] - y1)}
+    return {
+        "overshoot_pct": overshoot,
+        "settle_s": settle,
+        "rise_s": float(t[i90] - t[i10]),
+        "final_error": float(y[-1] - y1),
+    }

@@ -217,8 +217,38 @@ def mpc_vectors_ref(x0, d, r, u_prev, Mr, Md, Qd, P, Rd, Rdelta, Bd, q, l, u):
 
 
 @njit(cache=True)
-def mpc_prepare_kernel(xhat, att_prev, u_prev, F, G, Kkf, z, roll, pitch, yaw, use_obs, dmax, g, a_vz,
-                       ref_p, ref_v, Mr, Md, Qd, P, Rd, Rdelta, Bd, v_bound, q, l, u, x0, d_h, aux):
+def mpc_prepare_kernel(
+    xhat,
+    att_prev,
+    u_prev,
+    F,
+    G,
+    Kkf,
+    z,
+    roll,
+    pitch,
+    yaw,
+    use_obs,
+    dmax,
+    g,
+    a_vz,
+    ref_p,
+    ref_v,
+    Mr,
+    Md,
+    Qd,
+    P,
+    Rd,
+    Rdelta,
+    Bd,
+    v_bound,
+    q,
+    l,
+    u,
+    x0,
+    d_h,
+    aux,
+):
     """Everything of one MPC tick before the QP solve, in one call (saves ~20 µs of numpy glue).
 
     1. Observer: ``a_known`` from the previous tick's attitude ``att_prev = (roll, pitch, yaw)`` and
@@ -291,8 +321,38 @@ def mpc_prepare_kernel(xhat, att_prev, u_prev, F, G, Kkf, z, roll, pitch, yaw, u
     aux[3] = excess
 
 
-def mpc_prepare_ref(xhat, att_prev, u_prev, F, G, Kkf, z, roll, pitch, yaw, use_obs, dmax, g, a_vz,
-                    ref_p, ref_v, Mr, Md, Qd, P, Rd, Rdelta, Bd, v_bound, q, l, u, x0, d_h, aux):
+def mpc_prepare_ref(
+    xhat,
+    att_prev,
+    u_prev,
+    F,
+    G,
+    Kkf,
+    z,
+    roll,
+    pitch,
+    yaw,
+    use_obs,
+    dmax,
+    g,
+    a_vz,
+    ref_p,
+    ref_v,
+    Mr,
+    Md,
+    Qd,
+    P,
+    Rd,
+    Rdelta,
+    Bd,
+    v_bound,
+    q,
+    l,
+    u,
+    x0,
+    d_h,
+    aux,
+):
     """Numpy reference of :func:`mpc_prepare_kernel` (same in-place contract)."""
     if use_obs:
         a_h = np.array([g * np.tan(att_prev[1]), -g * np.tan(att_prev[0])])

@@ -50,7 +50,9 @@ _OCT = math.cos(math.pi / 8.0)  # apothem/radius of the inscribed octagon (norm 
 _INF = 1e30  # OSQP_INFTY
 _REFREEZE_M_S = 0.02  # hysteresis of the velocity-envelope relaxation (see _relax_velocity_bounds)
 # Facet normals of the vertex-on-axis octagon (22.5 + k 45 deg), see build_qp.
-OCT_NORMALS = tuple((math.cos(math.pi / 8 + j * math.pi / 4), math.sin(math.pi / 8 + j * math.pi / 4)) for j in range(4))
+OCT_NORMALS = tuple(
+    (math.cos(math.pi / 8 + j * math.pi / 4), math.sin(math.pi / 8 + j * math.pi / 4)) for j in range(4)
+)
 
 
 @dataclass(frozen=True)
@@ -405,8 +407,9 @@ class LinearMPC:
     Call :meth:`reset` once, then :meth:`step` at ``params.rate_hz``.
     """
 
-    def __init__(self, params: MPCParams | None = None, vehicle_params: VehicleParams | None = None,
-                 record_timing: bool = False) -> None:
+    def __init__(
+        self, params: MPCParams | None = None, vehicle_params: VehicleParams | None = None, record_timing: bool = False
+    ) -> None:
         self.params = mp = params or MPCParams()
         self.vehicle_params = vp = vehicle_params or VehicleParams()
         self.model = build_model(mp, vp)
@@ -445,12 +448,26 @@ class LinearMPC:
         self._gk_r = vp.g_m_s2 * vp.k_roll
         self._gk_p = vp.g_m_s2 * vp.k_pitch
         self._yaw_lead_s = mp.yaw_lead_s
+        self._k_vz = vp.k_vz
+        # |(k u - vz)/tau - c vz| <= a_max  <=>  k u in vz (1 + c tau) +- a_max tau (rw: c_z = 0).
+        self._vz_acc_band = mp.a_max_m_s2 * vp.tau_vz_s
+        self._vz_drag_fac = 1.0 + vp.drag_per_s[2] * vp.tau_vz_s
+        self._a_facet = _OCT * mp.a_max_m_s2
         self._solver = osqp.OSQP()
         self._solver.setup(
-            P=self.qp["P"], q=self._q, A=self.qp["A"], l=self._l, u=self._u,
-            warm_starting=True, polishing=False, verbose=False,
-            eps_abs=mp.eps, eps_rel=mp.eps, max_iter=mp.max_iter,
-            check_termination=mp.check_termination, adaptive_rho=True,
+            P=self.qp["P"],
+            q=self._q,
+            A=self.qp["A"],
+            l=self._l,
+            u=self._u,
+            warm_starting=True,
+            polishing=False,
+            verbose=False,
+            eps_abs=mp.eps,
+            eps_rel=mp.eps,
+            max_iter=mp.max_iter,
+            check_termination=mp.check_termination,
+            adaptive_rho=True,
             adaptive_rho_interval=mp.adaptive_rho_interval,
         )
         # The public wrapper rebuilds an info namespace and clips l/u on every call (tens of µs);
@@ -511,10 +528,36 @@ class LinearMPC:
         rv = self._zero_ref if ref_v is None else self._as_ref(ref_v, "ref_v")
         x0, d_h, aux = self._x0, self._d_h, self._aux
         kernels.mpc_prepare_kernel(
-            self.xhat, self._att_prev, self.u_prev, self.F, self.G, self.K_kf, z, float(roll), float(pitch),
-            float(yaw), mp.use_observer, self._dmax, self._g, self._a_vz, rp, rv, self.model.Mr,
-            self.model.Md, self._Qd, self._P, self._Rd, self._Rdelta, self._Bd, self._v_b, self._q,
-            self._l, self._u, x0, d_h, aux,
+            self.xhat,
+            self._att_prev,
+            self.u_prev,
+            self.F,
+            self.G,
+            self.K_kf,
+            z,
+            float(roll),
+            float(pitch),
+            float(yaw),
+            mp.use_observer,
+            self._dmax,
+            self._g,
+            self._a_vz,
+            rp,
+            rv,
+            self.model.Mr,
+            self.model.Md,
+            self._Qd,
+            self._P,
+            self._Rd,
+            self._Rdelta,
+            self._Bd,
+            self._v_b,
+            self._q,
+            self._l,
+            self._u,
+            x0,
+            d_h,
+            aux,
         )
         if aux[3] != 0.0 or self._v_relaxed or (self._octagon and self._oct_excess(x0)):
             self._relax_velocity_bounds(x0)
@@ -536,9 +579,17 @@ class LinearMPC:
             u_b = aux[:3] + self.model.K_lqr @ (ss0[:NX] - x0)
             u_r, u_p, u_z = float(u_b[0]), float(u_b[1]), float(u_b[2])
             stats.n_fallbacks += 1
+        # The applied input is projected onto its node-0 constraints: an ADMM iterate cut at
+        # max_iter can violate them by a few percent (measured 1.085 m/s^2 on a z step).
         u_r = min(max(u_r, -ub[0]), ub[0])
         u_p = min(max(u_p, -ub[1]), ub[1])
-        u_z = min(max(u_z, -ub[2]), ub[2])
+        vz0, tau_a = x0[5] * self._vz_drag_fac, self._vz_acc_band
+        u_z = min(max(u_z, -ub[2], (vz0 - tau_a) / self._k_vz), ub[2], (vz0 + tau_a) / self._k_vz)
+        if self._octagon:
+            ax_h, ay_h = self._gk_p * u_p, -self._gk_r * u_r
+            worst = max(abs(c * ax_h + sn * ay_h) for c, sn in OCT_NORMALS) / self._a_facet
+            if worst > 1.0:
+                u_r, u_p = u_r / worst, u_p / worst
         stats.n_steps += 1
         stats.iterations.append(iters)
         stats.status.append(status)
