@@ -185,9 +185,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     est_p, est_yaw = state[:3].copy(), float(state[8])
     stats: dict[str, Any] = {"mpc_step_s": [], "planner_s": [], "depth_s": [], "map_s": [], "mark_s": [],
                              "render_s": 0.0}
-    other: list[Any] = [static_transforms(rig, cfg)]
-    if cfg.images:
-        other += camera_infos(rig, cfg, 0)
+    other: list[Any] = [static_transforms(rig, cfg)]  # camera_info goes out with every image
 
     buf: dict[str, list] = {k: [] for k in ("ts", "tp", "tr", "tv", "ep", "ey", "cs", "cm")}
     crashed = False

@@ -30,7 +30,8 @@ def simulate_to_log(cfg: SimConfig, out: Path, on_progress: Callable[[float], No
         w.add_attachment("tunnel_spec.json", json.dumps(to_dict(world.tunnel.spec), indent=1).encode(),
                          "application/json")
         if world.defects is not None:
-            w.add_attachment("ground_truth_defects.json", world.defects.to_json().encode(), "application/json")
+            w.add_attachment("ground_truth_defects.json", world.defects.to_json(world.tunnel).encode(),
+                             "application/json")
         result = run_flight(cfg, world, LogSink(w, world.rig.rangefinder), on_progress)
         w.add_metadata("flight", {"duration_s": f"{result.duration_s:.3f}", "collisions": str(result.collisions),
                                   "events": json.dumps([e.__dict__ for e in result.events])})

@@ -100,5 +100,27 @@ def build_world(cfg: SimConfig, rig_name: str = "paper") -> World:
     onboard_map = VoxelMap(MapParams(voxel_size_m=cfg.voxel_size_m))
     # what the inspection cameras actually sensed, marked on the onboard map at every trigger
     gain = InspectionGain(make_bundle(rig.visual, cfg.coverage_rays_x, cfg.coverage_rays_y), cfg.d_sensed_m)
-    return World(tunnel=tunnel, rig=rig, defects=None, planner=planner, controller=controller,
-                 vehicle=vehicle, vehicle_params=vp, onboard_map=onboard_map, inspection_gain=gain)
+    from tunnelreport.sim.defects import place_defects
+
+    defects = place_defects(tunnel, seed=cfg.seed)
+    render = make_renderer(cfg, tunnel, defects) if cfg.images else None
+    return World(tunnel=tunnel, rig=rig, defects=defects, planner=planner, controller=controller,
+                 vehicle=vehicle, vehicle_params=vp, render=render, onboard_map=onboard_map, inspection_gain=gain)
+
+
+def make_renderer(cfg: SimConfig, tunnel, defects):
+    """``render(camera, T_map_from_optical, v_map, rng, stamp_ns) -> messages.Image`` for the closed loop."""
+    import numpy as np
+
+    from tunnelreport import messages as M
+    from tunnelreport.sim.render import render_image, scene_for
+
+    scene = scene_for(tunnel, defects)
+
+    def render(cam, T_map_from_optical, v_map, rng, stamp_ns):
+        img = render_image(tunnel, defects, cam, T_map_from_optical, cfg.image_scale, velocity_map=v_map,
+                           rng=rng, scene=scene)
+        enc = "mono16" if img.dtype == np.uint16 else "mono8"
+        return M.Image(stamp_ns, cam.name, enc, pixels=img, frame_id=f"{cam.name}_optical_frame")
+
+    return render
