@@ -36,7 +36,8 @@ def image_log(path: Path, seconds: float, compression: str, zstd_level: int = 3)
     from tunnelreport.replay.writer import FlightLogWriter
 
     rng = np.random.default_rng(0)
-    jpegs = [_texture_jpeg(1280, 720, s) for s in range(4)]
+    # distinct frames: repeated JPEGs inside a 1 MiB chunk would let zstd deduplicate them
+    jpegs = [_texture_jpeg(1280, 720, s) for s in range(12)]
     cloud = rng.uniform(-3, 3, (320 * 240, 3)).astype(np.float32)
     K = np.array([[1000.0, 0, 640], [0, 1000, 360], [0, 0, 1]])
     payload = 0
@@ -57,7 +58,7 @@ def image_log(path: Path, seconds: float, compression: str, zstd_level: int = 3)
             for k in range(15):
                 t = a + k * NS // 15
                 for i, c in enumerate(CAMERA_NAMES):
-                    data = jpegs[(k + i) % 4]
+                    data = jpegs[(k * 5 + i) % len(jpegs)]
                     w.write(m.Image(t, c, "rgb8", data=data, format="jpeg"))
                     w.write(m.CameraInfo(t, c, 1280, 720, K))
                     payload += len(data)

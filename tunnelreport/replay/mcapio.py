@@ -104,6 +104,7 @@ class McapChunkWriter:
 
             self._compress = lz4.frame.compress
         self._chunk_size = int(chunk_size)
+        self.incompressible: set[int] = set()  # channels of already-compressed payloads (JPEG, PNG)
         self._pos = 0
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
@@ -220,9 +221,13 @@ class McapChunkWriter:
         size = np.concatenate(self._c_size)
         self._parts, self._c_log, self._c_chan, self._c_size, self._part_bytes = [], [], [], [], 0
         crc = zlib.crc32(data)
-        comp = self._compress(data) if self._compression else data
+        # A chunk that is mostly JPEG/PNG bytes is stored as is: zstd gains ~1-4 % on it at 2.5x the
+        # CPU of the whole write path (benchmarks/mcap_write.py); the spec allows per-chunk compression.
+        packed = sum(int(size[chan == c].sum()) for c in self.incompressible) if self.incompressible else 0
+        cname_s = self._compression if packed < 0.9 * len(data) else ""
+        comp = self._compress(data) if cname_s else data
         t0, t1 = int(log.min()), int(log.max())
-        cname = self._compression.encode()
+        cname = cname_s.encode()
         body_head = struct.pack("<QQQI", t0, t1, len(data), crc) + struct.pack("<I", len(cname)) + cname
         head = struct.pack("<BQ", Opcode.CHUNK, len(body_head) + 8 + len(comp)) + body_head \
             + struct.pack("<Q", len(comp))
@@ -245,7 +250,7 @@ class McapChunkWriter:
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=t0, message_end_time=t1, chunk_start_offset=chunk_start,
             chunk_length=chunk_len, message_index_offsets=mi_offsets,
-            message_index_length=self._pos - mi_start, compression=self._compression,
+            message_index_length=self._pos - mi_start, compression=cname_s,
             compressed_size=len(comp), uncompressed_size=len(data)))
 
     def flush(self) -> None:

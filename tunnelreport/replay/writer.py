@@ -151,6 +151,8 @@ class FlightLogWriter:
             self._schemas[msgtype] = sid
         md = {"offered_qos_profiles": C.TF_STATIC_QOS_YAML} if topic == C.TF_STATIC else {}
         cid = self._mcap.add_channel(topic, "cdr", sid, md)
+        if msgtype == C.T_COMPRESSED_IMAGE:
+            self._mcap.incompressible.add(cid)
         self._channels[topic] = (cid, msgtype)
         self._seq[cid] = 0
         return cid
