@@ -15,6 +15,7 @@ already delivered are dropped and counted (``stats.late_dropped``). Unknown type
 
 from __future__ import annotations
 
+import functools
 import heapq
 import math
 import struct
@@ -131,11 +132,12 @@ def _conv_odometry(o: Any, topic: str) -> list[m.Message]:
 
 
 def _odometry_from_f64(stamp: int, frame: str, child: str, f: np.ndarray, topic: str) -> m.Message:
-    if not np.isfinite(f[:7]).all() or not np.isfinite(f[43:49]).all():
+    g = f[:49].copy()  # one copy; the message fields are views of it
+    if not math.isfinite(float(g[:7].sum()) + float(g[43:49].sum())):  # NaN/inf anywhere propagate
         raise _Skip("nonfinite")
     if topic == C.CONTROL_REFERENCE:
-        return m.Reference(stamp, f[0:3].copy(), f[43:46].copy(), _yaw(f[3:7]), topic)
-    return m.Odometry(stamp, f[0:3].copy(), f[3:7].copy(), f[43:46].copy(), f[46:49].copy(), frame, child, topic)
+        return m.Reference(stamp, g[0:3], g[43:46], _yaw(g[3:7]), topic)
+    return m.Odometry(stamp, g[0:3], g[3:7], g[43:46], g[46:49], frame, child, topic)
 
 
 def _conv_reference(o: Any, topic: str) -> list[m.Message]:
@@ -159,10 +161,11 @@ def _conv_range(o: Any, topic: str) -> list[m.Message]:
     r = float(o.range)
     if math.isnan(r):
         raise _Skip("nonfinite")
-    return [m.Range(_stamp(o.header), _f32(r), _f32(o.min_range), _f32(o.max_range), _f32(o.field_of_view),
-                    o.header.frame_id, topic)]
+    return [m.Range(_stamp(o.header), _f32(r), _f32(float(o.min_range)), _f32(float(o.max_range)),
+                    _f32(float(o.field_of_view)), o.header.frame_id, topic)]
 
 
+@functools.lru_cache(maxsize=1 << 12)
 def _f32(x: Any) -> float:
     """The shortest decimal that rounds to this float32 (0.035, not 0.03500000014901161)."""
     return float(repr(np.float32(x)).removeprefix("np.float32(").removesuffix(")"))
