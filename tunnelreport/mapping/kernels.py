@@ -6,8 +6,9 @@ Storage (see ``voxel_map.py`` for the owner object):
   through an open-addressing hash table (``hkeys`` int64, ``hvals`` int32, linear probing, load <= 0.5)
   that maps the packed key to a *slot*; every per-voxel field is a flat array of ``capacity * 512``
   entries and voxel ``(i, j, k)`` lives at ``slot * 512 + ((i & 7) << 6 | (j & 7) << 3 | (k & 7))``.
-* ``blk`` int32 ``(capacity, 6)``: block coordinates, number of occupied voxels, number of observed
-  voxels, dirty flag (the surface classes of the block must be recomputed).
+* ``blk`` int32 ``(capacity, 7)``: block coordinates, number of occupied voxels, number of observed
+  voxels, dirty flag (the surface classes of the block must be recomputed), neighbour blocks to mark
+  dirty (bit mask, expanded lazily).
 * ``meta`` int64 ``(4,)``: ``[n_blocks, n_dirty, 0, 0]``; ``dlist`` int32 ``(capacity,)``: dirty slots.
 * ``flags`` uint8 per voxel: bit 0 seen free, bit 1 occupied, bit 2 inspected (sensed within
   ``d_sensed``), bits 3-4 surface class (0 none, 1 floor, 2 wall, 3 ceiling).
@@ -171,71 +172,74 @@ def alloc_slot(hkeys, hvals, blk, dlist, meta, bx, by, bz):
     blk[n, 3] = 0
     blk[n, 4] = 0
     blk[n, 5] = 0
+    blk[n, 6] = 0
     meta[0] = n + 1
     _set_dirty(blk, dlist, meta, n)
     return np.int64(n)
 
 
-@njit(cache=True)
+_COLUMN_BIT = 1 << 27
+
+
+@njit(cache=True, inline="always")
 def _dirty_neighbourhood(hkeys, hvals, blk, dlist, meta, slot, i, j, k):
-    """Mark dirty every block holding a 26-neighbour of voxel (i, j, k) (their classes may change)."""
+    """Voxel (i, j, k) of block ``slot`` changed state: its block and the blocks of its 26 neighbours must
+    be reclassified. Only the own block is marked here; the neighbour blocks are recorded as bits of
+    blk[slot, 6] (bit (dx+1)*9 + (dy+1)*3 + (dz+1)) and expanded once per block by ``classify_dirty``
+    (one hash look-up per neighbour block instead of per voxel)."""
     _set_dirty(blk, dlist, meta, slot)
     li = i & LOCAL_MASK
     lj = j & LOCAL_MASK
     lk = k & LOCAL_MASK
-    if li == 0 or li == LOCAL_MASK or lj == 0 or lj == LOCAL_MASK or lk == 0 or lk == LOCAL_MASK:
-        for bx in range((i - 1) >> BLOCK_SHIFT, ((i + 1) >> BLOCK_SHIFT) + 1):
-            for by in range((j - 1) >> BLOCK_SHIFT, ((j + 1) >> BLOCK_SHIFT) + 1):
-                for bz in range((k - 1) >> BLOCK_SHIFT, ((k + 1) >> BLOCK_SHIFT) + 1):
-                    s = get_slot(hkeys, hvals, bx, by, bz)
-                    if s >= 0:
-                        _set_dirty(blk, dlist, meta, s)
+    ex = -1 if li == 0 else (1 if li == LOCAL_MASK else 0)
+    ey = -1 if lj == 0 else (1 if lj == LOCAL_MASK else 0)
+    ez = -1 if lk == 0 else (1 if lk == LOCAL_MASK else 0)
+    if ex != 0 or ey != 0 or ez != 0:
+        mask = 0
+        for a in range(2 if ex != 0 else 1):
+            for b in range(2 if ey != 0 else 1):
+                for c in range(2 if ez != 0 else 1):
+                    if a + b + c > 0:
+                        mask |= 1 << ((a * ex + 1) * 9 + (b * ey + 1) * 3 + (c * ez + 1))
+        blk[slot, 6] |= mask
 
 
 @njit(cache=True)
-def _dirty_column(hkeys, hvals, blk, dlist, meta, i, j, k, col_n):
-    """Mark dirty the blocks above (i, j, k) up to col_n voxels: their floor test scans down to k."""
-    bx = i >> BLOCK_SHIFT
-    by = j >> BLOCK_SHIFT
-    for bz in range((k + 1) >> BLOCK_SHIFT, ((k + col_n) >> BLOCK_SHIFT) + 1):
-        s = get_slot(hkeys, hvals, bx, by, bz)
-        if s >= 0:
-            _set_dirty(blk, dlist, meta, s)
+def _expand_dirty(hkeys, hvals, blk, dlist, meta, col_n):
+    """Mark dirty the neighbour blocks recorded in blk[:, 6] of the dirty blocks (see above)."""
+    n0 = meta[1]
+    for q in range(n0):
+        slot = dlist[q]
+        mask = blk[slot, 6]
+        if mask == 0:
+            continue
+        blk[slot, 6] = 0
+        bx = np.int64(blk[slot, 0])
+        by = np.int64(blk[slot, 1])
+        bz = np.int64(blk[slot, 2])
+        for bit in range(27):
+            if (mask >> bit) & 1:
+                s = get_slot(hkeys, hvals, bx + bit // 9 - 1, by + (bit // 3) % 3 - 1, bz + bit % 3 - 1)
+                if s >= 0:
+                    _set_dirty(blk, dlist, meta, s)
+        if mask & _COLUMN_BIT:
+            # a voxel of this block became occupied: the floor test of voxels up to col_n above it changes
+            for bz2 in range(bz + 1, ((bz << BLOCK_SHIFT) + LOCAL_MASK + col_n) // BLOCK_SIDE + 1):
+                s = get_slot(hkeys, hvals, bx, by, bz2)
+                if s >= 0:
+                    _set_dirty(blk, dlist, meta, s)
 
 
 @njit(cache=True, inline="always")
 def _dda_axis(i, ie, o, d, vs):
     """Per-axis DDA set-up: (step, t_max, t_delta, n_steps) with t in [0, 1] over the segment."""
     if ie > i:
-        return 1, ((i + 1) * vs - o) / d, vs / d, ie - i
+        inv = 1.0 / d
+        return 1, ((i + 1) * vs - o) * inv, vs * inv, ie - i
     if ie < i:
-        return -1, (i * vs - o) / d, -vs / d, i - ie
+        inv = 1.0 / d
+        return -1, (i * vs - o) * inv, -vs * inv, i - ie
     return 0, np.inf, np.inf, 0
-
-
-@njit(cache=True, inline="always")
-def _dda_pick(nx, ny, nz, tmx, tmy, tmz):
-    """Axis of the next step: smallest t_max among axes with steps left (ties: x, then y, then z)."""
-    best = -1
-    bt = np.inf
-    if nx > 0 and tmx < bt:
-        best = 0
-        bt = tmx
-    if ny > 0 and tmy < bt:
-        best = 1
-        bt = tmy
-    if nz > 0 and tmz < bt:
-        best = 2
-        bt = tmz
-    if best == -1:  # only reachable with non-finite t (degenerate input): step any axis left
-        if nx > 0:
-            best = 0
-        elif ny > 0:
-            best = 1
-        else:
-            best = 2
-        bt = 0.0
-    return best, bt
 
 
 @njit(cache=True)
@@ -244,6 +248,9 @@ def dda_voxels(o, e, vs, inv_vs):
 
     The walk takes exactly |di| + |dj| + |dk| unit steps from the voxel of ``o`` to the voxel of ``e``
     (the Voxblox ``castRay`` scheme), so it always ends in the end point's voxel whatever the rounding.
+    The next crossing of axis a is at t = t0_a + m_a * dt_a after m_a steps on a (computed, not
+    accumulated, so that walkers can jump over empty blocks exactly); the smallest t steps first, ties
+    go x, then y, then z. This is the definition the other walkers reproduce voxel for voxel.
     """
     i = vidx(o[0], inv_vs)
     j = vidx(o[1], inv_vs)
@@ -261,20 +268,31 @@ def dda_voxels(o, e, vs, inv_vs):
     out[0, 1] = j
     out[0, 2] = k
     tt[0] = 0.0
+    mx = 0
+    my = 0
+    mz = 0
+    Tx = tmx if nx > 0 else np.inf
+    Ty = tmy if ny > 0 else np.inf
+    Tz = tmz if nz > 0 else np.inf
     for s in range(1, total + 1):
-        ax, bt = _dda_pick(nx, ny, nz, tmx, tmy, tmz)
-        if ax == 0:
+        if Tx <= Ty and Tx <= Tz:
+            bt = Tx
             i += sx
-            tmx += tdx
+            mx += 1
             nx -= 1
-        elif ax == 1:
+            Tx = tmx + mx * tdx if nx > 0 else np.inf
+        elif Ty <= Tz:
+            bt = Ty
             j += sy
-            tmy += tdy
+            my += 1
             ny -= 1
+            Ty = tmy + my * tdy if ny > 0 else np.inf
         else:
+            bt = Tz
             k += sz
-            tmz += tdz
+            mz += 1
             nz -= 1
+            Tz = tmz + mz * tdz if nz > 0 else np.inf
         out[s, 0] = i
         out[s, 1] = j
         out[s, 2] = k
@@ -283,8 +301,12 @@ def dda_voxels(o, e, vs, inv_vs):
 
 
 # --- integration: bundling (one ray per distinct end voxel) ------------------------------------------
+_KEY_INVALID = -2  # non-finite point or invalid pixel
+_KEY_FAR = -3  # beyond max range: the key is computed from the cut end point
+
+
 @njit(cache=True)
-def _bundle_insert(tkeys, tidx, key):
+def _bundle_insert(tkeys, key):
     """Find-or-insert ``key`` in the bundling set; returns (position, is_new)."""
     mask = tkeys.shape[0] - 1
     h = _hmix(key, mask)
@@ -299,82 +321,134 @@ def _bundle_insert(tkeys, tidx, key):
 
 
 @njit(cache=True)
-def _bundle_grow(tkeys, tidx, ends, ends_hit, ends_count, used, m):
-    """Double the set and the entry arrays (called when the set passes load 0.5)."""
-    n2 = tkeys.shape[0] * 2
-    nk = np.full(n2, EMPTY, np.int64)
-    ni = np.empty(n2, np.int32)
-    nused = np.empty(n2 // 2, np.int64)
-    for q in range(m):
-        h, _ = _bundle_insert(nk, ni, tkeys[used[q]])
-        ni[h] = tidx[used[q]]
-        nused[q] = h
-    ne = np.empty((n2 // 2, 3), np.float64)
-    ne[:m] = ends[:m]
-    nh = np.empty(n2 // 2, np.uint8)
-    nh[:m] = ends_hit[:m]
-    nc = np.empty(n2 // 2, np.int32)
-    nc[:m] = ends_count[:m]
-    return nk, ni, ne, nh, nc, nused
-
-
-@njit(cache=True)
-def _bundle_add(x, y, z, ox, oy, oz, maxr2, max_range, inv_vs, state, tkeys, tidx, ends, ends_hit, ends_count,
-                used):
-    """Add one point; ``state`` = [m, prev_key, prev_entry]. Returns possibly grown arrays."""
-    dx = x - ox
-    dy = y - oy
-    dz = z - oz
-    r2 = dx * dx + dy * dy + dz * dz
-    hit = 1
-    if r2 > maxr2:
-        s = max_range / math.sqrt(r2)
-        x = ox + dx * s
-        y = oy + dy * s
-        z = oz + dz * s
-        hit = 0
-    key = vkey(vidx(x, inv_vs), vidx(y, inv_vs), vidx(z, inv_vs))
-    if hit == 0:
-        key |= _TRUNC_BIT
-    if key == state[1]:
-        ends_count[state[2]] += 1
-        return tkeys, tidx, ends, ends_hit, ends_count, used
-    h, new = _bundle_insert(tkeys, tidx, key)
-    if new:
-        m = state[0]
-        tidx[h] = m
-        used[m] = h
-        ends[m, 0] = x
-        ends[m, 1] = y
-        ends[m, 2] = z
-        ends_hit[m] = hit
-        ends_count[m] = 1
-        state[2] = m
-        state[0] = m + 1
-        if 2 * (m + 1) >= tkeys.shape[0]:
-            tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_grow(
-                tkeys, tidx, ends, ends_hit, ends_count, used, m + 1)
-    else:
-        e = tidx[h]
-        ends_count[e] += 1
-        state[2] = e
-    state[1] = key
-    return tkeys, tidx, ends, ends_hit, ends_count, used
-
-
-@njit(cache=True)
-def _bundle_alloc(n0):
-    cap = 1024
-    while cap < 2 * n0:
-        cap *= 2
+def _bundle_alloc(cap):
     tkeys = np.full(cap, EMPTY, np.int64)
     tidx = np.empty(cap, np.int32)
     ends = np.empty((cap // 2, 3), np.float64)
     ends_hit = np.empty(cap // 2, np.uint8)
     ends_count = np.empty(cap // 2, np.int32)
     used = np.empty(cap // 2, np.int64)
-    state = np.array([0, -1, -1], np.int64)
-    return tkeys, tidx, ends, ends_hit, ends_count, used, state
+    return tkeys, tidx, ends, ends_hit, ends_count, used
+
+
+@njit(cache=True)
+def _bundle_grow(tkeys, tidx, ends, ends_hit, ends_count, used, m, need):
+    """Grow the set so that ``need`` more entries keep its load <= 0.5."""
+    cap = tkeys.shape[0]
+    while 2 * (m + need) >= cap:
+        cap *= 2
+    nk, ni, ne, nh, nc, nused = _bundle_alloc(cap)
+    for q in range(m):
+        h, _ = _bundle_insert(nk, tkeys[used[q]])
+        ni[h] = tidx[used[q]]
+        nused[q] = h
+    ne[:m] = ends[:m]
+    nh[:m] = ends_hit[:m]
+    nc[:m] = ends_count[:m]
+    return nk, ni, ne, nh, nc, nused
+
+
+@njit(cache=True, inline="always")
+def _bundle_commit(key, x, y, z, ox, oy, oz, max_range, inv_vs, tkeys, tidx, ends, ends_hit, ends_count, used,
+                   m, prev, pe, run):
+    """Handle a point whose key differs from the previous one; returns (m, prev, pe, run)."""
+    hit = 1
+    if key == _KEY_FAR:
+        dx = x - ox
+        dy = y - oy
+        dz = z - oz
+        s = max_range / math.sqrt(dx * dx + dy * dy + dz * dz)
+        x = ox + dx * s
+        y = oy + dy * s
+        z = oz + dz * s
+        hit = 0
+        key = vkey(vidx(x, inv_vs), vidx(y, inv_vs), vidx(z, inv_vs)) | _TRUNC_BIT
+        if key == prev:
+            return m, prev, pe, run + 1
+    if pe >= 0:
+        ends_count[pe] += run
+    h, new = _bundle_insert(tkeys, key)
+    if new:
+        e = m
+        tidx[h] = m
+        used[m] = h
+        ends[m, 0] = x
+        ends[m, 1] = y
+        ends[m, 2] = z
+        ends_hit[m] = hit
+        ends_count[m] = 0
+        m += 1
+    else:
+        e = tidx[h]
+    return m, key, e, 1
+
+
+@njit(cache=True)
+def _bundle_scan_points(points, c0, kb, n, ox, oy, oz, max_range, inv_vs, tkeys, tidx, ends, ends_hit,
+                        ends_count, used, st):
+    """Second pass over keyed points[c0:c0+n]: runs of equal keys, set look-ups only on a change.
+
+    ``st`` = [m, prev_key, prev_entry]. The caller guarantees room for ``n`` new entries. The run length
+    is kept in a register (a read-modify-write of ends_count per point would serialise the loop).
+    """
+    m = st[0]
+    prev = st[1]
+    pe = st[2]
+    run = 0
+    for u in range(n):
+        key = kb[u]
+        if key == prev:
+            run += 1
+            continue
+        if key == _KEY_INVALID:
+            continue
+        m, prev, pe, run = _bundle_commit(key, np.float64(points[c0 + u, 0]), np.float64(points[c0 + u, 1]),
+                                          np.float64(points[c0 + u, 2]), ox, oy, oz, max_range, inv_vs, tkeys,
+                                          tidx, ends, ends_hit, ends_count, used, m, prev, pe, run)
+    if pe >= 0:
+        ends_count[pe] += run
+    st[0] = m
+    st[1] = prev
+    st[2] = pe
+
+
+@njit(cache=True)
+def _bundle_scan_xyz(xs, ys, zs, kb, n, ox, oy, oz, max_range, inv_vs, tkeys, tidx, ends, ends_hit, ends_count,
+                     used, st):
+    """``_bundle_scan_points`` for points held in three coordinate rows (a back-projected depth row)."""
+    m = st[0]
+    prev = st[1]
+    pe = st[2]
+    run = 0
+    for u in range(n):
+        key = kb[u]
+        if key == prev:
+            run += 1
+            continue
+        if key == _KEY_INVALID:
+            continue
+        m, prev, pe, run = _bundle_commit(key, xs[u], ys[u], zs[u], ox, oy, oz, max_range, inv_vs, tkeys, tidx,
+                                          ends, ends_hit, ends_count, used, m, prev, pe, run)
+    if pe >= 0:
+        ends_count[pe] += run
+    st[0] = m
+    st[1] = prev
+    st[2] = pe
+
+
+@njit(cache=True, inline="always")
+def _point_key(x, y, z, ox, oy, oz, maxr2, inv_vs):
+    """Bundling key of a world point: its voxel key, or _KEY_FAR / _KEY_INVALID (branch-free friendly)."""
+    dx = x - ox
+    dy = y - oy
+    dz = z - oz
+    r2 = dx * dx + dy * dy + dz * dz
+    key = vkey(vidx(x, inv_vs), vidx(y, inv_vs), vidx(z, inv_vs))
+    if r2 > maxr2:
+        key = _KEY_FAR
+    if not (r2 < np.inf):  # non-finite coordinate (nan or inf)
+        key = _KEY_INVALID
+    return key
 
 
 @njit(cache=True)
@@ -393,20 +467,26 @@ def bundle_points(points, origin, max_range, inv_vs):
     ends_hit (M,) uint8 (1 = the ray ends on a surface), ends_count (M,) int32 (points bundled).
     Entries are in order of first appearance.
     """
-    tkeys, tidx, ends, ends_hit, ends_count, used, state = _bundle_alloc(256)
+    CH = 1024
+    tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_alloc(4096)
+    st = np.array([0, -1, -1], np.int64)
     ox = origin[0]
     oy = origin[1]
     oz = origin[2]
     maxr2 = max_range * max_range
-    for p in range(points.shape[0]):
-        x = np.float64(points[p, 0])
-        y = np.float64(points[p, 1])
-        z = np.float64(points[p, 2])
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-            continue
-        tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_add(
-            x, y, z, ox, oy, oz, maxr2, max_range, inv_vs, state, tkeys, tidx, ends, ends_hit, ends_count, used)
-    m = state[0]
+    kb = np.empty(CH, np.int64)
+    N = points.shape[0]
+    for c0 in range(0, N, CH):
+        n = min(CH, N - c0)
+        for u in range(n):
+            kb[u] = _point_key(np.float64(points[c0 + u, 0]), np.float64(points[c0 + u, 1]),
+                               np.float64(points[c0 + u, 2]), ox, oy, oz, maxr2, inv_vs)
+        if 2 * (st[0] + n) >= tkeys.shape[0]:
+            tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_grow(
+                tkeys, tidx, ends, ends_hit, ends_count, used, st[0], n)
+        _bundle_scan_points(points, c0, kb, n, ox, oy, oz, max_range, inv_vs, tkeys, tidx, ends, ends_hit,
+                            ends_count, used, st)
+    m = st[0]
     return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
 
 
@@ -414,39 +494,64 @@ def bundle_points(points, origin, max_range, inv_vs):
 def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
     """``bundle_points`` fused with back-projection of a depth image (pinhole, optical frame z forward).
 
-    ``depth`` (H, W) float32/uint16, metres = depth * depth_scale, <= 0 or non-finite = invalid;
-    ``R`` (3, 3) and ``t`` (3,) = world_from_camera. Pixel (u, v) is back-projected at its centre
-    convention of OpenCV/Open3D: x = (u - cx) z / fx, y = (v - cy) z / fy.
+    ``depth`` (H, W) float32/float64/uint16, metres = depth * depth_scale, <= 0 or non-finite = invalid;
+    ``R`` (3, 3) and ``t`` (3,) = world_from_camera. Pixel (u, v) is back-projected with the OpenCV /
+    Open3D convention x = (u - cx) z / fx, y = (v - cy) z / fy.
     """
     H = depth.shape[0]
     W = depth.shape[1]
-    tkeys, tidx, ends, ends_hit, ends_count, used, state = _bundle_alloc(256)
+    tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_alloc(4096)
+    st = np.array([0, -1, -1], np.int64)
     ox = t[0]
     oy = t[1]
     oz = t[2]
+    r00 = R[0, 0]
+    r01 = R[0, 1]
+    r02 = R[0, 2]
+    r10 = R[1, 0]
+    r11 = R[1, 1]
+    r12 = R[1, 2]
+    r20 = R[2, 0]
+    r21 = R[2, 1]
+    r22 = R[2, 2]
     maxr2 = max_range * max_range
     xr = np.empty(W, np.float64)
     for u in range(W):
         xr[u] = (u - cx) / fx
+    xs = np.empty(W, np.float64)
+    ys = np.empty(W, np.float64)
+    zs = np.empty(W, np.float64)
+    kb = np.empty(W, np.int64)
     for v in range(H):
         yr = (v - cy) / fy
-        for u in range(W):
+        for u in range(W):  # branch-free so that LLVM vectorises it
             zc = np.float64(depth[v, u]) * depth_scale
-            if not (zc > 0.0 and zc < np.inf):
-                continue
             xc = xr[u] * zc
             yc = yr * zc
-            x = R[0, 0] * xc + R[0, 1] * yc + R[0, 2] * zc + ox
-            y = R[1, 0] * xc + R[1, 1] * yc + R[1, 2] * zc + oy
-            z = R[2, 0] * xc + R[2, 1] * yc + R[2, 2] * zc + oz
-            tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_add(
-                x, y, z, ox, oy, oz, maxr2, max_range, inv_vs, state, tkeys, tidx, ends, ends_hit, ends_count,
-                used)
-    m = state[0]
+            x = r00 * xc + r01 * yc + r02 * zc + ox
+            y = r10 * xc + r11 * yc + r12 * zc + oy
+            z = r20 * xc + r21 * yc + r22 * zc + oz
+            xs[u] = x
+            ys[u] = y
+            zs[u] = z
+            key = _point_key(x, y, z, ox, oy, oz, maxr2, inv_vs)
+            if not (zc > 0.0):
+                key = _KEY_INVALID
+            kb[u] = key
+        if 2 * (st[0] + W) >= tkeys.shape[0]:
+            tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_grow(
+                tkeys, tidx, ends, ends_hit, ends_count, used, st[0], W)
+        _bundle_scan_xyz(xs, ys, zs, kb, W, ox, oy, oz, max_range, inv_vs, tkeys, tidx, ends, ends_hit, ends_count,
+                         used, st)
+    m = st[0]
     return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
 
 
 # --- integration: ray casting into the map -----------------------------------------------------------
+# The three walkers below (cast_rays, raycast, mark_inspected) visit exactly the voxels of ``dda_voxels``
+# (same set-up, same tie-breaking: an exhausted axis gets t_max = inf, which is the "smallest t_max among
+# axes with steps left" rule), but keep the flat voxel index incrementally and look the block up only when
+# the step leaves the block.
 @njit(cache=True)
 def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hit, ends_count, origin, vs,
               inv_vs, start, min_hits, wmax_q, col_n, counters):
@@ -459,35 +564,32 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
     ox = origin[0]
     oy = origin[1]
     oz = origin[2]
-    big = np.int64(1) << 40
+    i0 = vidx(ox, inv_vs)
+    j0 = vidx(oy, inv_vs)
+    k0 = vidx(oz, inv_vs)
     for r in range(start, ends.shape[0]):
         ex = ends[r, 0]
         ey = ends[r, 1]
         ez = ends[r, 2]
         hit = ends_hit[r] == 1
-        i = vidx(ox, inv_vs)
-        j = vidx(oy, inv_vs)
-        k = vidx(oz, inv_vs)
+        i = i0
+        j = j0
+        k = k0
         sx, tmx, tdx, nx = _dda_axis(i, vidx(ex, inv_vs), ox, ex - ox, vs)
         sy, tmy, tdy, ny = _dda_axis(j, vidx(ey, inv_vs), oy, ey - oy, vs)
         sz, tmz, tdz, nz = _dda_axis(k, vidx(ez, inv_vs), oz, ez - oz, vs)
         total = nx + ny + nz
-        cbx = big
-        cby = big
-        cbz = big
-        slot = np.int64(-1)
+        mx = 0
+        my = 0
+        mz = 0
+        Tx = tmx if nx > 0 else np.inf
+        Ty = tmy if ny > 0 else np.inf
+        Tz = tmz if nz > 0 else np.inf
+        slot = alloc_slot(hkeys, hvals, blk, dlist, meta, i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
+        if slot < 0:
+            return r, ST_NEED_BLOCKS
+        v = slot * BLOCK_VOXELS + local_index(i, j, k)
         for s in range(total + 1):
-            bx = i >> BLOCK_SHIFT
-            by = j >> BLOCK_SHIFT
-            bz = k >> BLOCK_SHIFT
-            if bx != cbx or by != cby or bz != cbz:
-                slot = alloc_slot(hkeys, hvals, blk, dlist, meta, bx, by, bz)
-                if slot < 0:
-                    return r, ST_NEED_BLOCKS
-                cbx = bx
-                cby = by
-                cbz = bz
-            v = slot * BLOCK_VOXELS + local_index(i, j, k)
             if s == total and hit:
                 h = np.int64(hits[v])
                 if h < 255:
@@ -511,7 +613,7 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
                         counters[2] += 1
                     counters[3] += 1
                     _dirty_neighbourhood(hkeys, hvals, blk, dlist, meta, slot, i, j, k)
-                    _dirty_column(hkeys, hvals, blk, dlist, meta, i, j, k, col_n)
+                    blk[slot, 6] |= _COLUMN_BIT
                 break
             f = flags[v]
             if (f & FREE) == 0:
@@ -522,19 +624,40 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
                     _dirty_neighbourhood(hkeys, hvals, blk, dlist, meta, slot, i, j, k)
             if s == total:
                 break
-            ax, _bt = _dda_pick(nx, ny, nz, tmx, tmy, tmz)
-            if ax == 0:
+            moved = False
+            if Tx <= Ty and Tx <= Tz:
                 i += sx
-                tmx += tdx
+                mx += 1
                 nx -= 1
-            elif ax == 1:
+                Tx = tmx + mx * tdx if nx > 0 else np.inf
+                if (i & LOCAL_MASK) == (0 if sx > 0 else LOCAL_MASK):
+                    moved = True
+                else:
+                    v += sx * 64
+            elif Ty <= Tz:
                 j += sy
-                tmy += tdy
+                my += 1
                 ny -= 1
+                Ty = tmy + my * tdy if ny > 0 else np.inf
+                if (j & LOCAL_MASK) == (0 if sy > 0 else LOCAL_MASK):
+                    moved = True
+                else:
+                    v += sy * 8
             else:
                 k += sz
-                tmz += tdz
+                mz += 1
                 nz -= 1
+                Tz = tmz + mz * tdz if nz > 0 else np.inf
+                if (k & LOCAL_MASK) == (0 if sz > 0 else LOCAL_MASK):
+                    moved = True
+                else:
+                    v += sz
+            if moved:
+                slot = alloc_slot(hkeys, hvals, blk, dlist, meta, i >> BLOCK_SHIFT, j >> BLOCK_SHIFT,
+                                  k >> BLOCK_SHIFT)
+                if slot < 0:
+                    return r, ST_NEED_BLOCKS
+                v = slot * BLOCK_VOXELS + local_index(i, j, k)
         counters[0] += 1
         counters[1] += total + 1
     return ends.shape[0], ST_OK
@@ -623,6 +746,7 @@ def classify_voxel(hkeys, hvals, flags, nb, bx, by, bz, i, j, k, cos_floor, cos_
 @njit(cache=True)
 def classify_dirty(hkeys, hvals, blk, dlist, meta, flags, cos_floor, cos_ceiling, col_n, band_n):
     """Recompute the surface class of every voxel of the dirty blocks; clears the dirty list."""
+    _expand_dirty(hkeys, hvals, blk, dlist, meta, col_n)
     nb = np.empty(27, np.int64)
     keep = ~CLASS_MASK
     for q in range(meta[1]):
@@ -671,21 +795,155 @@ def states_at(hkeys, hvals, flags, points, inv_vs):
 
 
 @njit(cache=True, inline="always")
-def _ray_setup(ox, oy, oz, dx, dy, dz, length, vs, inv_vs):
-    ex = ox + dx * length
-    ey = oy + dy * length
-    ez = oz + dz * length
-    i = vidx(ox, inv_vs)
-    j = vidx(oy, inv_vs)
-    k = vidx(oz, inv_vs)
-    sx, tmx, tdx, nx = _dda_axis(i, vidx(ex, inv_vs), ox, ex - ox, vs)
-    sy, tmy, tdy, ny = _dda_axis(j, vidx(ey, inv_vs), oy, ey - oy, vs)
-    sz, tmz, tdz, nz = _dda_axis(k, vidx(ez, inv_vs), oz, ez - oz, vs)
-    return i, j, k, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, nx, ny, nz
+def _base_of(hkeys, hvals, i, j, k):
+    """Flat index of voxel (i, j, k), or -1 when its block is not allocated."""
+    s = get_slot(hkeys, hvals, i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
+    if s < 0:
+        return np.int64(-1)
+    return s * BLOCK_VOXELS + local_index(i, j, k)
+
+
+@njit(cache=True, inline="always")
+def _before(tm0, m, td, E, first):
+    """Is this axis' event number m (at t = tm0 + m td) before the event at time E (``first``: ties win)?"""
+    t = tm0 + m * td
+    return t < E or (t == E and first)
 
 
 @njit(cache=True)
-def raycast(hkeys, hvals, flags, origins, dirs, max_dist, vs, inv_vs):
+def _n_before(tm0, m, td, n, E, first):
+    """How many of this axis' next n events (numbers m, m+1, ...) come before the event at time E."""
+    if n <= 0:
+        return 0
+    x = (E - tm0) / td - m
+    c = 0
+    if x > 0.0:
+        c = np.int64(min(x, float(n)))
+    c = min(c + 1, n)
+    while c > 0 and not _before(tm0, m + c - 1, td, E, first):
+        c -= 1
+    while c < n and _before(tm0, m + c, td, E, first):
+        c += 1
+    return c
+
+
+@njit(cache=True, inline="always")
+def _block_base(hkeys, hvals, blk, i, j, k):
+    """(flat index of voxel (i, j, k) or -1, block can be skipped: missing or without occupied voxel)."""
+    s = get_slot(hkeys, hvals, i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
+    if s < 0:
+        return np.int64(-1), True
+    return s * BLOCK_VOXELS + local_index(i, j, k), blk[s, 3] == 0
+
+
+@njit(cache=True)
+def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, dx, dy, dz, length, vs, inv_vs):
+    """Walk a unit ray of ``length`` m from (ox, oy, oz); returns (flat index, i, j, k, entry distance m)
+    of the first occupied voxel, flat index -1 if none.
+
+    Visits the voxels of ``dda_voxels`` in order, but jumps over a block that is missing or holds no
+    occupied voxel straight to the event where the ray leaves it (exact: the jump counts each axis'
+    crossings before that event with the same t formula and tie order as the voxel walk).
+    """
+    i = vidx(ox, inv_vs)
+    j = vidx(oy, inv_vs)
+    k = vidx(oz, inv_vs)
+    ex = ox + dx * length
+    ey = oy + dy * length
+    ez = oz + dz * length
+    sx, tmx, tdx, nx = _dda_axis(i, vidx(ex, inv_vs), ox, ex - ox, vs)
+    sy, tmy, tdy, ny = _dda_axis(j, vidx(ey, inv_vs), oy, ey - oy, vs)
+    sz, tmz, tdz, nz = _dda_axis(k, vidx(ez, inv_vs), oz, ez - oz, vs)
+    mx = 0
+    my = 0
+    mz = 0
+    Tx = tmx if nx > 0 else np.inf
+    Ty = tmy if ny > 0 else np.inf
+    Tz = tmz if nz > 0 else np.inf
+    v, skip = _block_base(hkeys, hvals, blk, i, j, k)
+    bt = 0.0
+    while True:
+        if skip:
+            kx = ((LOCAL_MASK - (i & LOCAL_MASK)) if sx > 0 else (i & LOCAL_MASK)) + 1
+            ky = ((LOCAL_MASK - (j & LOCAL_MASK)) if sy > 0 else (j & LOCAL_MASK)) + 1
+            kz = ((LOCAL_MASK - (k & LOCAL_MASK)) if sz > 0 else (k & LOCAL_MASK)) + 1
+            Ex = tmx + (mx + kx - 1) * tdx if nx >= kx else np.inf
+            Ey = tmy + (my + ky - 1) * tdy if ny >= ky else np.inf
+            Ez = tmz + (mz + kz - 1) * tdz if nz >= kz else np.inf
+            if Ex <= Ey and Ex <= Ez:
+                E = Ex
+                if E == np.inf:
+                    break  # the ray ends inside this block
+                cx = kx
+                cy = _n_before(tmy, my, tdy, ny, E, False)
+                cz = _n_before(tmz, mz, tdz, nz, E, False)
+            elif Ey <= Ez:
+                E = Ey
+                cx = _n_before(tmx, mx, tdx, nx, E, True)
+                cy = ky
+                cz = _n_before(tmz, mz, tdz, nz, E, False)
+            else:
+                E = Ez
+                cx = _n_before(tmx, mx, tdx, nx, E, True)
+                cy = _n_before(tmy, my, tdy, ny, E, True)
+                cz = kz
+            i += sx * cx
+            j += sy * cy
+            k += sz * cz
+            mx += cx
+            my += cy
+            mz += cz
+            nx -= cx
+            ny -= cy
+            nz -= cz
+            Tx = tmx + mx * tdx if nx > 0 else np.inf
+            Ty = tmy + my * tdy if ny > 0 else np.inf
+            Tz = tmz + mz * tdz if nz > 0 else np.inf
+            bt = E
+            v, skip = _block_base(hkeys, hvals, blk, i, j, k)
+            continue
+        if (flags[v] & OCC) != 0:
+            return v, i, j, k, max(bt, 0.0) * length
+        if nx + ny + nz == 0:
+            break
+        moved = False
+        if Tx <= Ty and Tx <= Tz:
+            bt = Tx
+            i += sx
+            mx += 1
+            nx -= 1
+            Tx = tmx + mx * tdx if nx > 0 else np.inf
+            if (i & LOCAL_MASK) == (0 if sx > 0 else LOCAL_MASK):
+                moved = True
+            else:
+                v += sx * 64
+        elif Ty <= Tz:
+            bt = Ty
+            j += sy
+            my += 1
+            ny -= 1
+            Ty = tmy + my * tdy if ny > 0 else np.inf
+            if (j & LOCAL_MASK) == (0 if sy > 0 else LOCAL_MASK):
+                moved = True
+            else:
+                v += sy * 8
+        else:
+            bt = Tz
+            k += sz
+            mz += 1
+            nz -= 1
+            Tz = tmz + mz * tdz if nz > 0 else np.inf
+            if (k & LOCAL_MASK) == (0 if sz > 0 else LOCAL_MASK):
+                moved = True
+            else:
+                v += sz
+        if moved:
+            v, skip = _block_base(hkeys, hvals, blk, i, j, k)
+    return np.int64(-1), i, j, k, np.inf
+
+
+@njit(cache=True)
+def raycast(hkeys, hvals, blk, flags, origins, dirs, max_dist, vs, inv_vs):
     """First occupied voxel along each ray (origins (R,3) or (1,3), dirs (R,3) any length).
 
     Returns ijk (R, 3) int64, distance (R,) float64 = distance along the ray to where it enters the hit
@@ -695,60 +953,26 @@ def raycast(hkeys, hvals, flags, origins, dirs, max_dist, vs, inv_vs):
     ijk = np.full((R, 3), -1, np.int64)
     dist = np.full(R, np.inf)
     hit = np.zeros(R, np.bool_)
-    big = np.int64(1) << 40
     for r in range(R):
         q = r if origins.shape[0] > 1 else 0
-        ox = origins[q, 0]
-        oy = origins[q, 1]
-        oz = origins[q, 2]
         dx = dirs[r, 0]
         dy = dirs[r, 1]
         dz = dirs[r, 2]
+        ox = origins[q, 0]
+        oy = origins[q, 1]
+        oz = origins[q, 2]
         nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
         if not nrm > 0.0:
             continue
-        dx /= nrm
-        dy /= nrm
-        dz /= nrm
-        i, j, k, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, nx, ny, nz = _ray_setup(
-            ox, oy, oz, dx, dy, dz, max_dist, vs, inv_vs)
-        total = nx + ny + nz
-        cbx = big
-        cby = big
-        cbz = big
-        slot = np.int64(-1)
-        bt = 0.0
-        for s in range(total + 1):
-            bx = i >> BLOCK_SHIFT
-            by = j >> BLOCK_SHIFT
-            bz = k >> BLOCK_SHIFT
-            if bx != cbx or by != cby or bz != cbz:
-                slot = get_slot(hkeys, hvals, bx, by, bz)
-                cbx = bx
-                cby = by
-                cbz = bz
-            if slot >= 0 and (flags[slot * BLOCK_VOXELS + local_index(i, j, k)] & OCC) != 0:
-                ijk[r, 0] = i
-                ijk[r, 1] = j
-                ijk[r, 2] = k
-                dist[r] = max(bt, 0.0) * max_dist
-                hit[r] = True
-                break
-            if s == total:
-                break
-            ax, bt = _dda_pick(nx, ny, nz, tmx, tmy, tmz)
-            if ax == 0:
-                i += sx
-                tmx += tdx
-                nx -= 1
-            elif ax == 1:
-                j += sy
-                tmy += tdy
-                ny -= 1
-            else:
-                k += sz
-                tmz += tdz
-                nz -= 1
+        inv = 1.0 / nrm
+        v, i, j, k, d = _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, dx * inv, dy * inv, dz * inv,
+                                        max_dist, vs, inv_vs)
+        if v >= 0:
+            ijk[r, 0] = i
+            ijk[r, 1] = j
+            ijk[r, 2] = k
+            dist[r] = d
+            hit[r] = True
     return ijk, dist, hit
 
 
@@ -769,7 +993,7 @@ def _set_find_insert(skeys, sused, nused, key):
 
 
 @njit(cache=True)
-def mark_inspected(hkeys, hvals, flags, min_mm, cam, nviews, origins, dirs, cam_idx, max_dist, d_sensed,
+def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs, cam_idx, max_dist, d_sensed,
                    count_only, vs, inv_vs, skeys, sused):
     """Gain (paper Eq. 5-6) of inspection rays, and optionally record the sensing in the map.
 
@@ -783,84 +1007,49 @@ def mark_inspected(hkeys, hvals, flags, min_mm, cam, nviews, origins, dirs, cam_
     """
     d_sensed_mm = np.int64(d_sensed * 1000.0 + 0.5)
     length = max_dist
-    if count_only and d_sensed + vs < max_dist:
-        length = d_sensed + vs  # hits farther than d_sensed give no gain: stop early
+    if count_only and d_sensed + 0.001 < max_dist:
+        # a voxel entered at d <= d_sensed (mm-rounded) is visited by a walk to d_sensed + 1 mm: stop there
+        length = d_sensed + 0.001
     R = dirs.shape[0]
-    big = np.int64(1) << 40
     gain = 0
     nused = 0
     for r in range(R):
         q = r if origins.shape[0] > 1 else 0
-        ox = origins[q, 0]
-        oy = origins[q, 1]
-        oz = origins[q, 2]
         c = cam_idx[r if cam_idx.shape[0] > 1 else 0]
         dx = dirs[r, 0]
         dy = dirs[r, 1]
         dz = dirs[r, 2]
+        ox = origins[q, 0]
+        oy = origins[q, 1]
+        oz = origins[q, 2]
         nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
         if not nrm > 0.0:
             continue
-        dx /= nrm
-        dy /= nrm
-        dz /= nrm
-        i, j, k, sx, sy, sz, tmx, tmy, tmz, tdx, tdy, tdz, nx, ny, nz = _ray_setup(
-            ox, oy, oz, dx, dy, dz, length, vs, inv_vs)
-        total = nx + ny + nz
-        cbx = big
-        cby = big
-        cbz = big
-        base = np.int64(-1)
-        bt = 0.0
-        for s in range(total + 1):
-            bx = i >> BLOCK_SHIFT
-            by = j >> BLOCK_SHIFT
-            bz = k >> BLOCK_SHIFT
-            if bx != cbx or by != cby or bz != cbz:
-                base = get_slot(hkeys, hvals, bx, by, bz) * BLOCK_VOXELS
-                cbx = bx
-                cby = by
-                cbz = bz
-            if base >= 0:
-                v = base + local_index(i, j, k)
-                f = flags[v]
-                if (f & OCC) != 0:
-                    d_mm = np.int64(max(bt, 0.0) * length * 1000.0 + 0.5)
-                    if d_mm <= d_sensed_mm or not count_only:
-                        if count_only:
-                            if ((f & CLASS_MASK) >> CLASS_SHIFT) != CLS_FLOOR and min_mm[v] > d_sensed_mm:
-                                new, nused = _set_find_insert(skeys, sused, nused, v)
-                                if new:
-                                    gain += 1
-                        else:
-                            if (d_mm <= d_sensed_mm and ((f & CLASS_MASK) >> CLASS_SHIFT) != CLS_FLOOR
-                                    and min_mm[v] > d_sensed_mm):
-                                gain += 1
-                            new, nused = _set_find_insert(skeys, sused, nused, v)
-                            if new and nviews[v] < 255:
-                                nviews[v] += 1
-                            dm = min(d_mm, MIN_MM_NEVER - 1)
-                            if dm < min_mm[v] or (dm == min_mm[v] and c < cam[v]):
-                                min_mm[v] = dm
-                                cam[v] = c
-                            if d_mm <= d_sensed_mm:
-                                flags[v] = f | INSPECTED
-                    break
-            if s == total:
-                break
-            ax, bt = _dda_pick(nx, ny, nz, tmx, tmy, tmz)
-            if ax == 0:
-                i += sx
-                tmx += tdx
-                nx -= 1
-            elif ax == 1:
-                j += sy
-                tmy += tdy
-                ny -= 1
-            else:
-                k += sz
-                tmz += tdz
-                nz -= 1
+        inv = 1.0 / nrm
+        v, _i, _j, _k, d = _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, dx * inv, dy * inv, dz * inv,
+                                           length, vs, inv_vs)
+        if v < 0:
+            continue
+        f = flags[v]
+        d_mm = np.int64(d * 1000.0 + 0.5)
+        not_floor = ((f & CLASS_MASK) >> CLASS_SHIFT) != CLS_FLOOR
+        if count_only:
+            if d_mm <= d_sensed_mm and not_floor and min_mm[v] > d_sensed_mm:
+                new, nused = _set_find_insert(skeys, sused, nused, v)
+                if new:
+                    gain += 1
+        else:
+            if d_mm <= d_sensed_mm and not_floor and min_mm[v] > d_sensed_mm:
+                gain += 1
+            new, nused = _set_find_insert(skeys, sused, nused, v)
+            if new and nviews[v] < 255:
+                nviews[v] += 1
+            dm = min(d_mm, MIN_MM_NEVER - 1)
+            if dm < min_mm[v] or (dm == min_mm[v] and c < cam[v]):
+                min_mm[v] = dm
+                cam[v] = c
+            if d_mm <= d_sensed_mm:
+                flags[v] = f | INSPECTED
     for u in range(nused):
         skeys[sused[u]] = EMPTY
     return gain

@@ -135,7 +135,7 @@ class VoxelMap:
     # --- storage ---------------------------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
         nv = cap * K.BLOCK_VOXELS
-        self.blk = np.zeros((cap, 6), np.int32)
+        self.blk = np.zeros((cap, 7), np.int32)
         self.dlist = np.zeros(cap, np.int32)
         self.flags = np.zeros(nv, np.uint8)
         self.hits = np.zeros(nv, np.uint8)
@@ -352,7 +352,8 @@ def raycast(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_dist: flo
     """
     O, D = _rays(origins, dirs, "raycast")
     md = _positive(max_dist, "raycast: max_dist")
-    ijk, dist, hit = K.raycast(vmap.hkeys, vmap.hvals, vmap.flags, O, D, md, vmap.voxel_size_m, vmap.inv_voxel)
+    ijk, dist, hit = K.raycast(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, O, D, md, vmap.voxel_size_m,
+                               vmap.inv_voxel)
     return RaycastResult(ijk, dist, hit)
 
 
@@ -364,7 +365,7 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     ----------
     origins : (3,) or (R, 3) ray origins (camera centres), world frame, m.
     dirs : (R, 3) ray directions (any length; the caller discretises each camera's FOV).
-    max_dist : ray length (m). With ``count_only`` rays stop at d_sensed + one voxel (no gain beyond).
+    max_dist : ray length (m). With ``count_only`` rays stop at d_sensed + 1 mm (no gain beyond).
     d_sensed : desired sensing distance (m; paper: 1.5 / 2.5 / 3.5 m).
     camera_idx : int or (R,) ints in [0, 254], the camera of each ray (stored with the min distance).
     count_only : evaluate without modifying the map (planner candidates).
@@ -382,7 +383,7 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
         raise BadInput("mark_inspected: camera_idx must be one int or one per ray, each in [0, 254]")
     vmap.refresh_classes()
     sk, su = vmap._scratch(D.shape[0])
-    return int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews, O, D,
+    return int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews, O, D,
                                 np.ascontiguousarray(c), md, ds, bool(count_only), vmap.voxel_size_m,
                                 vmap.inv_voxel, sk, su))
 
