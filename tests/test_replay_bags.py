@@ -90,6 +90,34 @@ def test_ros2_db3_reads_like_the_mcap(mcap_flight):
     assert open_log(bag / "db3bag.db3").kind == "rosbag2"  # the .db3 file itself opens its folder
 
 
+def test_ros2_mcap_bag_folder_reads_like_the_mcap(mcap_flight):
+    """A rosbag2 folder with MCAP storage (metadata.yaml + .mcap) written by rosbags."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    d, p, want = mcap_flight
+    bag = d / "mcapbag"
+    with AnyReader([p]) as r, Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = {c.id: w.add_connection(c.topic, c.msgtype, typestore=C.typestore()) for c in r.connections}
+        for c, t, raw in r.messages():
+            w.write(conns[c.id], t, raw)
+    log = open_log(bag)
+    assert log.kind == "rosbag2"
+    got = list(log.messages())
+    assert [t for t, _ in got] == [t for t, _ in want]
+    for (_, a), (_, b) in zip(got, want, strict=True):
+        _same(a, b)
+
+
+def test_empty_log(tmp_path):
+    p = tmp_path / "empty.mcap"
+    with FlightLogWriter(p, {"preset": "none"}):
+        pass
+    log = open_log(p)
+    assert log.topics() == [] and log.duration_s == 0.0 and list(log.messages()) == []
+    assert log.start_ns is None and log.metadata()["tunnelreport"]["preset"] == "none"
+
+
 def _ros1_bag(path, msgs: list[m.Message]) -> None:
     """Write ``msgs`` as a ROS 1 bag with Noetic types (Header.seq, upper-case CameraInfo fields, tf/tfMessage)."""
     from rosbags.rosbag1 import Writer

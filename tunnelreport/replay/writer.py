@@ -89,9 +89,13 @@ class FlightLogWriter:
         self._window = int(reorder_window_ns)
         self._stack = contextlib.ExitStack()
         tmp = self._stack.enter_context(atomic_path(self.path))
-        self._f = self._stack.enter_context(open(tmp, "wb"))  # noqa: SIM115 - closed by the ExitStack
-        self._mcap = McapChunkWriter(self._f, compression=compression, chunk_size=chunk_size,
-                                     zstd_level=zstd_level)
+        try:
+            self._f = self._stack.enter_context(open(tmp, "wb"))  # noqa: SIM115 - closed by the ExitStack
+            self._mcap = McapChunkWriter(self._f, compression=compression, chunk_size=chunk_size,
+                                         zstd_level=zstd_level)
+        except BaseException as e:
+            self._stack.__exit__(type(e), e, e.__traceback__)  # removes the temporary file
+            raise
         self._ts = C.typestore()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str]] = {}
