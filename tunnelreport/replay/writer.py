@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,11 +75,13 @@ class FlightLogWriter:
     compress_images : encode images given as pixels as CompressedImage (JPEG for mono8/rgb8/bgr8, PNG
         for mono16) on ``/cameras/<name>/image_raw/compressed``; else raw sensor_msgs/Image.
     jpeg_quality : OpenCV JPEG quality (0-100).
+    zstd_level : zstd level; 1 gives the same file size as 3 on flight logs (odometry 10.1 MB both,
+        image log 188.8 vs 188.7 MB) at ~10 % less CPU (benchmarks/mcap_write.py).
     """
 
     def __init__(self, path: str | Path, metadata: dict[str, str] | None = None, compression: str = "zstd",
                  *, chunk_size: int = 1 << 20, reorder_window_ns: int = 2 * _NS, compress_images: bool = True,
-                 jpeg_quality: int = 90, zstd_level: int = 3) -> None:
+                 jpeg_quality: int = 90, zstd_level: int = 1) -> None:
         from tunnelreport import __version__
         from tunnelreport.atomic import atomic_path
 
@@ -89,6 +92,7 @@ class FlightLogWriter:
         self._window = int(reorder_window_ns)
         self._stack = contextlib.ExitStack()
         tmp = self._stack.enter_context(atomic_path(self.path))
+        self._tmp = tmp
         try:
             self._f = self._stack.enter_context(open(tmp, "wb"))  # noqa: SIM115 - closed by the ExitStack
             self._mcap = McapChunkWriter(self._f, compression=compression, chunk_size=chunk_size,
@@ -129,6 +133,10 @@ class FlightLogWriter:
         try:
             self._emit(None)
             self._mcap.finish()
+            # mkstemp creates 0600 files; a log is an ordinary output file (0666 minus the umask)
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(self._tmp, 0o666 & ~umask)
         except BaseException as e:
             self.abort(type(e), e, e.__traceback__)
             raise
