@@ -31,7 +31,7 @@ from tunnelreport.replay.mcapio import MESSAGE_RECORD_PREFIX, McapChunkWriter, f
 _NS = 1_000_000_000
 # once a log is this large, merges use the numba kernel (2.4M rows/s measured, vs 0.36M rows/s for
 # numpy's byte-index scatter); smaller logs never pay numba's load time
-_NUMBA_MIN_BYTES = 16 << 20
+_NUMBA_MIN_BYTES = 2 << 20
 
 
 @dataclass
