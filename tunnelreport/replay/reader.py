@@ -835,28 +835,24 @@ class FlightLog:
         hi = 2**63 if end_ns is None else int(end_ns)
         raw_iter = src.iter_raw(want, start_ns, end_ns, lambda off, what: damage.append((off, what)))
 
-        def out(item) -> Iterator[tuple[int, m.Message]]:
-            t, _, cid, raw = item
-            kind, dec = decoder(cid)
+        def decode(t: int, cid: int, raw: bytes) -> list[m.Message]:
+            kind, dec = decoders.get(cid) or decoder(cid)
             if kind == "unknown":
                 stats.unknown += 1
                 stats.unknown_types[dec] = stats.unknown_types.get(dec, 0) + 1
-                return
+                return []
             try:
-                msgs = dec(raw)
+                return dec(raw)
             except _Skip as s:
                 if s.kind == "nonfinite":
                     stats.nonfinite += 1
-                return
             except Exception as e:  # noqa: BLE001 - one bad message must not end a long replay
                 stats.decode_errors += 1
                 if stats.decode_errors <= 5:
                     stats.warnings.append(f"{self.path}: cannot decode a message at {t} ns: {e}")
-                return
-            for msg in msgs:
-                stats.messages += 1
-                yield t, msg
+            return []
 
+        push, pop = heapq.heappush, heapq.heappop
         for t, cid, raw in raw_iter:
             if not lo <= t < hi:
                 continue
@@ -867,17 +863,21 @@ class FlightLog:
             if t < last_out:
                 stats.late_dropped += 1
                 continue
-            heapq.heappush(heap, (t, n, cid, bytes(raw)))
+            push(heap, (t, n, cid, bytes(raw)))
             n += 1
-            while heap and heap[0][0] <= max_seen - W:
-                item = heapq.heappop(heap)
-                last_out = item[0]
-                last_good = last_out
-                yield from out(item)
+            edge = max_seen - W
+            while heap and heap[0][0] <= edge:
+                t_out, _, c_out, r_out = pop(heap)
+                last_out = last_good = t_out
+                for msg in decode(t_out, c_out, r_out):
+                    stats.messages += 1
+                    yield t_out, msg
         while heap:
-            item = heapq.heappop(heap)
-            last_good = item[0]
-            yield from out(item)
+            t_out, _, c_out, r_out = pop(heap)
+            last_good = t_out
+            for msg in decode(t_out, c_out, r_out):
+                stats.messages += 1
+                yield t_out, msg
         if damage:
             off, what = damage[0]
             _damage(self.path, off, last_good, what, self.allow_partial, stats)
