@@ -525,7 +525,7 @@ def to_arrays(vmap: VoxelMap, observed_only: bool = True) -> dict[str, np.ndarra
         "inspected": (f & K.INSPECTED) != 0,
         "min_dist_mm": mm.copy(),
         "min_dist_m": np.where(mm == K.MIN_MM_NEVER, np.nan, mm / 1000.0).astype(np.float32),
-        "camera_idx": np.where(cam == K.CAM_NONE, -1, cam).astype(np.int16),
+        "camera_idx": np.where(cam == K.CAM_NONE, -1, cam.astype(np.int16)).astype(np.int16),
         "n_views": vmap.nviews[keep].copy(),
         "surface_class": ((f & K.CLASS_MASK) >> K.CLASS_SHIFT).astype(np.uint8),
     }

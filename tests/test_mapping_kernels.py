@@ -1,0 +1,204 @@
+"""Every numba kernel of tunnelreport.mapping against its plain-Python twin (mapping/reference.py).
+
+Inputs are drawn by hypothesis (seeds for numpy generators, plus coordinates on voxel boundaries); the
+comparison demands bit-for-bit equality of everything the map exposes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tunnelreport import mapping as M
+from tunnelreport.mapping import kernels as K
+from tunnelreport.mapping import reference as ref
+
+SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+VOXELS = st.sampled_from([0.2, 0.35])
+# coordinates on voxel boundaries (and just off them) are where a DDA goes wrong
+coord = st.one_of(st.floats(-3.0, 3.0, allow_nan=False), st.integers(-15, 15).map(lambda q: q * 0.2),
+                  st.integers(-15, 15).map(lambda q: q * 0.2 + 1e-12))
+
+
+def _points_cloud(rng: np.random.Generator, origin: np.ndarray, n: int, max_range: float) -> np.ndarray:
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = rng.uniform(0.05, max_range * 1.4, size=(n, 1))
+    pts = origin + d * r
+    # structured returns: a few repeated points, a small planar patch, non-finite rows
+    pts[: n // 10] = pts[0]
+    pts[n // 10: n // 5, 0] = origin[0] + 1.3
+    if n > 20:
+        pts[-3] = np.nan
+        pts[-2, 1] = np.inf
+    return pts
+
+
+@SETTINGS
+@given(o=st.tuples(coord, coord, coord), e=st.tuples(coord, coord, coord), vs=VOXELS)
+def test_dda_matches_reference_and_is_6_connected(o, e, vs):
+    o, e = np.array(o), np.array(e)
+    inv = 1.0 / vs
+    vox, tt = K.dda_voxels(o, e, vs, inv)
+    rv, rt = ref.dda_voxels_ref(o, e, vs, inv)
+    assert [tuple(v) for v in vox] == rv
+    assert np.array_equal(tt, np.array(rt))
+    assert tuple(vox[0]) == tuple(math.floor(c * inv) for c in o)
+    assert tuple(vox[-1]) == tuple(math.floor(c * inv) for c in e)
+    steps = np.abs(np.diff(vox, axis=0)).sum(axis=1)
+    assert np.all(steps == 1)
+    assert np.all(np.diff(tt) >= -1e-12)
+
+
+def test_dda_unit_properties():
+    """nvblox test_ray_caster: a ray from 0 to 5 visits 6 voxels on the axis; zero length visits 1."""
+    vox, _ = K.dda_voxels(np.array([0.01, 0.01, 0.01]), np.array([5.01, 0.01, 0.01]), 1.0, 1.0)
+    assert vox.shape == (6, 3) and np.all(vox[:, 1:] == 0) and list(vox[:, 0]) == [0, 1, 2, 3, 4, 5]
+    vox, _ = K.dda_voxels(np.array([0.3, 0.3, 0.3]), np.array([0.3, 0.3, 0.3]), 0.2, 5.0)
+    assert vox.shape == (1, 3)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), vs=VOXELS, n=st.integers(1, 400))
+def test_bundle_points_matches_reference(seed, vs, n):
+    rng = np.random.default_rng(seed)
+    o = rng.uniform(-2, 2, 3)
+    pts = _points_cloud(rng, o, n, 3.0)
+    for p in (pts, pts.astype(np.float32)):
+        e, h, c = K.bundle_points(p, o, 3.0, 1.0 / vs)
+        re_, rh, rc = ref.bundle_ref(p, o, 3.0, 1.0 / vs)
+        assert np.array_equal(e, re_) and np.array_equal(h, rh) and np.array_equal(c, rc)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_bundle_depth_matches_reference_of_backprojection(seed):
+    rng = np.random.default_rng(seed)
+    H, W = 12, 16
+    depth = rng.uniform(0.3, 5.0, (H, W)).astype(np.float32)
+    depth[rng.random((H, W)) < 0.2] = 0.0
+    depth[0, 0] = np.nan
+    depth[:, 5] = depth[:, 4]  # runs
+    fx, fy, cx, cy = 12.0, 11.0, 7.3, 5.9
+    ang = rng.uniform(-math.pi, math.pi)
+    R = np.array([[math.cos(ang), 0, math.sin(ang)], [0, 1, 0], [-math.sin(ang), 0, math.cos(ang)]])
+    t = rng.uniform(-1, 1, 3)
+    e, h, c = K.bundle_depth(depth, 1.0, fx, fy, cx, cy, R, t, 4.0, 5.0)
+    # back-project with the kernel's expression order
+    pts = []
+    for v in range(H):
+        for u in range(W):
+            zc = float(depth[v, u])
+            if not zc > 0.0:
+                continue
+            xc = ((u - cx) / fx) * zc
+            yc = ((v - cy) / fy) * zc
+            pts.append([R[0, 0] * xc + R[0, 1] * yc + R[0, 2] * zc + t[0],
+                        R[1, 0] * xc + R[1, 1] * yc + R[1, 2] * zc + t[1],
+                        R[2, 0] * xc + R[2, 1] * yc + R[2, 2] * zc + t[2]])
+    re_, rh, rc = ref.bundle_ref(np.array(pts), t, 4.0, 5.0)
+    assert np.array_equal(e, re_) and np.array_equal(h, rh) and np.array_equal(c, rc)
+
+
+def _build_pair(seed: int, vs: float, min_hits: int, frames: int, initial_blocks: int = 1):
+    rng = np.random.default_rng(seed)
+    # initial_blocks=1 forces many pool growths: every resume path of cast_rays runs
+    vmap = M.VoxelMap(M.MapParams(voxel_size_m=vs, min_hits=min_hits, initial_blocks=initial_blocks))
+    rmap = ref.ReferenceMap(voxel_size_m=vs, min_hits=min_hits)
+    for _ in range(frames):
+        o = rng.uniform(-1.5, 1.5, 3)
+        pts = _points_cloud(rng, o, int(rng.integers(5, 250)), 3.0)
+        M.integrate_cloud(vmap, pts, o, 3.0)
+        rmap.integrate(pts, o, 3.0)
+    return rng, vmap, rmap
+
+
+def _assert_same(vmap: M.VoxelMap, rmap: ref.ReferenceMap) -> None:
+    a, b = M.to_arrays(vmap), rmap.to_arrays()
+    for k in b:
+        assert np.array_equal(a[k], b[k]), k
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), vs=VOXELS, min_hits=st.sampled_from([1, 2]), frames=st.integers(1, 4))
+def test_integration_and_classification_match_reference(seed, vs, min_hits, frames):
+    _rng, vmap, rmap = _build_pair(seed, vs, min_hits, frames)
+    _assert_same(vmap, rmap)
+    # block bookkeeping agrees with the voxels
+    n = vmap.n_blocks
+    f = vmap.flags[: n * K.BLOCK_VOXELS].reshape(n, K.BLOCK_VOXELS)
+    assert np.array_equal(vmap.blk[:n, 3], ((f & K.OCC) != 0).sum(axis=1))
+    assert np.array_equal(vmap.blk[:n, 4], ((f & 3) != 0).sum(axis=1))
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), vs=VOXELS, frames=st.integers(1, 3))
+def test_states_and_raycast_match_reference(seed, vs, frames):
+    rng, vmap, rmap = _build_pair(seed, vs, 1, frames)
+    q = rng.uniform(-4, 4, (200, 3))
+    exp = np.array([rmap.state(tuple(math.floor(c * (1.0 / vs)) for c in p)) for p in q])
+    assert np.array_equal(M.states_at(vmap, q), exp)
+    O = rng.uniform(-1.5, 1.5, (150, 3))
+    D = rng.normal(size=(150, 3))
+    D[:10, 1:] = 0.0  # axis-aligned rays
+    D[10] = 0.0  # zero direction: no hit
+    for origins in (O, O[:1]):
+        res = M.raycast(vmap, origins, D, 4.0)
+        for r in range(D.shape[0]):
+            got = rmap.first_occupied(origins[r if len(origins) > 1 else 0], D[r], 4.0)
+            if got is None:
+                assert not res.hit[r]
+            else:
+                assert res.hit[r] and tuple(res.ijk[r]) == got[0] and res.distance_m[r] == got[1]
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), vs=VOXELS, d_sensed=st.sampled_from([1.5, 2.5, 3.5]))
+def test_mark_inspected_matches_reference(seed, vs, d_sensed):
+    rng, vmap, rmap = _build_pair(seed, vs, 1, 3)
+    for call in range(3):
+        o = rng.uniform(-1.5, 1.5, 3)
+        D = rng.normal(size=(120, 3))
+        cam = rng.integers(0, 4, 120) if call % 2 else np.array([call])
+        g1 = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam, count_only=True)
+        assert g1 == rmap.mark_inspected(o, D, 5.0, d_sensed, cam, count_only=True)
+        g2 = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam)
+        assert g2 == rmap.mark_inspected(o, D, 5.0, d_sensed, cam)
+        assert g1 == g2  # count_only predicts the update
+        _assert_same(vmap, rmap)
+    assert np.all(vmap._skeys == K.EMPTY)  # scratch left clean
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), unknown=st.sampled_from(list(M.UnknownPolicy)),
+       radius=st.sampled_from([0.0, 0.3, 1.0]))
+def test_segments_free_matches_brute_force(seed, unknown, radius):
+    rng, vmap, rmap = _build_pair(seed, 0.2, 1, 3)
+    A = rng.uniform(-2, 2, (25, 3))
+    B = A + rng.normal(size=(25, 3)) * rng.uniform(0, 2, (25, 1))
+    B[0] = A[0]
+    got = M.segments_free(vmap, A, B, radius, unknown)
+    exp = [rmap.segment_free(A[s], B[s], radius, unknown.value) for s in range(25)]
+    assert list(got) == exp
+
+
+def test_hash_table_survives_growth_and_negative_coordinates():
+    """Voxblox test_tsdf_map: index look-ups across block boundaries and negative coordinates."""
+    vmap = M.VoxelMap(M.MapParams(initial_blocks=1))
+    keys = {}
+    rng = np.random.default_rng(5)
+    for b in rng.integers(-300, 300, (3000, 3)):
+        s = K.alloc_slot(vmap.hkeys, vmap.hvals, vmap.blk, vmap.dlist, vmap.meta, *map(int, b))
+        if s == -2:
+            vmap._grow()
+            s = K.alloc_slot(vmap.hkeys, vmap.hvals, vmap.blk, vmap.dlist, vmap.meta, *map(int, b))
+        keys.setdefault(tuple(b), s)
+        assert keys[tuple(b)] == s
+    for b, s in keys.items():
+        assert K.get_slot(vmap.hkeys, vmap.hvals, *b) == s
+    assert K.get_slot(vmap.hkeys, vmap.hvals, 999, 999, 999) == -1
+    # voxel -1 is in block -1, voxel -8 too, voxel -9 in block -2
+    assert ((-1) >> K.BLOCK_SHIFT, (-8) >> K.BLOCK_SHIFT, (-9) >> K.BLOCK_SHIFT) == (-1, -1, -2)
