@@ -8,6 +8,8 @@ import zlib
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tunnelreport import messages as m
 from tunnelreport.errors import BadInput, LogError
@@ -230,3 +232,61 @@ def test_missing_and_unrecognised_files(tmp_path):
     (tmp_path / "e.mcap").write_bytes(b"")
     with pytest.raises(LogError, match="empty"):
         open_log(tmp_path / "e.mcap")
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(0, 6), st.booleans(), st.booleans())
+def test_pointcloud_any_layout(seed, n_extra, big_endian, f64):
+    """x/y/z found by name at any offsets, any point_step, row padding, either endianness and float width."""
+    from types import SimpleNamespace
+
+    from tunnelreport.replay.reader import pointcloud_xyz
+
+    rng = np.random.default_rng(seed)
+    h, w = int(rng.integers(1, 4)), int(rng.integers(0, 6))
+    size = 8 if f64 else 4
+    names = ["x", "y", "z"] + [f"e{i}" for i in range(n_extra)]
+    rng.shuffle(names)
+    offs = {nm: i * size for i, nm in enumerate(names)}
+    step = len(names) * size + int(rng.integers(0, 5))
+    row_step = w * step + int(rng.integers(0, 7))
+    pts = rng.normal(size=(h * w, 3))
+    buf = np.zeros((h, row_step), np.uint8)
+    dt = (">" if big_endian else "<") + ("f8" if f64 else "f4")
+    for r in range(h):
+        for c in range(w):
+            for k, nm in enumerate("xyz"):
+                o = c * step + offs[nm]
+                buf[r, o:o + size] = np.frombuffer(np.array(pts[r * w + c, k], dtype=dt).tobytes(), np.uint8)
+    fields = [SimpleNamespace(name=nm, offset=offs[nm], datatype=8 if f64 else 7, count=1) for nm in names]
+    got = pointcloud_xyz(h, w, step, row_step, fields, big_endian, buf.tobytes())
+    assert got.dtype == np.float32 and got.shape == (h * w, 3)
+    assert np.array_equal(got, pts.astype(dt).astype(np.float32))
+
+
+def test_pointcloud_rejects_short_data_and_drops_nan():
+    from types import SimpleNamespace
+
+    from tunnelreport.replay.reader import pointcloud_xyz
+
+    f = [SimpleNamespace(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("xyz")]
+    with pytest.raises(ValueError, match="only 12 bytes"):
+        pointcloud_xyz(1, 2, 12, 24, f, False, bytes(12))
+    with pytest.raises(ValueError, match="limit"):
+        pointcloud_xyz(100_000, 100_000, 12, 1_200_000, f, False, bytes(12))
+    data = np.array([[1, 2, 3], [np.nan, 0, 0]], "<f4").tobytes()
+    assert pointcloud_xyz(1, 2, 12, 24, f, False, data).tolist() == [[1, 2, 3]]
+
+
+def test_raw_image_row_padding_and_big_endian():
+    from tunnelreport.replay.reader import image_pixels
+
+    px = np.arange(12, dtype=np.uint16).reshape(3, 4) * 1000
+    rows = np.zeros((3, 10), np.uint8)  # step 10 = 8 bytes of pixels + 2 padding
+    rows[:, :8] = px.astype(">u2").view(np.uint8).reshape(3, 8)
+    got, enc = image_pixels(3, 4, "16UC1", 1, 10, rows.tobytes())
+    assert enc == "mono16" and np.array_equal(got, px) and got.dtype == np.uint16
+    with pytest.raises(ValueError, match="only"):
+        image_pixels(3, 4, "mono16", 0, 8, bytes(20))
+    with pytest.raises(ValueError, match="unsupported image encoding"):
+        image_pixels(1, 1, "yuv422", 0, 2, bytes(2))
