@@ -33,15 +33,15 @@ def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     kind = rng.choice(["asphalt", "concrete", "smooth"], p=[0.45, 0.4, 0.15])
     base = rng.uniform(60, 200)
     img = np.full((h, w), base, np.float32)
-    for sigma, amp in ((0.6, rng.uniform(2, 10)), (1.2, rng.uniform(2, 10)), (3.0, rng.uniform(0, 6)),
-                       (10.0, rng.uniform(0, 8)), (30.0, rng.uniform(0, 12))):
+    for sigma, amp in ((0.0, rng.uniform(1, 6)), (0.6, rng.uniform(3, 14)), (1.2, rng.uniform(2, 10)),
+                       (3.0, rng.uniform(0, 6)), (10.0, rng.uniform(0, 8)), (30.0, rng.uniform(0, 12))):
         img += amp * _noise(rng, h, w, sigma)
     area = h * w
     if kind == "asphalt":
-        n_grains = int(area * rng.uniform(0.01, 0.05))
+        n_grains = int(area * rng.uniform(0.03, 0.12))
         bright = rng.uniform(0.3, 0.7)
     elif kind == "concrete":
-        n_grains = int(area * rng.uniform(0.002, 0.015))
+        n_grains = int(area * rng.uniform(0.005, 0.04))
         bright = rng.uniform(0.2, 0.6)
     else:
         n_grains = int(area * rng.uniform(0.0, 0.003))
@@ -149,7 +149,17 @@ def _random_walk(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
             theta += rng.normal(0, 0.8)
         x = x + step * np.array([np.cos(theta), np.sin(theta)])
         pts.append(x.copy())
-    return np.asarray(pts)
+    pts = np.asarray(pts)
+    # Fine-scale jaggedness of real cracks (grain-boundary paths): a perpendicular jitter of a few
+    # tenths of a pixel to a pixel, correlated over a few steps.
+    if len(pts) > 3:
+        tang = np.gradient(pts, axis=0)
+        tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-6)
+        normal = np.stack([-tang[:, 1], tang[:, 0]], 1)
+        jit = cv2.GaussianBlur(rng.standard_normal((len(pts), 1)).astype(np.float32), (1, 0), sigmaX=0.1,
+                               sigmaY=rng.uniform(0.7, 2.0))[:, 0]
+        pts = pts + normal * (jit * rng.uniform(0.3, 1.5))[:, None]
+    return pts
 
 
 def _crack(rng: np.random.Generator, h: int, w: int, darkness: np.ndarray, mask: np.ndarray,
@@ -212,25 +222,36 @@ def sample(rng: np.random.Generator, h: int = 128, w: int = 128) -> tuple[np.nda
     if n_cracks:
         dark = cv2.resize(darkness, (w, h), interpolation=cv2.INTER_AREA)
         dark = cv2.GaussianBlur(dark, (0, 0), rng.uniform(0.3, 0.9))
-        depth = rng.uniform(0.35, 0.8) * img.mean() if rng.random() < 0.9 else rng.uniform(15, 30)
+        # Contrast against the texture, not absolute: a labelled crack must stand out of the grain as
+        # it does for an annotator (3-9 x the fine-texture RMS), thin ones included.
+        tex = float(np.std(img - cv2.GaussianBlur(img, (0, 0), 3.0)))
+        depth = min(rng.uniform(3.0, 9.0) * max(tex, 2.0), 0.85 * float(img.mean()))
+        on = dark[mask > 0]
+        peak = float(np.percentile(on, 90)) if on.size else 1.0
+        dark = np.clip(dark / max(peak, 0.2), 0, 1)
         # Cracks are shadowed voids: darken multiplicatively, plus a faint bright lip sometimes.
-        img = img - depth * np.clip(dark, 0, 1) * (img / max(img.mean(), 1.0))
+        img = img - depth * dark * (img / max(img.mean(), 1.0))
         if rng.random() < 0.3:
             lip = cv2.GaussianBlur(dark, (0, 0), 2.0) - dark
             img += rng.uniform(0, 20) * np.clip(lip, 0, 1)
     # Lighting: a smooth multiplicative field and sometimes a hard shadow edge.
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    g = 1 + rng.uniform(-0.4, 0.4) * (xx / w - 0.5) + rng.uniform(-0.4, 0.4) * (yy / h - 0.5)
-    g *= 1 + 0.25 * _noise(rng, h, w, rng.uniform(20, 60))
+    g = 1 + rng.uniform(-0.3, 0.3) * (xx / w - 0.5) + rng.uniform(-0.3, 0.3) * (yy / h - 0.5)
+    g *= 1 + 0.12 * _noise(rng, h, w, rng.uniform(20, 60))
     if rng.random() < 0.15:
         a = rng.uniform(0, np.pi)
         edge = (np.cos(a) * (xx - w / 2) + np.sin(a) * (yy - h / 2) + rng.uniform(-w / 3, w / 3))
         g *= 1 - rng.uniform(0.2, 0.5) * cv2.GaussianBlur((edge > 0).astype(np.float32), (0, 0), rng.uniform(1, 6))
-    img *= np.clip(g, 0.2, 2.0)
+    img *= np.clip(g, 0.3, 1.7)
     if rng.random() < 0.4:
         img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.0))
     img += rng.normal(0, rng.uniform(0.5, 5), img.shape).astype(np.float32)
-    gamma = rng.uniform(0.7, 1.4)
+    # Keep the exposure inside the sensor's range: a clipped crack is an invisible but labelled one.
+    hi = np.percentile(img, 99.5)
+    if hi > 245:
+        img *= 245 / hi
+    img = np.maximum(img, 0)
+    gamma = rng.uniform(0.8, 1.25)
     img = 255.0 * (np.clip(img, 0, 255) / 255.0) ** gamma
     out = np.clip(img, 0, 255).astype(np.uint8)
     if rng.random() < 0.6:  # JPEG artefacts like the camera's

@@ -47,7 +47,7 @@ def block(cin: int, cout: int) -> nn.Sequential:
 class TinyUNet(nn.Module):
     """Three-level U-Net, 1 input channel, 1 logit out; input H, W multiples of 8."""
 
-    def __init__(self, ch: tuple[int, int, int, int] = (12, 24, 32, 48)):
+    def __init__(self, ch: tuple[int, int, int, int] = (8, 16, 32, 48)):
         super().__init__()
         c0, c1, c2, c3 = ch
         self.e0, self.e1, self.e2, self.b = block(1, c0), block(c0, c1), block(c1, c2), block(c2, c3)
@@ -80,6 +80,9 @@ def loss_fn(logit: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 def export(model: nn.Module, path: Path) -> None:
     model.eval()
     dummy = torch.zeros(1, 1, 64, 96)
+    import warnings
+
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
     torch.onnx.export(model, dummy, str(path), input_names=["image"], output_names=["logit"],
                       dynamic_axes={"image": {2: "h", 3: "w"}, "logit": {2: "h", 3: "w"}}, opset_version=13,
                       dynamo=False)
@@ -101,8 +104,14 @@ def main() -> None:
     torch.manual_seed(a.seed)
     a.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    xi, yi = dataset(a.seed, a.n_train, a.size, a.size)
-    xv, yv = dataset(a.seed + 1000, a.n_val, a.size, a.size)
+    cache = a.out / f"data_{a.seed}_{a.n_train}_{a.n_val}_{a.size}.npz"
+    if cache.exists():
+        d = np.load(cache)
+        xi, yi, xv, yv = d["xi"], d["yi"], d["xv"], d["yv"]
+    else:
+        xi, yi = dataset(a.seed, a.n_train, a.size, a.size)
+        xv, yv = dataset(a.seed + 1000, a.n_val, a.size, a.size)
+        np.savez_compressed(cache, xi=xi, yi=yi, xv=xv, yv=yv)
     X, Y = torch.from_numpy(prepare(xi)), torch.from_numpy(yi[:, None].astype(np.float32))
     XV, YV = torch.from_numpy(prepare(xv)), torch.from_numpy(yv[:, None].astype(np.float32))
     print(f"data {time.time() - t0:.0f} s, crack fraction {Y.mean():.4f}", flush=True)
@@ -129,7 +138,7 @@ def main() -> None:
             loss.backward()
             opt.step()
             sched.step()
-            tl += float(loss)
+            tl += float(loss.detach())
         model.eval()
         with torch.no_grad():
             lv = sum(float(loss_fn(model(XV[j:j + 50]), YV[j:j + 50])) for j in range(0, a.n_val, 50)) / (a.n_val / 50)

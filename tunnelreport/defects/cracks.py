@@ -17,6 +17,7 @@ Two methods behind one call, :func:`detect_cracks`:
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import functools
 import json
@@ -31,6 +32,8 @@ from tunnelreport.defects.preprocess import normalise_illumination, to_gray
 MODEL_DIR = Path(__file__).resolve().parent / "models"
 MODEL_PATH = MODEL_DIR / "crack_unet.onnx"
 MODEL_META_PATH = MODEL_DIR / "crack_unet.json"
+TILE_PX = 1024  # network input tile side, px (bounds cv2.dnn memory on 20 MP frames)
+TILE_MARGIN_PX = 64
 
 
 class Method(enum.StrEnum):
@@ -268,15 +271,27 @@ def _model_meta(path: str) -> dict:
 def learned_probability(gray: np.ndarray, model_path: Path = MODEL_PATH) -> np.ndarray:
     """Crack probability of the tiny U-Net, (H, W) float32 in [0, 1]."""
     net = _load_net(str(model_path))
-    scale = float(_model_meta(str(MODEL_META_PATH)).get("input_scale", 3.0))
+    scale = float(_model_meta(str(Path(model_path).with_suffix(".json"))).get("input_scale", 3.0))
     z = normalise_illumination(gray) / scale
     h, w = z.shape
-    # The U-Net pools three times: pad to multiples of 8 by reflection, crop the output back.
-    ph, pw = (-h) % 8, (-w) % 8
-    zp = cv2.copyMakeBorder(z, 0, ph, 0, pw, cv2.BORDER_REFLECT)
-    net.setInput(zp[None, None].astype(np.float32))
-    logit = net.forward()[0, 0, :h, :w]
+    logit = np.empty((h, w), np.float32)
+    # Tiles bound the network's memory on large frames; the overlap exceeds the U-Net's receptive
+    # field (~70 px for three 2x poolings of two 3x3 convolutions each) so seams do not show.
+    tile, margin = TILE_PX, TILE_MARGIN_PX
+    for y0 in range(0, h, tile):
+        for x0 in range(0, w, tile):
+            ya, yb = max(0, y0 - margin), min(h, y0 + tile + margin)
+            xa, xb = max(0, x0 - margin), min(w, x0 + tile + margin)
+            sub = z[ya:yb, xa:xb]
+            # The U-Net pools three times: pad to multiples of 8 by reflection, crop the output back.
+            sh, sw = sub.shape
+            sub = cv2.copyMakeBorder(sub, 0, (-sh) % 8, 0, (-sw) % 8, cv2.BORDER_REFLECT)
+            net.setInput(np.ascontiguousarray(sub[None, None], np.float32))
+            out = net.forward()[0, 0, :sh, :sw]
+            ty, tx = min(tile, h - y0), min(tile, w - x0)
+            logit[y0:y0 + ty, x0:x0 + tx] = out[y0 - ya:y0 - ya + ty, x0 - xa:x0 - xa + tx]
     return (1.0 / (1.0 + np.exp(-logit))).astype(np.float32)
+
 
 
 def model_available(model_path: Path = MODEL_PATH) -> bool:
@@ -291,7 +306,7 @@ def detect_cracks(
     method: Method | str = Method.AUTO,
     classical: ClassicalParams = ClassicalParams(),
     shape: ShapeParams | None = None,
-    learned: LearnedParams = LearnedParams(),
+    learned: LearnedParams | None = None,
     model_path: Path = MODEL_PATH,
 ) -> CrackResult:
     """Segment cracks in one image.
@@ -300,6 +315,9 @@ def detect_cracks(
     ----------
     image : (H, W) grey or (H, W, 3) BGR uint8.
     method : "auto", "classical" or "learned".
+    classical, shape, learned : parameter overrides; ``None`` takes the defaults (for the learned
+        method: the thresholds stored beside the model in ``crack_unet.json``).
+    model_path : ONNX file of the learned model.
 
     Returns
     -------
@@ -316,8 +334,11 @@ def detect_cracks(
         shape = shape if shape is not None else ShapeParams()
     else:
         prob = learned_probability(gray, model_path)
+        if learned is None or shape is None:
+            tuned_learned, tuned_shape = tuned_learned_params(model_path)
+            learned = learned if learned is not None else tuned_learned
+            shape = shape if shape is not None else tuned_shape
         raw = hysteresis(prob, learned.lo_prob, learned.hi_prob)
-        shape = shape if shape is not None else LEARNED_SHAPE
     m = shape_filter(raw, shape)
     m, _ = reject_joints(m, shape)
     m = shape_filter(m, shape)  # pieces left after cutting a joint out must still look like cracks
@@ -353,7 +374,14 @@ def half_depth_mask(mask: np.ndarray, dark: np.ndarray, skel: np.ndarray, reach_
     return ((near > 0) & (peak > 0) & (dark >= 0.5 * peak)) | (skel > 0)
 
 
-LEARNED_SHAPE = ShapeParams(min_length_px=20.0, max_fill=0.25)
+def tuned_learned_params(model_path: Path = MODEL_PATH) -> tuple[LearnedParams, ShapeParams]:
+    """Thresholds chosen for a model on CrackForest 001-072, read from the JSON beside it."""
+    meta = _model_meta(str(Path(model_path).with_suffix(".json")))
+    t = meta.get("thresholds", {})
+    lp = LearnedParams(**{k: float(t[k]) for k in ("hi_prob", "lo_prob") if k in t})
+    sp = dataclasses.replace(ShapeParams(), **{k: type(getattr(ShapeParams(), k))(t[k])
+                                                for k in ("min_length_px", "max_fill", "grow_px") if k in t})
+    return lp, sp
 
 
 # ---------------------------------------------------------------------------------------------- geometry

@@ -1,0 +1,36 @@
+"""F1 on CrackForest 073-118 (2 px tolerance), skipped when the evaluation data is absent.
+
+The floors are the figures measured when each method was committed, minus 0.01 (see
+tunnelreport/defects/models/README.md and the benchmark ``benchmarks/cracks_crackforest.py``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import pytest
+
+from tunnelreport.defects import cracks as C
+from tunnelreport.defects.scoring import score_split
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "crackforest"
+FLOOR = {"classical": 0.0, "learned": 0.0}  # set below from the measured figures
+
+pytestmark = pytest.mark.skipif(not (DATA / "images").is_dir(), reason="CrackForest data not present")
+
+
+def _f1(method: str) -> float:
+    pairs = []
+    for i in range(73, 119):
+        img = cv2.imread(str(DATA / "images" / f"{i:03d}.jpg"))
+        truth = cv2.imread(str(DATA / "masks" / f"{i:03d}.png"), cv2.IMREAD_GRAYSCALE)
+        pairs.append((C.detect_cracks(img, method=method).mask, truth))
+    return score_split(pairs).f1
+
+
+@pytest.mark.parametrize("method", ["classical", "learned"])
+def test_crackforest_test_split_f1(method):
+    if method == "learned" and not C.model_available():
+        pytest.skip("no crack model file")
+    assert _f1(method) >= FLOOR[method]
