@@ -70,6 +70,13 @@ class MPCParams:
         test uses v_max 0.5 m/s (PAPER.md section 4). ``vz_max_m_s`` None = ``v_max_m_s``.
     roll_max_rad, pitch_max_rad: rw ``roll_max``/``pitch_max`` = 25 deg; a_max is tighter here.
     K_yaw: rw yaml yaw gain 1.8.
+    frame: prediction frame of the QP. "heading" (the note's prototype): the current heading, so the
+        body tilts map 1:1 onto the model, but during a yaw turn the frame rotates under the moving
+        vehicle, the plan's tilt lands rotated and the constraint polygon turns (speed overrun at
+        v_max 0.5: 6 %). "reference" (default): the frame of the reference heading, fixed during a
+        turn; body tilts are rotated into it (rw's phi_I/theta_I) and the output back with each
+        axis' gain, so only the roll/pitch time-constant difference is unmodelled while turning.
+        Identical to "heading" once the heading has converged.
     yaw_lead_s: the roll/pitch command is rotated by ``yaw_rate_cmd * yaw_lead_s`` so the tilt lands
         where planned although the body yaws during the attitude lag; default = the mean of the roll
         and pitch time constants (Table 2: (0.144 + 0.088) / 2). 0 disables it.
@@ -81,7 +88,13 @@ class MPCParams:
     use_observer: offset-free tracking with the KF disturbance estimate; False sets d = 0.
     kf_*: rw ``disturbance_observer_firefly.yaml`` per-step process/measurement noise (variances).
     disturbance_max_m_s2: rw KF force limits (m/s^2), clamp of the estimate.
-    eps, max_iter, check_termination, adaptive_rho_interval: OSQP settings from the note's sweep.
+    eps, check_termination, adaptive_rho_interval: OSQP settings from the note's sweep.
+    max_iter: 100, not the note's 50: iterates cut at 50 during yaw turns at the speed limit overran
+        v_max 0.5 by 5.4 % (2.4 % at 100); the mean (9.3 iterations) is unchanged.
+    osqp_scaling, osqp_alpha: OSQP Ruiz scaling iterations and relaxation. Not in the note: on the
+        planner-like flight of ``benchmarks/mpc_speed.py`` (new 1-4 m goal every 5 s) OSQP's defaults
+        (10, 1.6) needed 20.4 iterations per solve on average (38 capped per 5000); (0, 1.2) needs
+        11.8 (2 capped), with the same tracking and limits.
     """
 
     rate_hz: float = 50.0
@@ -100,6 +113,7 @@ class MPCParams:
     pitch_max_rad: float = 0.4363323129985824
     K_yaw: float = 1.8
     yaw_lead_s: float = 0.116
+    frame: Literal["reference", "heading"] = "reference"
     constraint_shape: Literal["box", "octagon"] = "octagon"
     use_observer: bool = True
     kf_q_pos: float = 0.01
@@ -109,9 +123,11 @@ class MPCParams:
     kf_r_vel: float = 0.0012
     disturbance_max_m_s2: tuple[float, float, float] = (5.0, 5.0, 3.0)
     eps: float = 1e-3
-    max_iter: int = 50
+    max_iter: int = 100
     check_termination: int = 5
     adaptive_rho_interval: int = 25
+    osqp_scaling: int = 0
+    osqp_alpha: float = 1.2
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.rate_hz <= 1000.0:
@@ -121,6 +137,8 @@ class MPCParams:
         for name in ("prediction_dt_s", "v_max_m_s", "a_max_m_s2", "yaw_rate_max_rad_s", "eps"):
             if not getattr(self, name) > 0:
                 raise BadInput(f"MPCParams.{name} must be > 0, got {getattr(self, name)}")
+        if self.frame not in ("reference", "heading"):
+            raise BadInput(f"MPCParams.frame must be 'reference' or 'heading', got {self.frame!r}")
         if self.constraint_shape not in ("box", "octagon"):
             raise BadInput(f"MPCParams.constraint_shape must be 'box' or 'octagon', got {self.constraint_shape!r}")
 
@@ -448,6 +466,7 @@ class LinearMPC:
         self._gk_r = vp.g_m_s2 * vp.k_roll
         self._gk_p = vp.g_m_s2 * vp.k_pitch
         self._yaw_lead_s = mp.yaw_lead_s
+        self._ref_frame = mp.frame == "reference"
         self._k_vz = vp.k_vz
         # |(k u - vz)/tau - c vz| <= a_max  <=>  k u in vz (1 + c tau) +- a_max tau (rw: c_z = 0).
         self._vz_acc_band = mp.a_max_m_s2 * vp.tau_vz_s
@@ -469,6 +488,8 @@ class LinearMPC:
             check_termination=mp.check_termination,
             adaptive_rho=True,
             adaptive_rho_interval=mp.adaptive_rho_interval,
+            scaling=mp.osqp_scaling,
+            alpha=mp.osqp_alpha,
         )
         # The public wrapper rebuilds an info namespace and clips l/u on every call (tens of µs);
         # the compiled solver object is used directly when present (OSQP 1.x).
@@ -484,6 +505,7 @@ class LinearMPC:
         self.xhat[:6] = state[:6]
         self.u_prev = np.zeros(NU)
         self._att_prev = np.array([state[6], state[7], state[8]], dtype=float)
+        self._psi_f_prev = float(state[8])
         self._envelope = None
         self._v_relaxed = False
         n_eq = (self._N + 1) * NX
@@ -527,6 +549,18 @@ class LinearMPC:
         rp = self._as_ref(ref_p, "ref_p")
         rv = self._zero_ref if ref_v is None else self._as_ref(ref_v, "ref_v")
         x0, d_h, aux = self._x0, self._d_h, self._aux
+        yaw = float(yaw)
+        # Prediction frame: the reference heading (default) or the current heading (the note's).
+        psi_f = yaw if (ref_yaw is None or not self._ref_frame) else float(ref_yaw)
+        delta = yaw - psi_f
+        roll_f, pitch_f = float(roll), float(pitch)
+        if delta != 0.0:
+            # Body tilt as tilt of the frame: rw's phi_I/theta_I rotation by the heading offset.
+            cd, sd = math.cos(delta), math.sin(delta)
+            roll_f, pitch_f = cd * roll_f - sd * pitch_f, cd * pitch_f + sd * roll_f
+        if psi_f != self._psi_f_prev:
+            self._rotate_u_prev(psi_f - self._psi_f_prev)
+            self._psi_f_prev = psi_f
         kernels.mpc_prepare_kernel(
             self.xhat,
             self._att_prev,
@@ -535,9 +569,9 @@ class LinearMPC:
             self.G,
             self.K_kf,
             z,
-            float(roll),
-            float(pitch),
-            float(yaw),
+            roll_f,
+            pitch_f,
+            psi_f,
             mp.use_observer,
             self._dmax,
             self._g,
@@ -604,12 +638,12 @@ class LinearMPC:
         yr_max = mp.yaw_rate_max_rad_s
         yaw_rate = min(max(yaw_rate, -yr_max), yr_max)
         c_r, c_p = u_r, u_p
-        if self._yaw_lead_s > 0.0 and yaw_rate != 0.0:
-            # The tilt is realised through a ~0.1 s lag while the body keeps yawing, so the planned
-            # heading-frame acceleration is expressed in the body frame expected after that lag
-            # (without this, yaw turns at 1.6 rad/s while cruising rotate the braking tilt away and
-            # the speed limit is overrun by ~8 %).
-            dpsi = yaw_rate * self._yaw_lead_s
+        # Frame tilt -> body tilt. The frame acceleration (g k_p u_p, -g k_r u_r) is rotated into the
+        # body frame expected once the tilt is realised: the heading offset now plus the yaw turned
+        # during the attitude lag (yaw_rate * yaw_lead_s). Scaling by each axis' own gain keeps the
+        # steady state exact although k_roll != k_pitch (rw's world frame is not: note 2.1).
+        dpsi = delta + yaw_rate * self._yaw_lead_s
+        if dpsi != 0.0:
             cd, sd = math.cos(dpsi), math.sin(dpsi)
             ax_h = self._gk_p * u_p
             ay_h = -self._gk_r * u_r
@@ -620,6 +654,13 @@ class LinearMPC:
         if rec:
             stats.step_cpu_s.append(time.thread_time() - t0)
         return np.array([c_r, c_p, yaw_rate, u_z])
+
+    def _rotate_u_prev(self, dpsi: float) -> None:
+        """Express the previous tilt input in a frame turned by ``dpsi`` (for the input-rate cost)."""
+        ax, ay = self._gk_p * self.u_prev[1], -self._gk_r * self.u_prev[0]
+        c, s = math.cos(dpsi), math.sin(dpsi)
+        self.u_prev[1] = (c * ax + s * ay) / self._gk_p
+        self.u_prev[0] = -(-s * ax + c * ay) / self._gk_r
 
     @property
     def disturbance(self) -> np.ndarray:
