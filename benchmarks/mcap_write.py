@@ -2,7 +2,8 @@
 compression, against a per-message peer (rosbags serialize_cdr + mcap.writer.Writer.add_message).
 
 usage: .venv/bin/python benchmarks/mcap_write.py [--image-seconds S] [--odometry-seconds S] [--out DIR]
-Prints a table and, last, one JSON line. Timings are one run each (warm page cache, shared machine).
+Prints a table and, last, one JSON line. Timings are one run each (warm page cache); on a shared
+machine compare the CPU-time rates (``*_per_cpu_s``), wall rates depend on the other load.
 """
 
 from __future__ import annotations
@@ -172,11 +173,11 @@ def main() -> None:
               f"{r['msg_per_s']:8d} msg/s wall, {r['msg_per_cpu_s']:8d} msg/s cpu ({r['file_MB']} MB)")
     peer = peer_odometry(out / "peer.mcap", 20_000)
     res["peer_per_message"] = peer
-    zstd = res["odometry"][1]["msg_per_cpu_s"]
+    zstd = res["odometry"][0]["msg_per_cpu_s"]  # the writer's default, zstd level 1
     res["bulk_vs_peer_ratio"] = round(zstd / peer["msg_per_cpu_s"], 1)
     print(f"peer (rosbags serialize_cdr + mcap add_message, zstd-3): {peer['msg_per_cpu_s']} msg/s cpu; "
-          f"bulk zstd-3 is {res['bulk_vs_peer_ratio']}x")
-    rd = read_odometry(out / "odo_zstd3.mcap")
+          f"bulk zstd-1 (default) is {res['bulk_vs_peer_ratio']}x")
+    rd = read_odometry(out / "odo_zstd1.mcap")
     res["read_odometry"] = rd
     print(f"read odometry (our reader -> internal messages): {rd['msg_per_s']} msg/s wall, "
           f"{rd['msg_per_cpu_s']} msg/s cpu")
