@@ -163,10 +163,14 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     depth_every = max(1, round(cfg.mpc_rate_hz / cfg.depth_rate_hz))
     plan_every = max(1, round(cfg.mpc_rate_hz / cfg.planner_rate_hz))
     range_every = max(1, round(cfg.odometry_rate_hz / cfg.range_rate_hz))
-    img_period_ns = int(1e9 / cfg.image_rate_hz) if cfg.images and cfg.image_rate_hz > 0 else 0
-    next_img_ns = 0
-    trig_period_ns = int(1e9 / rig.trigger_rate_hz)
-    next_trig_ns = 0
+    odom_ns = round(dt_odom * 1e9)
+
+    def trig_stamp(i: int) -> int:
+        return int(round(i * 1e9 / rig.trigger_rate_hz / odom_ns)) * odom_ns
+
+    # images on every img_every-th trigger (--image-rate divides the rig's 15 Hz)
+    img_every = max(1, round(rig.trigger_rate_hz / cfg.image_rate_hz)) if cfg.images and cfg.image_rate_hz > 0 else 0
+    n_trig = 0
     vmap = getattr(world, "onboard_map", None)
     sensed_series: list[tuple[int, int]] = []
     trig_log: list[tuple[int, np.ndarray, np.ndarray]] = []  # (stamp, T_map_from_base true, estimated)
@@ -233,6 +237,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         buf["cs"].append(t_ns)
         buf["cm"].append(np.asarray(cmd, float).copy())
         # ---- physics at the odometry rate ----
+        tick_state, tick_est_p, tick_est_yaw = state.copy(), est_p.copy(), est_yaw
         sub_states = np.empty((n_sub, 10))
         for j in range(n_sub):
             state = veh.step(state, cmd, dt_odom, vp)
@@ -248,32 +253,35 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         path_len += float(seg)
         true_log[k + 1] = state[:3]
         est_log[k + 1] = est_p
-        # ---- inspection triggers: mark what the cameras sense (onboard, estimated pose); images ----
-        while next_trig_ns <= stamps[-1]:
-            Rt_trig = _R_batch(state[6], state[7], state[8])
-            trig_log.append((next_trig_ns, _T_from(state[:3], Rt_trig),
-                             _T_from(est_p, odo.estimate_rotation(Rt_trig, odo.yaw_error))))
+        # ---- inspection triggers, stamped on the odometry grid (the rig's hardware trigger is
+        # sampled by the 200 Hz clock; jitter <= half an odometry period), so each capture uses the
+        # exact state at its stamp: marking what the cameras sense (estimated pose), and images ----
+        while trig_stamp(n_trig) <= stamps[-1]:
+            ts_i = trig_stamp(n_trig)
+            j = int(np.searchsorted(stamps, ts_i))  # stamps[j] == ts_i, or ts_i == t_ns (the tick's start)
+            if ts_i < stamps[0]:
+                st_j, ep_j, ey_j = tick_state, tick_est_p, tick_est_yaw
+            else:
+                st_j, ep_j, ey_j = sub_states[j], ep[j], float(ey[j])
+            R_j = _R_batch(st_j[6], st_j[7], st_j[8])
+            T_true_j = _T_from(st_j[:3], R_j)
+            T_est_j = _T_from(ep_j, odo.estimate_rotation(R_j, ey_j - st_j[8]))
+            trig_log.append((ts_i, T_true_j, T_est_j))
             if vmap is not None and world.inspection_gain is not None:
                 tic = time.perf_counter()
-                Re = odo.estimate_rotation(Rt_trig, odo.yaw_error)
-                sensed = world.inspection_gain.mark(vmap, _T_from(est_p, Re))
-                sensed_series.append((next_trig_ns, sensed))
+                sensed_series.append((ts_i, world.inspection_gain.mark(vmap, T_est_j)))
                 stats["mark_s"].append(time.perf_counter() - tic)
-            next_trig_ns += trig_period_ns
-        while img_period_ns and next_img_ns <= stamps[-1]:
-            tic = time.perf_counter()
-            if world.render is not None:
-                Rt = _R_batch(state[6], state[7], state[8])
+            if world.render is not None and img_every and n_trig % img_every == 0:
+                tic = time.perf_counter()
                 for name in cfg.cameras:
                     cam = rig.camera(name)
-                    T_opt = _T_from(state[:3], Rt) @ cam.mount.T_base_from_optical()
-                    img = world.render(cam, T_opt, state[3:6].copy(), rng_img, next_img_ns)
-                    other.append(img)
-                    other.append(M.CameraInfo(next_img_ns, name, *cam.scaled_size(cfg.image_scale),
+                    T_opt = T_true_j @ cam.mount.T_base_from_optical()
+                    other.append(world.render(cam, T_opt, st_j[3:6].copy(), rng_img, ts_i))
+                    other.append(M.CameraInfo(ts_i, name, *cam.scaled_size(cfg.image_scale),
                                               cam.K(cfg.image_scale), frame_id=f"{name}_optical_frame",
                                               topic=f"/cameras/{name}/camera_info"))
-            stats["render_s"] += time.perf_counter() - tic
-            next_img_ns += img_period_ns
+                stats["render_s"] += time.perf_counter() - tic
+            n_trig += 1
         # ---- window flush: collision check, range batch, write ----
         last = k == n_ticks - 1
         if (k + 1 - win_start_tick) >= win_ticks or last:

@@ -121,6 +121,7 @@ def make_renderer(cfg: SimConfig, tunnel, defects):
         img = render_image(tunnel, defects, cam, T_map_from_optical, cfg.image_scale, velocity_map=v_map,
                            rng=rng, scene=scene)
         enc = "mono16" if img.dtype == np.uint16 else "mono8"
-        return M.Image(stamp_ns, cam.name, enc, pixels=img, frame_id=f"{cam.name}_optical_frame")
+        topic = f"/cameras/{cam.name}/image_raw" + ("/compressed" if cfg.compressed_images else "")
+        return M.Image(stamp_ns, cam.name, enc, pixels=img, frame_id=f"{cam.name}_optical_frame", topic=topic)
 
     return render
