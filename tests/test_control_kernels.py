@@ -28,6 +28,19 @@ def test_vehicle_step_matches_reference(seed, n_sub, dt):
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
 
 
+@settings(max_examples=20, deadline=None)
+@given(SEEDS, st.integers(1, 5))
+def test_integrate_trajectory_matches_reference(seed, n_out):
+    rng = np.random.default_rng(seed)
+    s = rng.normal(0, 0.3, 10)
+    cmd = rng.normal(0, 0.2, 4)
+    dist = rng.normal(0, 0.5, 3)
+    k, tau, drag, g = _pack(P)
+    got = kernels.integrate_trajectory_kernel(s, cmd, 0.005, n_out, 5, k, tau, drag, g, dist)
+    want = kernels.integrate_trajectory_ref(s, cmd, 0.005, n_out, 5, k, tau, drag, g, dist)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
 @settings(max_examples=40, deadline=None)
 @given(SEEDS)
 def test_kf_step_matches_reference(seed):

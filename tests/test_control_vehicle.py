@@ -70,6 +70,16 @@ def test_integrate_many_equals_step():
         np.testing.assert_allclose(out[m], vehicle.step(S[m], C[m], 0.02, P, D[m]), rtol=0, atol=1e-14)
 
 
+def test_step_samples_equals_repeated_step():
+    s = vehicle.hover_state((1, 2, 3), yaw=0.3)
+    cmd = np.array([0.05, -0.04, 0.3, 0.2])
+    out = vehicle.step_samples(s, cmd, 0.005, 4, P, (0.1, 0.0, -0.1))
+    ref = s
+    for i in range(4):
+        ref = vehicle.step(ref, cmd, 0.005, P, (0.1, 0.0, -0.1))
+        np.testing.assert_array_equal(out[i], ref)
+
+
 def test_body_velocity_and_rates():
     rng = np.random.default_rng(4)
     s = vehicle.hover_state()

@@ -74,6 +74,31 @@ def integrate_many_kernel(states, cmds, dt, n_sub, k, tau, drag, g, dists):
     return out
 
 
+@njit(cache=True)
+def integrate_trajectory_kernel(state, cmd, dt_out, n_out, n_sub, k, tau, drag, g, dist):
+    """``n_out`` consecutive :func:`vehicle_step_kernel` steps of ``dt_out`` under one held command.
+
+    Returns (n_out, 10): the state after each output step (e.g. the 200 Hz odometry samples of one
+    50 Hz control tick), in one call instead of ``n_out``.
+    """
+    out = np.empty((n_out, 10))
+    s = state.copy()
+    for i in range(n_out):
+        s = vehicle_step_kernel(s, cmd, dt_out, n_sub, k, tau, drag, g, dist)
+        out[i] = s
+    return out
+
+
+def integrate_trajectory_ref(state, cmd, dt_out, n_out, n_sub, k, tau, drag, g, dist):
+    """Numpy reference of :func:`integrate_trajectory_kernel`."""
+    out = np.empty((n_out, 10))
+    s = np.array(state, dtype=float)
+    for i in range(n_out):
+        s = vehicle_step_ref(s, cmd, dt_out, n_sub, k, tau, drag, g, dist)
+        out[i] = s
+    return out
+
+
 def _deriv_ref(s, cmd, k, tau, drag, g, dist):
     roll, pitch, yaw = s[6], s[7], s[8]
     a_h = np.array([g * np.tan(pitch), -g * np.tan(roll)])

@@ -134,6 +134,37 @@ def step(
     )
 
 
+def step_samples(
+    state: np.ndarray,
+    cmd: np.ndarray,
+    dt: float,
+    n_samples: int,
+    params: VehicleParams,
+    accel_disturbance: np.ndarray | tuple = (0.0, 0.0, 0.0),
+) -> np.ndarray:
+    """``n_samples`` consecutive :func:`step` calls of ``dt`` each under one held ``cmd``, in one call.
+
+    For a simulator sampling odometry at 200 Hz inside a 50 Hz control tick:
+    ``step_samples(s, cmd, 0.005, 4, p)`` -> (4, 10) states at the end of each 5 ms (the last row is
+    the state after the tick); identical to four ``step`` calls.
+    """
+    if not dt > 0 or n_samples < 1:
+        raise BadInput(f"vehicle.step_samples: need dt > 0 and n_samples >= 1, got {dt}, {n_samples}")
+    k, tau, drag, g = _pack(params)
+    return kernels.integrate_trajectory_kernel(
+        np.asarray(state, dtype=np.float64),
+        np.asarray(cmd, dtype=np.float64),
+        float(dt),
+        int(n_samples),
+        _n_sub(dt, params),
+        k,
+        tau,
+        drag,
+        g,
+        np.asarray(accel_disturbance, dtype=np.float64),
+    )
+
+
 def integrate_many(
     states: np.ndarray,
     cmds: np.ndarray,
