@@ -174,14 +174,8 @@ class AttitudeCommandLayout:
                      {"sec": sec, "nsec": nsec, "f": f})
 
 
-def decode_odometry(raw: bytes | memoryview) -> tuple[int, str, str, np.ndarray] | None:
-    """Decode a little-endian CDR nav_msgs/Odometry without rosbags.
-
-    Returns ``(stamp_ns, frame_id, child_frame_id, f64 (85,))`` where the 85 float64 are position(3),
-    quaternion xyzw(4), pose covariance(36), linear(3), angular(3), twist covariance(36); or None when
-    the bytes are not little-endian CDR or too short (the caller then falls back to rosbags).
-    """
-    mv = memoryview(raw)
+def _odometry_head(mv: memoryview) -> tuple[int, str, str, int] | None:
+    """(stamp_ns, frame_id, child_frame_id, offset of the 85 float64) of a CDR Odometry, or None."""
     n = len(mv)
     if n < 24 or mv[0] != 0 or mv[1] != 1:
         return None
@@ -201,5 +195,33 @@ def decode_odometry(raw: bytes | memoryview) -> tuple[int, str, str, np.ndarray]
     p = 4 + _align(p - 4 + len2, 8)
     if p + 85 * 8 > n:
         return None
-    f = np.frombuffer(mv, dtype="<f8", count=85, offset=p)
-    return sec * _NS + nsec, frame_id, child, f
+    return sec * _NS + nsec, frame_id, child, p
+
+
+def decode_odometry(raw: bytes | memoryview) -> tuple[int, str, str, np.ndarray] | None:
+    """Decode a little-endian CDR nav_msgs/Odometry without rosbags.
+
+    Returns ``(stamp_ns, frame_id, child_frame_id, f64 (85,))`` where the 85 float64 are position(3),
+    quaternion xyzw(4), pose covariance(36), linear(3), angular(3), twist covariance(36); or None when
+    the bytes are not little-endian CDR or too short (the caller then falls back to rosbags).
+    """
+    mv = memoryview(raw)
+    h = _odometry_head(mv)
+    if h is None:
+        return None
+    return h[0], h[1], h[2], np.frombuffer(mv, dtype="<f8", count=85, offset=h[3])
+
+
+_POSE = struct.Struct("<7d")
+_TWIST = struct.Struct("<6d")
+
+
+def decode_odometry_pose_twist(raw: bytes | memoryview) -> tuple[int, str, str, tuple, tuple] | None:
+    """Like :func:`decode_odometry` but only pose (x y z qx qy qz qw) and twist (vx vy vz wx wy wz) as
+    tuples of floats: ~3x cheaper per message than numpy views for the reader's hot path."""
+    mv = memoryview(raw)
+    h = _odometry_head(mv)
+    if h is None:
+        return None
+    p = h[3]
+    return h[0], h[1], h[2], _POSE.unpack_from(mv, p), _TWIST.unpack_from(mv, p + 43 * 8)

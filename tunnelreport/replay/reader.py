@@ -131,13 +131,14 @@ def _conv_odometry(o: Any, topic: str) -> list[m.Message]:
     return [m.Odometry(_stamp(o.header), p, q, v, w, o.header.frame_id, o.child_frame_id, topic)]
 
 
-def _odometry_from_f64(stamp: int, frame: str, child: str, f: np.ndarray, topic: str) -> m.Message:
-    g = f[:49].copy()  # one copy; the message fields are views of it
-    if not math.isfinite(float(g[:7].sum()) + float(g[43:49].sum())):  # NaN/inf anywhere propagate
+def _odometry_from_tuples(stamp: int, frame: str, child: str, pose: tuple, twist: tuple,
+                          topic: str) -> m.Message:
+    if not math.isfinite(sum(pose) + sum(twist)):  # NaN/inf anywhere propagate to the sum
         raise _Skip("nonfinite")
+    arr = np.array
     if topic == C.CONTROL_REFERENCE:
-        return m.Reference(stamp, g[0:3], g[43:46], _yaw(g[3:7]), topic)
-    return m.Odometry(stamp, g[0:3], g[3:7], g[43:46], g[46:49], frame, child, topic)
+        return m.Reference(stamp, arr(pose[0:3]), arr(twist[0:3]), _yaw(np.array(pose[3:7])), topic)
+    return m.Odometry(stamp, arr(pose[0:3]), arr(pose[3:7]), arr(twist[0:3]), arr(twist[3:6]), frame, child, topic)
 
 
 def _conv_reference(o: Any, topic: str) -> list[m.Message]:
@@ -892,13 +893,13 @@ class FlightLog:
             return "unknown", typ or "(no schema)"
         if typ == C.T_ODOMETRY and src.kind == "mcap" and src._fast_odometry and \
                 src._channels[cid].message_encoding == "cdr":
-            from tunnelreport.replay.cdr import decode_odometry
+            from tunnelreport.replay.cdr import decode_odometry_pose_twist
 
             def fast(raw: bytes) -> list[m.Message]:
-                d = decode_odometry(raw)
+                d = decode_odometry_pose_twist(raw)
                 if d is None:
                     return conv(des(raw), name)
-                return [_odometry_from_f64(d[0], d[1], d[2], d[3], name)]
+                return [_odometry_from_tuples(d[0], d[1], d[2], d[3], d[4], name)]
 
             return "known", fast
         return "known", lambda raw: conv(des(raw), name)
