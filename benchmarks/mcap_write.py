@@ -140,6 +140,30 @@ def peer_odometry(path: Path, n: int) -> dict:
     return {"messages": n, "wall_s": round(dt, 3), "msg_per_s": round(n / dt), "msg_per_cpu_s": round(n / cpu)}
 
 
+def peer_add_message(path: Path, n: int) -> dict:
+    """Second peer: our bulk CDR rows, written one by one with mcap Writer.add_message (zstd)."""
+    from mcap.writer import Writer
+
+    from tunnelreport.replay import contract as C
+    from tunnelreport.replay.cdr import OdometryLayout
+
+    rng = np.random.default_rng(3)
+    st = np.arange(n) * (NS // 200)
+    t0, c0 = time.perf_counter(), time.process_time()
+    rows = OdometryLayout("odom", "base_link").encode(st, rng.normal(size=(n, 3)), rng.normal(size=(n, 4)),
+                                                      rng.normal(size=(n, 3)), rng.normal(size=(n, 3)))
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="peer")
+        sid = w.register_schema(C.T_ODOMETRY, "ros2msg", C.msgdef(C.T_ODOMETRY).encode())
+        cid = w.register_channel("/odometry", "cdr", sid)
+        for i, t in enumerate(st.tolist()):
+            w.add_message(cid, t, rows[i].tobytes(), t)
+        w.finish()
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"messages": n, "wall_s": round(dt, 3), "msg_per_s": round(n / dt), "msg_per_cpu_s": round(n / cpu)}
+
+
 def read_odometry(path: Path) -> dict:
     from tunnelreport.replay.reader import open_log
 
@@ -177,6 +201,9 @@ def main() -> None:
     res["bulk_vs_peer_ratio"] = round(zstd / peer["msg_per_cpu_s"], 1)
     print(f"peer (rosbags serialize_cdr + mcap add_message, zstd-3): {peer['msg_per_cpu_s']} msg/s cpu; "
           f"bulk zstd-1 (default) is {res['bulk_vs_peer_ratio']}x")
+    peer2 = peer_add_message(out / "peer2.mcap", 100_000)
+    res["peer_bulk_cdr_add_message"] = peer2
+    print(f"peer 2 (our bulk CDR + mcap add_message per message, zstd-3): {peer2['msg_per_cpu_s']} msg/s cpu")
     rd = read_odometry(out / "odo_zstd1.mcap")
     res["read_odometry"] = rd
     print(f"read odometry (our reader -> internal messages): {rd['msg_per_s']} msg/s wall, "
