@@ -142,7 +142,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     """
     wall0 = time.perf_counter()
     rng = np.random.default_rng(cfg.seed)
-    rng_depth, rng_range, rng_odom, rng_img = (np.random.default_rng(s) for s in rng.integers(0, 2**63, 4))
+    rng_depth, rng_range, rng_odom, rng_img, rng_noise = (np.random.default_rng(s)
+                                                          for s in rng.integers(0, 2**63, 5))
     tunnel, rig = world.tunnel, world.rig
     veh = world.vehicle
     vp = world.vehicle_params
@@ -285,7 +286,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         # ---- window flush: collision check, range batch, write ----
         last = k == n_ticks - 1
         if (k + 1 - win_start_tick) >= win_ticks or last:
-            w, crash_ev = _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo.scale)
+            w, crash_ev = _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo.scale,
+                                 rng_noise)
             sink.write_window(w)
             _count(counts, w)
             other = []
@@ -319,7 +321,7 @@ def _yaw_rotate(v: np.ndarray, a: float) -> np.ndarray:
     return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
 
 
-def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_scale):
+def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_scale, rng_noise):
     ts = np.concatenate(buf["ts"])
     S = np.vstack(buf["tp"])
     ep = np.vstack(buf["ep"])
@@ -336,7 +338,13 @@ def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_sca
                               np.cos(roll) * dpitch + np.sin(roll) * np.cos(pitch) * dyaw,
                               -np.sin(roll) * dpitch + np.cos(roll) * np.cos(pitch) * dyaw])
     q_true = _quat_batch(roll, pitch, yaw)
-    q_est = _quat_batch(roll, pitch, ey)
+    dp = cfg.drift
+    on = dp.enabled
+    n = len(ts)
+    na = rng_noise.standard_normal((n, 3)) * (dp.attitude_noise_rad if on else 0.0)
+    q_est = _quat_batch(roll + na[:, 0], pitch + na[:, 1], ey + na[:, 2])
+    w_est = w_body + rng_noise.standard_normal((n, 3)) * (dp.rate_noise_rad_s if on else 0.0)
+    v_est = v_body * odo_scale + rng_noise.standard_normal((n, 3)) * (dp.velocity_noise_m_s if on else 0.0)
     # the VIO's velocity in its own (drifted) body frame equals the true one up to the scale error
     # ranges at the rangefinder rate
     ridx = np.arange(range_every - 1, len(ts), range_every)
@@ -364,7 +372,8 @@ def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_sca
                   f"clearance {clear[i]:.2f} m" + ("" if inside[i] else ", outside the lining"))
         crash = Event(int(ts[i]), "collision", detail)
         keep = ts <= ts[i]
-        ts, S, ep, q_true, q_est, v_body, w_body = (a[keep] for a in (ts, S, ep, q_true, q_est, v_body, w_body))
+        ts, S, ep, q_true, q_est, v_body, w_body, v_est, w_est = (
+            a[keep] for a in (ts, S, ep, q_true, q_est, v_body, w_body, v_est, w_est))
         rk = ridx < keep.sum()
         ridx, ranges = ridx[rk], ranges[rk]
         other = [m for m in other if getattr(m, "stamp_ns", 0) <= ts[-1]]
@@ -373,7 +382,7 @@ def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_sca
     if crash is not None:
         ck = cs <= ts[-1]
         cs, cm = cs[ck], cm[ck]
-    w = Window(int(ts[0]), ts, ep, q_est, v_body * odo_scale, w_body, S[:, :3].copy(), q_true, v_body, w_body,
+    w = Window(int(ts[0]), ts, ep, q_est, v_est, w_est, S[:, :3].copy(), q_true, v_body, w_body,
                ts[ridx] if len(ridx) else np.zeros(0, np.int64), ranges, cs, cm, other)
     return w, crash
 

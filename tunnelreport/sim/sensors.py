@@ -99,6 +99,9 @@ class OdometryDrift:
     position_rw_m_per_sqrt_m: float = 0.02
     yaw_rw_rad_per_sqrt_m: float = 0.0015
     z_bias_sigma_m_per_m: float = 0.004
+    attitude_noise_rad: float = 0.002  # white noise on the logged roll/pitch/yaw (VIO output jitter)
+    rate_noise_rad_s: float = 0.005  # white noise on the logged body rates (BMI055-class gyro, T265)
+    velocity_noise_m_s: float = 0.01  # white noise on the logged velocity
     enabled: bool = True
 
 

@@ -104,8 +104,10 @@ def build_world(cfg: SimConfig, rig_name: str = "paper") -> World:
 
     defects = place_defects(tunnel, seed=cfg.seed)
     render = make_renderer(cfg, tunnel, defects) if cfg.images else None
+    schedule = getattr(planner, "schedule", None)  # identification flights: open-loop commands
     return World(tunnel=tunnel, rig=rig, defects=defects, planner=planner, controller=controller,
-                 vehicle=vehicle, vehicle_params=vp, render=render, onboard_map=onboard_map, inspection_gain=gain)
+                 vehicle=vehicle, vehicle_params=vp, render=render, command_schedule=schedule,
+                 onboard_map=onboard_map, inspection_gain=gain)
 
 
 def make_renderer(cfg: SimConfig, tunnel, defects):
