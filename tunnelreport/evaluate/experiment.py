@@ -220,9 +220,9 @@ def add_oracle_ratio(recs: list[dict[str, Any]]) -> None:
 
 
 SCALAR_COLUMNS = ("method", "d_sensed", "seed", "duration_s", "tunnel", "flown_s", "voxels_sensed",
-                  "exploration_pct", "path_length_m", "oracle_ratio", "collisions", "wall_sensed_pct_2_5",
-                  "wall_sensed_pct_3_0", "planner_iteration_ms_median", "gain_eval_us_median", "wall_s",
-                  "real_time_factor")
+                  "exploration_pct", "exploration_observed_pct", "path_length_m", "oracle_ratio", "collisions",
+                  "wall_sensed_pct_2_5", "wall_sensed_pct_3_0", "planner_iteration_ms_median",
+                  "gain_eval_us_median", "wall_s", "real_time_factor")
 
 
 def tables(recs: list[dict[str, Any]]):
@@ -252,6 +252,8 @@ def table5(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for m in methods:
         for d in sorted({r["d_sensed"] for r in recs}):
             xs = [r["exploration_pct"] for r in recs if r["method"] == m and r["d_sensed"] == d]
+            xo = [r.get("exploration_observed_pct") for r in recs if r["method"] == m and r["d_sensed"] == d
+                  and r.get("exploration_observed_pct") is not None]
             vs = [r["voxels_sensed"] for r in recs if r["method"] == m and r["d_sensed"] == d]
             orr = [r["oracle_ratio"] for r in recs if r["method"] == m and r["d_sensed"] == d
                    and r.get("oracle_ratio") is not None]
@@ -263,6 +265,7 @@ def table5(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
                          "exploration_pct_mean": round(float(np.mean(xs)), 2),
                          "exploration_pct_std": round(float(np.std(xs, ddof=1)), 2) if len(xs) > 1 else None,
                          "paper_pct": paper[0] if paper else None, "paper_std": paper[1] if paper else None,
+                         "exploration_observed_pct_mean": round(float(np.mean(xo)), 2) if xo else None,
                          "voxels_sensed_mean": round(float(np.mean(vs)), 1),
                          "path_length_m_mean": round(float(np.mean(pl)), 1),
                          "path_length_m_std": round(float(np.std(pl, ddof=1)), 1) if len(pl) > 1 else None,

@@ -20,6 +20,9 @@ import numpy as np
 # Figure 7 (c, f, i) bins: distance intervals of the observed voxels (m); the last bin is open (> 4.0 m
 # cannot occur: the coverage rays stop at max(4.0, d_sensed + 0.5) m, sim/world.py and planner/gain.py).
 DISTANCE_EDGES_M = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0)
+# "observed" for exploration_observed_pct: within the depth camera's range (Table 3: 6.0 m), the farthest a
+# voxel of the onboard map can be.
+OBSERVED_RANGE_M = 6.0
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,7 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
     else:
         result = _run_with_log(cfg, world, Path(log_path))
     metrics = flight_metrics(cfg, world, result)
+    observed = exploration_observed_pct(world, result, OBSERVED_RANGE_M, cfg.voxel_size_m)
     t, cum = sensed_series(result, spec.duration_s, spec.series_step_s)
     wall = time.perf_counter() - wall0
     st = result.stats
@@ -105,6 +109,7 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
         "voxels_sensed": int(metrics.get("voxels_sensed", 0)),
         "voxels_sensed_series_total": int(cum[-1]) if cum else 0,
         "exploration_pct": float(metrics["exploration_pct"]),
+        "exploration_observed_pct": observed,
         "path_length_m": round(float(result.path_length_m), 3),
         "collisions": int(result.collisions),
         "wall_sensed_pct_2_5": float(metrics["wall_sensed_pct_within"]["2.5"]),
@@ -118,6 +123,21 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
         "log": log_path,
     }
     return rec
+
+
+def exploration_observed_pct(world, result, max_range_m: float, cell_m: float) -> float:
+    """Lining (walls + arch) seen by an inspection camera from any distance <= ``max_range_m``, in % of half
+    the lining, capped at 100 (our reading of the paper's Table 5, docs/metrics.md): true poses, true surface."""
+    from tunnelreport.geometry.tunnel import Region
+    from tunnelreport.gsd.coverage import SurfaceCoverage, observe
+
+    tunnel, cams = world.tunnel, world.rig.visual
+    cov = SurfaceCoverage.empty(tunnel, cams, cell_m=cell_m)
+    if len(result.trigger_T_true):
+        observe(cov, tunnel, cams, result.trigger_T_true, rays_x=24, rays_y=18, max_range_m=max_range_m)
+    lining = tunnel.surface_area(None) - tunnel.surface_area(Region.FLOOR)
+    seen = float((cov.cell_area_m2() * (cov.mask("lining") & (cov.min_dist_m <= max_range_m))).sum())
+    return round(min(100.0, 100.0 * seen / (0.5 * lining)), 3)
 
 
 def _num(x) -> float | None:
