@@ -207,8 +207,8 @@ class DefectSet:
             mean_w = float(np.sum(seg_len * 0.5 * (c.width_mm[:-1] + c.width_mm[1:])) / max(seg_len.sum(), 1e-12))
             cracks.append({
                 "id": c.id, "type": "crack", "region": c.region,
-                "polyline_su": np.round(c.polyline_su, 6).tolist(),
-                "width_profile_mm": np.round(c.width_mm, 4).tolist(),
+                "polyline_su": c.polyline_su.tolist(),
+                "width_profile_mm": c.width_mm.tolist(),
                 "points_map": pts(c.polyline_su),
                 "length_mm": round(c.length_m * 1000, 2),
                 "width_mm": round(float(c.width_mm.max()), 3),
@@ -221,7 +221,7 @@ class DefectSet:
             inlets.append({
                 "id": w.id, "type": "water_inlet", "region": w.region,
                 "centre_su": list(w.centre_su), "radii_m": list(w.radii_m),
-                "edge_harmonics": np.round(w.edge_harmonics, 6).tolist(),
+                "edge_harmonics": w.edge_harmonics.tolist(),
                 "outline_su": np.round(outline, 6).tolist(),
                 "centre_map": pts([w.centre_su])[0] if tunnel is not None else None,
                 "outline_map": pts(outline),

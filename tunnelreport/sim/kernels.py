@@ -241,7 +241,8 @@ def _dots(x, y, fp, cell, salt, density):
 T_SALT, T_BASE_LINING, T_BASE_FLOOR, T_LARGE_AMP, T_FINE_AMP, T_DOT_AMP = 0, 1, 2, 3, 4, 5
 T_JOINT_SPACING, T_JOINT_OFFSET, T_JOINT_HALF_W, T_JOINT_DARK = 6, 7, 8, 9
 T_STAIN_AMP, T_EFFL_AMP, T_LINING_END, T_CATENARY_ALBEDO, T_MARGIN_ALBEDO = 10, 11, 12, 13, 14
-T_SIZE = 15
+T_PORE_DENSITY, T_PORE_DARK = 15, 16
+T_SIZE = 17
 
 
 @njit(cache=True, fastmath=_FM)
@@ -260,6 +261,10 @@ def albedo_px(s, u, fp, region, tex, joint_u):
     cov, b = _dots(s, u, fp, 0.005, salt + np.uint64(202), 0.5)
     if cov > 0.0:
         a += cov * tex[T_DOT_AMP] * (b - 0.5) * base * 2.0
+    # air voids ("bug holes", 2-8 mm): dark pores in 12 mm cells, the blobs SIFT keys on
+    cov, b = _dots(s, u, fp, 0.012, salt + np.uint64(606), tex[T_PORE_DENSITY])
+    if cov > 0.0:
+        a *= 1.0 - cov * tex[T_PORE_DARK] * (0.5 + 0.5 * b)
     # stains (dark) and efflorescence (white deposits) from one slow noise: its high and low tails
     st = value_noise(s * (1.0 / 3.1) + 11.3, u * (1.0 / 2.3) + 7.7, salt + np.uint64(404))
     stain = _smoothstep(0.62, 0.85, st)

@@ -1,7 +1,8 @@
 """Procedural concrete lining texture in surface coordinates (s, u), deterministic from the tunnel seed.
 
-Layers (kernels.albedo_px): large-scale unevenness of the casting (value-noise octaves 2 m .. 0.17 m),
-fine cement-paste texture (40 mm .. 1 mm), aggregate speckle (discs in 7 mm and 3 mm cells), dark
+Layers (kernels.albedo_px): large-scale unevenness of the casting (value-noise octaves 2 m and 0.45 m),
+fine cement-paste texture (60 mm .. 1.4 mm), aggregate speckle (discs in 5 mm cells), air voids
+(dark pores of 2-8 mm in 12 mm cells), dark
 stains (1-4 m) and efflorescence (white deposits), formwork joints every ``joint_spacing_m`` along s
 and longitudinal construction joints at the spring lines and the wall bases, a few mm wide and
 darker. Octaves and discs finer than the pixel footprint fade to their mean (anti-aliasing), so the
@@ -44,6 +45,8 @@ class LiningTexture:
     joint_darkening: float = 0.45
     stain_amplitude: float = 0.25
     efflorescence_amplitude: float = 0.5
+    pore_density: float = 0.12  # fraction of 12 mm cells holding an air void
+    pore_darkening: float = 0.5
     catenary_albedo: float = 0.12  # weathered copper / bronze contact wire
     tag_margin_albedo: float = 0.9  # white paint of the quiet zone
 
@@ -66,6 +69,8 @@ class LiningTexture:
         t[K.T_LINING_END] = tunnel.profile.lining_length if tunnel is not None else np.inf
         t[K.T_CATENARY_ALBEDO] = self.catenary_albedo
         t[K.T_MARGIN_ALBEDO] = self.tag_margin_albedo
+        t[K.T_PORE_DENSITY] = self.pore_density
+        t[K.T_PORE_DARK] = self.pore_darkening
         return t
 
     @classmethod
