@@ -721,15 +721,23 @@ def voxel_flags(hkeys, hvals, flags, i, j, k):
 def classify_voxel(hkeys, hvals, flags, nb, bx, by, bz, i, j, k, cos_floor, cos_ceiling, col_n, band_n):
     """Surface class of occupied voxel (i, j, k).
 
-    Floor: free-side normal within acos(cos_floor) of +z and the lowest occupied voxel found scanning
-    down ``col_n`` voxels is at most ``band_n`` voxels below (roughly horizontal, near the bottom).
+    Floor: a voxel of the 3 x 3 layer above is free, the free-side normal is within acos(cos_floor) of +z (a loose test:
+    a floor seen at a grazing angle has free neighbours towards the sensor too) and the lowest occupied
+    voxel found scanning down ``col_n`` voxels is at most ``band_n`` voxels below (roughly horizontal,
+    near the bottom of the cross-section).
     Ceiling: free-side normal within acos(cos_ceiling) of -z. Wall: everything else (also no free
     neighbour: a surface seen only edge-on still gives gain).
     """
     nx, ny, nz, n = free_side_normal(flags, nb, bx, by, bz, i, j, k)
     if n == 0:
         return CLS_WALL
-    if nz >= cos_floor:
+    open_above = False
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            f = _flags_nb(flags, nb, bx, by, bz, i + dx, j + dy, k + 1)
+            if (f & FREE) != 0 and (f & OCC) == 0:
+                open_above = True
+    if nz >= cos_floor and open_above:
         lowest = 0
         for d in range(1, col_n + 1):
             f = voxel_flags(hkeys, hvals, flags, i, j, k - d)

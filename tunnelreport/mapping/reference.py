@@ -96,7 +96,7 @@ class ReferenceMap:
     voxel_size_m: float = 0.2
     min_hits: int = 1
     weight_max: float = 10000.0
-    floor_max_tilt_deg: float = 30.0
+    floor_max_tilt_deg: float = 60.0
     ceiling_max_tilt_deg: float = 60.0
     floor_band_m: float = 1.5
     floor_scan_m: float = 3.0
@@ -174,7 +174,9 @@ class ReferenceMap:
         vs = self.voxel_size_m
         col_n = max(1, int(round(self.floor_scan_m / vs)))
         band_n = int(round(self.floor_band_m / vs))
-        if nz >= math.cos(math.radians(self.floor_max_tilt_deg)):
+        open_above = any(f and not o for f, o in (self.flags_of((key[0] + dx, key[1] + dy, key[2] + 1))
+                                                   for dx in (-1, 0, 1) for dy in (-1, 0, 1)))
+        if nz >= math.cos(math.radians(self.floor_max_tilt_deg)) and open_above:
             lowest = 0
             for d in range(1, col_n + 1):
                 if self.flags_of((key[0], key[1], key[2] - d))[1]:

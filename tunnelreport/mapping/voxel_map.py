@@ -35,7 +35,8 @@ class MapParams:
     min_hits : clouds that must end in a voxel before it is occupied (1 = every surface return counts;
         raise it to reject isolated depth outliers). Saturates at 255.
     weight_max : cap of the TSDF-style weight (Voxblox ``max_weight`` default 10000).
-    floor_max_tilt_deg : a surface whose free-side normal is within this angle of +z can be floor.
+    floor_max_tilt_deg : a surface voxel with free space above and a free-side normal within this angle
+        of +z can be floor (loose: seen at a grazing angle, a floor has free neighbours towards the sensor).
     ceiling_max_tilt_deg : a surface whose free-side normal is within this angle of -z is ceiling.
     floor_band_m : an up-facing voxel is floor if the lowest occupied voxel found below it (scanning
         ``floor_scan_m`` down) is at most this far below (1.5 m covers the 1.2 m raised track bed of the
@@ -47,7 +48,7 @@ class MapParams:
     voxel_size_m: float = 0.2
     min_hits: int = 1
     weight_max: float = 10000.0
-    floor_max_tilt_deg: float = 30.0
+    floor_max_tilt_deg: float = 60.0
     ceiling_max_tilt_deg: float = 60.0
     floor_band_m: float = 1.5
     floor_scan_m: float = 3.0
