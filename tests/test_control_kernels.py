@@ -142,3 +142,19 @@ def test_mpc_prepare_matches_reference(seed, use_obs, preview):
         outs.append(st_)
     for a, b in zip(*outs, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-10)
+
+
+@settings(max_examples=60, deadline=None)
+@given(SEEDS, st.booleans(), st.sampled_from([0.0, 0.3, -2.0]))
+def test_mpc_finish_matches_reference(seed, octagon, dpsi):
+    rng = np.random.default_rng(seed)
+    sol = rng.normal(0, 0.2, 12)
+    x0 = rng.normal(0, 0.5, 8)
+    fin = np.array([0.093, 0.143, 3.0, 1.0, 0.184, 0.756, 10.76, 7.01, 0.924])
+    outs = []
+    for fn in (kernels.mpc_finish_kernel, kernels.mpc_finish_ref):
+        u_prev, cmd = np.zeros(3), np.zeros(4)
+        fn(sol, 5, fin, x0, octagon, dpsi, 0.4, u_prev, cmd)
+        outs.append((u_prev, cmd))
+    for a, b in zip(outs[0], outs[1], strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-12)

@@ -284,7 +284,7 @@ def mpc_prepare_kernel(
     3. References ``ref_p``/``ref_v`` ((1, 3) set-point or (N+1, 3) preview, world) rotated likewise,
        then :func:`mpc_vectors_kernel` fills q, l, u.
     4. ``att_prev`` := current attitude. ``aux = [u_ss0 (3), v0 outside the limits]``; ``v_bound`` (4,) =
-       heading-frame box (3) and the octagon's diagonal limit ``|vx +- vy| / sqrt 2`` (inf for boxes).
+       the box (3) and the octagon's facet limit (apothem; inf for boxes), normals at 22.5 + j 45 deg.
     """
     if use_obs:
         ax_h = g * math.tan(att_prev[1])
@@ -340,9 +340,11 @@ def mpc_prepare_kernel(
     for i in range(3):
         if abs(x0[3 + i]) > v_bound[i]:
             excess = 1.0
-    s2 = 1.0 / math.sqrt(2.0)
-    if abs(x0[3] + x0[4]) * s2 > v_bound[3] or abs(x0[3] - x0[4]) * s2 > v_bound[3]:
-        excess = 1.0
+    # Octagon facets (normals at 22.5 + j 45 deg, apothem v_bound[3]; inf for boxes).
+    for j in range(4):
+        ang = math.pi / 8.0 + j * math.pi / 4.0
+        if abs(math.cos(ang) * x0[3] + math.sin(ang) * x0[4]) > v_bound[3]:
+            excess = 1.0
     aux[3] = excess
 
 
@@ -397,5 +399,70 @@ def mpc_prepare_ref(
     uss0 = mpc_vectors_ref(x0, d_h, np.hstack([rp, rv]), u_prev, Mr, Md, Qd, P, Rd, Rdelta, Bd, q, l, u)
     att_prev[:] = (roll, pitch, yaw)
     aux[:3] = uss0
-    diag = np.abs([x0[3] + x0[4], x0[3] - x0[4]]) / np.sqrt(2.0)
-    aux[3] = float(np.any(np.abs(x0[3:6]) > v_bound[:3]) or np.any(diag > v_bound[3]))
+    ang = np.pi / 8 + np.arange(4) * np.pi / 4
+    facets = np.abs(np.cos(ang) * x0[3] + np.sin(ang) * x0[4])
+    aux[3] = float(np.any(np.abs(x0[3:6]) > v_bound[:3]) or np.any(facets > v_bound[3]))
+
+
+@njit(cache=True)
+def mpc_finish_kernel(sol, off, fin, x0, octagon, dpsi, yaw_rate, u_prev, cmd):
+    """After the QP: project the applied input onto its node-0 constraints, map it to the body.
+
+    ``u = sol[off:off+3]`` (frame ``[roll_ref, pitch_ref, vz_ref]``) is clipped to the input boxes
+    ``fin[0:3]``, ``vz_ref`` to the vz-loop acceleration band ``k u in vz0 * fin[3] +- fin[4]``
+    (``fin[5]`` = k_vz), and, with ``octagon``, the tilt acceleration ``(g k_p u_p, -g k_r u_r)``
+    (``fin[6]`` = g k_r, ``fin[7]`` = g k_p) is scaled into the octagon of apothem ``fin[8]``: an ADMM
+    iterate cut at max_iter can violate these by a few percent (measured 1.085 m/s^2 on a z step).
+    ``u_prev`` := the projected frame input. The tilt acceleration is then rotated by ``-dpsi`` into
+    the body frame and divided by each axis' own gain (steady state exact although k_roll != k_pitch),
+    clipped again. ``cmd`` (4,) := ``[roll_ref, pitch_ref, yaw_rate, vz_ref]`` (body).
+    """
+    u_r = min(max(sol[off], -fin[0]), fin[0])
+    u_p = min(max(sol[off + 1], -fin[1]), fin[1])
+    vz0 = x0[5] * fin[3]
+    u_z = min(max(sol[off + 2], -fin[2], (vz0 - fin[4]) / fin[5]), fin[2], (vz0 + fin[4]) / fin[5])
+    if octagon:
+        ax_h = fin[7] * u_p
+        ay_h = -fin[6] * u_r
+        worst = 0.0
+        for j in range(4):
+            ang = math.pi / 8.0 + j * math.pi / 4.0
+            worst = max(worst, abs(math.cos(ang) * ax_h + math.sin(ang) * ay_h) / fin[8])
+        if worst > 1.0:
+            u_r /= worst
+            u_p /= worst
+    u_prev[0] = u_r
+    u_prev[1] = u_p
+    u_prev[2] = u_z
+    c_r, c_p = u_r, u_p
+    if dpsi != 0.0:
+        cd, sd = math.cos(dpsi), math.sin(dpsi)
+        ax_h = fin[7] * u_p
+        ay_h = -fin[6] * u_r
+        c_p = min(max((cd * ax_h + sd * ay_h) / fin[7], -fin[1]), fin[1])
+        c_r = min(max(-(-sd * ax_h + cd * ay_h) / fin[6], -fin[0]), fin[0])
+    cmd[0] = c_r
+    cmd[1] = c_p
+    cmd[2] = yaw_rate
+    cmd[3] = u_z
+
+
+def mpc_finish_ref(sol, off, fin, x0, octagon, dpsi, yaw_rate, u_prev, cmd):
+    """Numpy reference of :func:`mpc_finish_kernel` (same in-place contract)."""
+    u = np.clip(np.asarray(sol[off : off + 3], dtype=float), -fin[:3], fin[:3])
+    vz0 = x0[5] * fin[3]
+    u[2] = np.clip(u[2], max(-fin[2], (vz0 - fin[4]) / fin[5]), min(fin[2], (vz0 + fin[4]) / fin[5]))
+    a = np.array([fin[7] * u[1], -fin[6] * u[0]])
+    if octagon:
+        ang = np.pi / 8 + np.arange(4) * np.pi / 4
+        worst = np.max(np.abs(np.cos(ang) * a[0] + np.sin(ang) * a[1])) / fin[8]
+        if worst > 1.0:
+            u[:2] /= worst
+            a /= worst
+    u_prev[:] = u
+    R = np.array([[np.cos(dpsi), np.sin(dpsi)], [-np.sin(dpsi), np.cos(dpsi)]])
+    a_b = R @ a
+    body = u[:2].copy() if dpsi == 0.0 else np.array([-a_b[1] / fin[6], a_b[0] / fin[7]])
+    if dpsi != 0.0:
+        body = np.clip(body, -fin[:2], fin[:2])
+    cmd[:] = (body[0], body[1], yaw_rate, u[2])

@@ -456,8 +456,8 @@ class LinearMPC:
         self._g = vp.g_m_s2
         self._a_vz = vp.k_vz / vp.tau_vz_s
         self._u_b = self.qp["u_bound"]
-        self._u_b_list = [float(v) for v in self._u_b]
-        self._v_b = np.r_[self.qp["v_bound"], _INF]  # [3]: unused diagonal slot (octagon checked in python)
+        oct_apothem = _OCT * mp.v_max_m_s + 1e-9 if mp.constraint_shape == "octagon" else _INF
+        self._v_b = np.r_[self.qp["v_bound"], oct_apothem]
         self._off_u = int(self.qp["off_u"])
         self._z = np.zeros(6)
         self._d_h = np.zeros(3)
@@ -472,6 +472,9 @@ class LinearMPC:
         self._vz_acc_band = mp.a_max_m_s2 * vp.tau_vz_s
         self._vz_drag_fac = 1.0 + vp.drag_per_s[2] * vp.tau_vz_s
         self._a_facet = _OCT * mp.a_max_m_s2
+        self._fin = np.array(
+            [*self._u_b, self._vz_drag_fac, self._vz_acc_band, self._k_vz, self._gk_r, self._gk_p, self._a_facet]
+        )
         self._solver = osqp.OSQP()
         self._solver.setup(
             P=self.qp["P"],
@@ -593,7 +596,7 @@ class LinearMPC:
             d_h,
             aux,
         )
-        if aux[3] != 0.0 or self._v_relaxed or (self._octagon and self._oct_excess(x0)):
+        if aux[3] != 0.0 or self._v_relaxed:
             self._relax_velocity_bounds(x0)
         ts = time.thread_time() if rec else 0.0
         status, iters, sol = self._solve()
@@ -601,34 +604,20 @@ class LinearMPC:
             self.stats.solve_cpu_s.append(time.thread_time() - ts)
         stats = self.stats
         off = self._off_u
-        ub = self._u_b_list
         if status in _OK_STATUS:
-            u_r, u_p, u_z = float(sol[off]), float(sol[off + 1]), float(sol[off + 2])
+            u_src = sol
             if status > 2:
                 stats.n_max_iter += 1
         else:
             # rw LQR backup around the node-0 target.
-            r0 = np.r_[self._heading(rp[0], yaw), self._heading(rv[0], yaw)]
+            r0 = np.r_[self._heading(rp[0], psi_f), self._heading(rv[0], psi_f)]
             ss0 = self.model.Mr @ r0 + self.model.Md @ d_h
-            u_b = aux[:3] + self.model.K_lqr @ (ss0[:NX] - x0)
-            u_r, u_p, u_z = float(u_b[0]), float(u_b[1]), float(u_b[2])
+            u_src = aux[:3] + self.model.K_lqr @ (ss0[:NX] - x0)
+            off = 0
             stats.n_fallbacks += 1
-        # The applied input is projected onto its node-0 constraints: an ADMM iterate cut at
-        # max_iter can violate them by a few percent (measured 1.085 m/s^2 on a z step).
-        u_r = min(max(u_r, -ub[0]), ub[0])
-        u_p = min(max(u_p, -ub[1]), ub[1])
-        vz0, tau_a = x0[5] * self._vz_drag_fac, self._vz_acc_band
-        u_z = min(max(u_z, -ub[2], (vz0 - tau_a) / self._k_vz), ub[2], (vz0 + tau_a) / self._k_vz)
-        if self._octagon:
-            ax_h, ay_h = self._gk_p * u_p, -self._gk_r * u_r
-            worst = max(abs(c * ax_h + sn * ay_h) for c, sn in OCT_NORMALS) / self._a_facet
-            if worst > 1.0:
-                u_r, u_p = u_r / worst, u_p / worst
         stats.n_steps += 1
         stats.iterations.append(iters)
         stats.status.append(status)
-        up = self.u_prev
-        up[0], up[1], up[2] = u_r, u_p, u_z
         # Yaw outside the QP (rw linear_mpc.cpp): P control with wrap and feed-forward, clipped.
         if ref_yaw is None:
             yaw_rate = ref_yaw_rate
@@ -637,23 +626,16 @@ class LinearMPC:
             yaw_rate = mp.K_yaw * e + ref_yaw_rate
         yr_max = mp.yaw_rate_max_rad_s
         yaw_rate = min(max(yaw_rate, -yr_max), yr_max)
-        c_r, c_p = u_r, u_p
-        # Frame tilt -> body tilt. The frame acceleration (g k_p u_p, -g k_r u_r) is rotated into the
-        # body frame expected once the tilt is realised: the heading offset now plus the yaw turned
-        # during the attitude lag (yaw_rate * yaw_lead_s). Scaling by each axis' own gain keeps the
-        # steady state exact although k_roll != k_pitch (rw's world frame is not: note 2.1).
-        dpsi = delta + yaw_rate * self._yaw_lead_s
-        if dpsi != 0.0:
-            cd, sd = math.cos(dpsi), math.sin(dpsi)
-            ax_h = self._gk_p * u_p
-            ay_h = -self._gk_r * u_r
-            c_p = (cd * ax_h + sd * ay_h) / self._gk_p
-            c_r = -(-sd * ax_h + cd * ay_h) / self._gk_r
-            c_r = min(max(c_r, -ub[0]), ub[0])
-            c_p = min(max(c_p, -ub[1]), ub[1])
+        # Projection onto the node-0 constraints, frame -> body tilt (kernels.mpc_finish_kernel). The
+        # body frame is the one expected once the tilt is realised: heading offset now plus the yaw
+        # turned during the attitude lag (yaw_rate * yaw_lead_s).
+        cmd = np.empty(4)
+        kernels.mpc_finish_kernel(
+            u_src, off, self._fin, x0, self._octagon, delta + yaw_rate * self._yaw_lead_s, yaw_rate, self.u_prev, cmd
+        )
         if rec:
             stats.step_cpu_s.append(time.thread_time() - t0)
-        return np.array([c_r, c_p, yaw_rate, u_z])
+        return cmd
 
     def _rotate_u_prev(self, dpsi: float) -> None:
         """Express the previous tilt input in a frame turned by ``dpsi`` (for the input-rate cost)."""
