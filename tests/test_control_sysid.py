@@ -75,11 +75,19 @@ def test_identification_flight_recovers_table2():
             s = vehicle.step(s, cmd[i], 1.0 / odo_hz, P)
             j += 1
     resp = sysid.responses_from_odometry(Q, VB, WB)
-    fits = sysid.fit_all(sysid.split_identification_log(T, C, L, resp))
-    assert set(fits) == set(sysid.AXES)
-    for axis, (k, tau) in fits.items():
-        k_true, tau_true = TABLE2[axis]
-        assert k == pytest.approx(k_true, rel=0.05), axis
-        assert tau == pytest.approx(tau_true, rel=0.05), axis
+    for split in (sysid.split_identification_log(T, C, L, resp), sysid.split_by_command(T, C, resp)):
+        fits = sysid.fit_all(split)
+        assert set(fits) == set(sysid.AXES)
+        for axis, (k, tau) in fits.items():
+            k_true, tau_true = TABLE2[axis]
+            assert k == pytest.approx(k_true, rel=0.05), axis
+            assert tau == pytest.approx(tau_true, rel=0.05), axis
     # The open-loop flight stays near its start (the schedule is drift-free up to lag effects).
     assert np.linalg.norm(s[:3] - [0.0, 0.0, 2.0]) < 1.0
+
+
+def test_command_schedule_plays_the_identification_flight():
+    f = sysid.command_schedule(rate_hz=50.0, t0_s=2.0)
+    t_s, cmds, _ = sysid.identification_schedule(rate_hz=50.0)
+    assert f(1.9) is None and f(2.0 + f.duration_s + 0.01) is None
+    np.testing.assert_array_equal(f(2.0 + t_s[100] + 0.001), cmds[100])

@@ -214,3 +214,54 @@ def split_identification_log(
         if m.sum() >= 20:
             out[axis] = (np.asarray(t)[m], np.asarray(cmd)[m, i], np.asarray(responses[axis])[m])
     return out
+
+
+def split_by_command(
+    t: np.ndarray, cmd: np.ndarray, responses: Mapping[str, np.ndarray], margin_s: float = 1.0
+) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Like :func:`split_identification_log` but from the logged commands alone (no axis labels).
+
+    Axis ``i``'s window runs from ``margin_s`` before its first non-zero command to ``margin_s``
+    after its last one, cut where another axis' excitation starts or ends. ``t`` (T,), ``cmd`` (T, 4)
+    (the command in force at each response sample), ``responses[axis]`` (T,).
+    """
+    t = np.asarray(t, dtype=float)
+    cmd = np.asarray(cmd, dtype=float)
+    spans = {}
+    for i, axis in enumerate(AXES):
+        nz = np.nonzero(cmd[:, i] != 0.0)[0]
+        if nz.size:
+            spans[axis] = (t[nz[0]], t[nz[-1]])
+    out = {}
+    for axis, (a, b) in spans.items():
+        lo, hi = a - margin_s, b + margin_s
+        for other, (oa, ob) in spans.items():
+            if other == axis:
+                continue
+            if ob < a:
+                lo = max(lo, ob + 1e-9)
+            if oa > b:
+                hi = min(hi, oa - 1e-9)
+        m = (t >= lo) & (t <= hi)
+        if m.sum() >= 20:
+            out[axis] = (t[m], cmd[m, AXIS_INDEX[axis]], np.asarray(responses[axis])[m])
+    return out
+
+
+def command_schedule(rate_hz: float = 50.0, t0_s: float = 0.0, repeats: int = 2):
+    """Open-loop command source for ``simulate --planner sysid``: ``f(t) -> (4,) cmd`` or None.
+
+    Plays :func:`identification_schedule` from ``t0_s`` (zero-order hold at ``rate_hz``) and returns
+    None before ``t0_s`` and after the end, so the caller's MPC holds position around the flight.
+    """
+    t_s, cmds, _ = identification_schedule(rate_hz=rate_hz, repeats=repeats)
+    t_end = t_s[-1] + 1.0 / rate_hz
+
+    def f(t: float) -> np.ndarray | None:
+        tau = t - t0_s
+        if tau < 0.0 or tau >= t_end:
+            return None
+        return cmds[min(int(tau * rate_hz + 1e-9), cmds.shape[0] - 1)].copy()
+
+    f.duration_s = t_end  # type: ignore[attr-defined]
+    return f
