@@ -48,9 +48,15 @@ def simulate(
                                                   "0.2 m map at 6 m).")] = "64x48",
     max_speed: Annotated[float, typer.Option(help="Maximum speed (m/s), Table 3: 2.0.", min=0.05)] = 2.0,
     max_height: Annotated[float, typer.Option(help="Maximum flight height above the floor (m).")] = 100.0,
+    safety_distance: Annotated[float, typer.Option(help="Collision radius / safety distance to obstacles (m); "
+                                                   "Table 3: 1.0, the real test: 1.5.", min=0.3)] = 1.0,
     mpc_rate: Annotated[float, typer.Option(help="MPC rate (Hz), 50-100.", min=10, max=200)] = 50.0,
     drift: Annotated[bool, typer.Option("--drift/--no-drift", help="Odometry drift (T265-like) on/off.")]
     = True,
+    initial_turn: Annotated[bool, typer.Option("--initial-turn", help="Tree planners: turn 360 deg after take-off "
+                                               "so the depth camera maps both walls early.")] = False,
+    goal_distance: Annotated[float, typer.Option(help="goal-return missions: the goal's distance ahead (m).")]
+    = 25.0,
     raw_images: Annotated[bool, typer.Option("--raw-images", help="Write sensor_msgs/Image instead of "
                                              "CompressedImage (JPEG, PNG for thermal).")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
@@ -79,8 +85,10 @@ def simulate(
                     duration_s=duration, seed=seed, images=images, image_scale=image_scale,
                     image_rate_hz=image_rate, cameras=cams, compressed_images=not raw_images,
                     depth_width_px=dw, depth_height_px=dh, mpc_rate_hz=mpc_rate,
-                    limits=Limits(v_max_m_s=max_speed, max_height_m=max_height),
-                    drift=dataclasses.replace(OdometryDrift(), enabled=drift))
+                    limits=Limits(v_max_m_s=max_speed, max_height_m=max_height, collision_radius_m=safety_distance,
+                                  safety_distance_m=safety_distance),
+                    drift=dataclasses.replace(OdometryDrift(), enabled=drift), initial_turn=initial_turn,
+                    goal_distance_m=goal_distance)
     from tunnelreport.sim.run import simulate_to_log
 
     with progress() as bar:

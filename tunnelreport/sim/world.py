@@ -41,6 +41,7 @@ class SimConfig:
     start_lateral_m: float = 0.0
     start_height_m: float = 1.0
     goal_distance_m: float = 25.0
+    initial_turn: bool = False  # a 360 deg turn after take-off so both walls are mapped early (paper's future work)
     body_radius_m: float = 0.45  # DJI Matrice 100: about 90 cm across
     limits: Limits = field(default_factory=Limits)
     drift: OdometryDrift = field(default_factory=OdometryDrift)
@@ -93,7 +94,7 @@ def build_world(cfg: SimConfig, rig_name: str = "paper") -> World:
     extent = max(5.0, tunnel.length - cfg.start_s - 8.0)
     planner = make_planner(cfg.planner, d_sensed=cfg.d_sensed_m, limits=lim, extent_m=extent, axis_yaw=axis_yaw,
                            rig=rig, mission=cfg.mission, goal_distance_m=cfg.goal_distance_m, seed=cfg.seed,
-                           tunnel=tunnel)
+                           tunnel=tunnel, initial_turn=cfg.initial_turn)
     from tunnelreport.mapping.voxel_map import MapParams, VoxelMap
     from tunnelreport.planner.gain import InspectionGain, make_bundle
 
