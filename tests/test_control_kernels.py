@@ -150,11 +150,12 @@ def test_mpc_finish_matches_reference(seed, octagon, dpsi):
     rng = np.random.default_rng(seed)
     sol = rng.normal(0, 0.2, 12)
     x0 = rng.normal(0, 0.5, 8)
-    fin = np.array([0.093, 0.143, 3.0, 1.0, 0.184, 0.756, 10.76, 7.01, 0.924])
+    fin = np.array([0.093, 0.143, 3.0, 1.0, 0.184, 0.756, 10.76, 7.01, 0.924, 0.184])
+    dz = float(rng.normal(0, 0.5))
     outs = []
     for fn in (kernels.mpc_finish_kernel, kernels.mpc_finish_ref):
         u_prev, cmd = np.zeros(3), np.zeros(4)
-        fn(sol, 5, fin, x0, octagon, dpsi, 0.4, u_prev, cmd)
+        fn(sol, 5, fin, x0, dz, octagon, dpsi, 0.4, u_prev, cmd)
         outs.append((u_prev, cmd))
     for a, b in zip(outs[0], outs[1], strict=True):
         np.testing.assert_allclose(a, b, atol=1e-12)

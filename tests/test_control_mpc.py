@@ -237,3 +237,26 @@ def test_params_preset_and_validation():
         MPCParams(constraint_shape="circle")  # type: ignore[arg-type]
     with pytest.raises(BadInput):
         MPCParams(v_max_m_s=0.0)
+
+
+@pytest.mark.parametrize("gain_factor", [0.8, 1.2])
+def test_robust_to_20pct_gain_mismatch(gain_factor):
+    """Plant gains +-20 % off the model (note 3: robustness sweeps). +20 % once ran away in z."""
+    pp = dataclasses.replace(
+        VP,
+        k_roll=VP.k_roll * gain_factor,
+        k_pitch=VP.k_pitch * gain_factor,
+        k_vz=VP.k_vz * gain_factor,
+        k_yaw_rate=VP.k_yaw_rate * gain_factor,
+    )
+    mpc = LinearMPC(MPCParams(), VP)
+    log = cl.simulate(
+        mpc, hover_state((0, 0, 1)), 50.0, cl.waypoint_reference(cl.NOTE_WAYPOINTS, cl.NOTE_YAWS, 10.0), plant_params=pp
+    )
+    assert mpc.stats.n_fallbacks == 0
+    assert np.linalg.norm(log.state[-1, :3] - cl.NOTE_WAYPOINTS[-1]) < 0.01
+    sl = (log.t >= 10.0) & (log.t < 20.0 - 1e-9)
+    m = cl.step_metrics(log.t[sl] - 10.0, log.state[sl, 0], 0.0, 6.0)
+    assert m["overshoot_pct"] <= 8.0 and m["settle_s"] <= 7.5  # measured 5.6 % / 6.8 s at 0.8
+    assert np.linalg.norm(log.state[:, 3:5], axis=1).max() <= 1.03 * 2.0
+    assert np.abs(log.state[:, 5]).max() <= 1.03 * 2.0

@@ -405,21 +405,22 @@ def mpc_prepare_ref(
 
 
 @njit(cache=True)
-def mpc_finish_kernel(sol, off, fin, x0, octagon, dpsi, yaw_rate, u_prev, cmd):
+def mpc_finish_kernel(sol, off, fin, x0, dz, octagon, dpsi, yaw_rate, u_prev, cmd):
     """After the QP: project the applied input onto its node-0 constraints, map it to the body.
 
     ``u = sol[off:off+3]`` (frame ``[roll_ref, pitch_ref, vz_ref]``) is clipped to the input boxes
-    ``fin[0:3]``, ``vz_ref`` to the vz-loop acceleration band ``k u in vz0 * fin[3] +- fin[4]``
-    (``fin[5]`` = k_vz), and, with ``octagon``, the tilt acceleration ``(g k_p u_p, -g k_r u_r)``
-    (``fin[6]`` = g k_r, ``fin[7]`` = g k_p) is scaled into the octagon of apothem ``fin[8]``: an ADMM
-    iterate cut at max_iter can violate these by a few percent (measured 1.085 m/s^2 on a z step).
+    ``fin[0:3]``; ``vz_ref`` to the vz-loop band ``k u in vz0 fin[3] - dz tau +- fin[4]`` (``fin[4]`` =
+    a_max tau, ``fin[5]`` = k_vz, ``fin[9]`` = tau_vz, ``dz`` the z disturbance: the total acceleration
+    is bounded); with ``octagon`` the tilt acceleration ``(g k_p u_p, -g k_r u_r)`` (``fin[6]`` = g k_r,
+    ``fin[7]`` = g k_p) is scaled into the octagon of apothem ``fin[8]``. An ADMM iterate cut at
+    max_iter can violate these by a few percent (measured 1.085 m/s^2 on a z step).
     ``u_prev`` := the projected frame input. The tilt acceleration is then rotated by ``-dpsi`` into
     the body frame and divided by each axis' own gain (steady state exact although k_roll != k_pitch),
     clipped again. ``cmd`` (4,) := ``[roll_ref, pitch_ref, yaw_rate, vz_ref]`` (body).
     """
     u_r = min(max(sol[off], -fin[0]), fin[0])
     u_p = min(max(sol[off + 1], -fin[1]), fin[1])
-    vz0 = x0[5] * fin[3]
+    vz0 = x0[5] * fin[3] - dz * fin[9]
     u_z = min(max(sol[off + 2], -fin[2], (vz0 - fin[4]) / fin[5]), fin[2], (vz0 + fin[4]) / fin[5])
     if octagon:
         ax_h = fin[7] * u_p
@@ -447,10 +448,10 @@ def mpc_finish_kernel(sol, off, fin, x0, octagon, dpsi, yaw_rate, u_prev, cmd):
     cmd[3] = u_z
 
 
-def mpc_finish_ref(sol, off, fin, x0, octagon, dpsi, yaw_rate, u_prev, cmd):
+def mpc_finish_ref(sol, off, fin, x0, dz, octagon, dpsi, yaw_rate, u_prev, cmd):
     """Numpy reference of :func:`mpc_finish_kernel` (same in-place contract)."""
     u = np.clip(np.asarray(sol[off : off + 3], dtype=float), -fin[:3], fin[:3])
-    vz0 = x0[5] * fin[3]
+    vz0 = x0[5] * fin[3] - dz * fin[9]
     u[2] = np.clip(u[2], max(-fin[2], (vz0 - fin[4]) / fin[5]), min(fin[2], (vz0 + fin[4]) / fin[5]))
     a = np.array([fin[7] * u[1], -fin[6] * u[0]])
     if octagon:

@@ -303,7 +303,12 @@ def build_qp(mp: MPCParams, vp: VehicleParams, model: MPCModel) -> dict:
     rows.append(Av.tocsr())
     lo.append(np.tile(-v_b, N))
     hi.append(np.tile(v_b, N))
-    # Mixed vz-loop acceleration row, nodes 0..N-1: Ac[5,5] vz_k + Bc[5,2] vz_ref_k.
+    # Mixed vz-loop acceleration row, nodes 0..N-1: Ac[5,5] vz_k + Bc[5,2] vz_ref_k + d_z within
+    # +-a_max; the bounds are shifted by -d_z every step (LinearMPC.step). Bounding the model part
+    # alone runs away under a gain mismatch: with the plant's k_vz 20 % high the observer's d_z grows
+    # with vz_ref, the unshifted lower bound (vz - a_max tau)/k forces vz_ref up, and the vehicle
+    # climbed away (measured).
+    row_z = sum(r.shape[0] for r in rows)
     Az = sp.lil_matrix((N, n))
     for k in range(N):
         Az[k, k * NX + 5] = model.Ac[5, 5]
@@ -343,6 +348,7 @@ def build_qp(mp: MPCParams, vp: VehicleParams, model: MPCModel) -> dict:
         "n": n,
         "off_u": off_u,
         "row_v": row_v,
+        "row_z": row_z,
         "u_bound": u_b,
         "v_bound": v_b,
     }
@@ -459,6 +465,8 @@ class LinearMPC:
         oct_apothem = _OCT * mp.v_max_m_s + 1e-9 if mp.constraint_shape == "octagon" else _INF
         self._v_b = np.r_[self.qp["v_bound"], oct_apothem]
         self._off_u = int(self.qp["off_u"])
+        self._row_z = int(self.qp["row_z"])
+        self._dz_rows = 0.0
         self._z = np.zeros(6)
         self._d_h = np.zeros(3)
         self._aux = np.zeros(4)
@@ -473,7 +481,16 @@ class LinearMPC:
         self._vz_drag_fac = 1.0 + vp.drag_per_s[2] * vp.tau_vz_s
         self._a_facet = _OCT * mp.a_max_m_s2
         self._fin = np.array(
-            [*self._u_b, self._vz_drag_fac, self._vz_acc_band, self._k_vz, self._gk_r, self._gk_p, self._a_facet]
+            [
+                *self._u_b,
+                self._vz_drag_fac,
+                self._vz_acc_band,
+                self._k_vz,
+                self._gk_r,
+                self._gk_p,
+                self._a_facet,
+                vp.tau_vz_s,
+            ]
         )
         self._solver = osqp.OSQP()
         self._solver.setup(
@@ -513,6 +530,7 @@ class LinearMPC:
         self._v_relaxed = False
         n_eq = (self._N + 1) * NX
         self._l[n_eq:] = self.qp["l"][n_eq:]
+        self._dz_rows = 0.0
         self._u[n_eq:] = self.qp["u"][n_eq:]
         self.stats = MPCStats()
 
@@ -596,6 +614,12 @@ class LinearMPC:
             d_h,
             aux,
         )
+        dz = float(d_h[2])
+        if dz != self._dz_rows:
+            rz = self._row_z
+            self._l[rz : rz + self._N] = -mp.a_max_m_s2 - dz
+            self._u[rz : rz + self._N] = mp.a_max_m_s2 - dz
+            self._dz_rows = dz
         if aux[3] != 0.0 or self._v_relaxed:
             self._relax_velocity_bounds(x0)
         ts = time.thread_time() if rec else 0.0
@@ -631,7 +655,16 @@ class LinearMPC:
         # turned during the attitude lag (yaw_rate * yaw_lead_s).
         cmd = np.empty(4)
         kernels.mpc_finish_kernel(
-            u_src, off, self._fin, x0, self._octagon, delta + yaw_rate * self._yaw_lead_s, yaw_rate, self.u_prev, cmd
+            u_src,
+            off,
+            self._fin,
+            x0,
+            dz,
+            self._octagon,
+            delta + yaw_rate * self._yaw_lead_s,
+            yaw_rate,
+            self.u_prev,
+            cmd,
         )
         if rec:
             stats.step_cpu_s.append(time.thread_time() - t0)
