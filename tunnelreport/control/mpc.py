@@ -1,28 +1,35 @@
 """Linear MPC after ethz-asl/mav_control_rw (``mav_linear_mpc``), solved with OSQP.
 
-Design (shared/notes/mpc.md section 2, "the prototype"):
+Design (shared/notes/mpc.md section 2, "the prototype"), with the deviations marked *:
 
-- Prediction model in the **heading frame** (world rotated by -yaw), 8 states
-  ``x = [p(3), v(3), roll, pitch]``, 3 inputs ``u = [roll_ref, pitch_ref, vz_ref]``, a disturbance
-  ``d(3)`` entering as an acceleration::
+- Prediction model, 8 states ``x = [p(3), v(3), roll, pitch]``, 3 inputs
+  ``u = [roll_ref, pitch_ref, vz_ref]``, a disturbance ``d(3)`` entering as an acceleration::
 
       p' = v
       vx' = -c_x vx + g pitch + d_x          vy' = -c_y vy - g roll + d_y
       vz' = (-vz + k_z vz_ref)/tau_z - c_z vz + d_z
       roll' = (-roll + k_roll roll_ref)/tau_roll   pitch' likewise   (PAPER.md Table 2)
 
-  Roll and pitch have different loops (k 1.097 vs 0.715), so rw's world-frame convention is not
-  exact; in the heading frame the body angles map 1:1 onto the model states (note: 12.9 %
-  overshoot otherwise).
+  expressed in a yaw-rotated frame. The note used the current heading (body tilts map 1:1; rw's
+  world frame is not exact because k_roll != k_pitch). *Default here: the frame of the reference
+  heading* (``MPCParams.frame``), which stays fixed during a yaw turn; body tilts are rotated into
+  it and the output rotated back with each axis' own gain. In the current-heading frame a turn
+  rotates the frame under the moving vehicle and the speed limit was overrun by 6 % at 0.5 m/s.
 - Exact ZOH (augmented expm) at ``prediction_dt_s`` = 0.1 s, ``horizon_steps`` N = 20 moves (2 s).
 - Cost as rw's CVXGEN problem: stage ``Q``/``R`` around per-node steady-state targets (pinv, rw
   ``steady_state_calculation.cpp``), input-rate term ``R_delta`` including ``u_0 - u_prev``, DARE
   terminal cost.
 - Sparse OSQP problem, variables ``z = [x_0..x_N, u_0..u_{N-1}]`` (n = 228), warm started; per step
-  only ``q``, ``l``, ``u`` change. Constraints per node: input boxes (which bound the steady-state
-  tilt acceleration by ``a_max``), ``|v| <= v_max`` (k = 1..N), a mixed row bounding the vz-loop
-  acceleration, and optionally an inscribed octagon on the horizontal velocity and acceleration.
-- Yaw is outside the QP: ``yaw_rate = clip(K_yaw wrap(psi_ref - psi) + psi_dot_ref, +-yaw_rate_max)``.
+  only ``q``, ``l``, ``u`` change (glue in numba: ``kernels.mpc_prepare_kernel`` /
+  ``mpc_finish_kernel``). Constraints per node: input boxes (which bound the steady-state tilt
+  acceleration by ``a_max``), velocity boxes (k = 1..N), a mixed row bounding the vz-loop
+  acceleration *including the disturbance estimate*, and (*default*) an inscribed octagon, vertices
+  on the axes, on the horizontal velocity and tilt acceleration, so the norms are limited.
+- *Velocity-envelope relaxation* when the current velocity is already outside (see
+  ``LinearMPC._relax_velocity_bounds``) so the QP stays feasible without ratcheting the speed up,
+  and *projection of the applied input* onto its node-0 constraints after the solve.
+- Yaw is outside the QP: ``yaw_rate = clip(K_yaw wrap(psi_ref - psi) + psi_dot_ref, +-yaw_rate_max)``;
+  *the tilt command is rotated by the yaw turned during the attitude lag* (``yaw_lead_s``).
 - Offset-free tracking through a steady-state Kalman disturbance observer over ``[p, v, d]`` in the
   world frame (rw ``KF_disturbance_observer`` noise values), with the measured attitude driving it.
 - The rw LQR backup (``u_ss + K (x_ss - x)``) is used when OSQP reports the problem infeasible
