@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import numpy as np
@@ -74,7 +75,7 @@ def main() -> None:
 
     # 2. Long planner-like flight.
     ref_long, p0 = planner_like_reference(args.duration, args.seed)
-    mpc = LinearMPC(mp, record_timing=False)
+    mpc = LinearMPC(mp, record_timing=True)
     w0, c0 = time.perf_counter(), time.thread_time()
     log = cl.simulate(mpc, hover_state(p0), args.duration, ref_long)
     cpu = time.thread_time() - c0
@@ -91,6 +92,12 @@ def main() -> None:
         f"  iterations median {st['iter_median']:.0f} mean {np.mean(mpc.stats.iterations):.1f}"
         f" p99 {st['iter_p99']:.0f}; capped {st['n_max_iter']}, fallbacks {st['n_fallbacks']}"
     )
+    print(
+        f"  MPC step CPU median {st['step_cpu_us_median']:.1f} us p99 {st['step_cpu_us_p99']:.1f} us;"
+        f" OSQP solve median {st['solve_cpu_us_median']:.1f} us"
+    )
+    load = os.getloadavg()[0]
+    print(f"  load average {load:.1f} on {os.cpu_count()} CPUs (CPU times inflate on a shared, loaded box)")
     print(f"  peer: note prototype {NOTE_RTF_50HZ:.0f}x CPU at 50 Hz -> ratio {rtf_cpu / NOTE_RTF_50HZ:.2f}")
     out = {
         "rate_hz": args.rate,
@@ -105,12 +112,15 @@ def main() -> None:
         "long_rtf_cpu": round(rtf_cpu, 1),
         "long_rtf_wall": round(rtf_wall, 1),
         "long_iter_mean": round(float(np.mean(mpc.stats.iterations)), 2),
+        "long_step_cpu_us_median": round(st["step_cpu_us_median"], 1),
+        "long_step_cpu_us_p99": round(st["step_cpu_us_p99"], 1),
         "long_fallbacks": st["n_fallbacks"],
         "long_max_iter": st["n_max_iter"],
         "long_max_speed_m_s": round(float(np.linalg.norm(log.state[:, 3:5], axis=1).max()), 3),
         "long_median_tracking_error_m": round(float(np.median(err)), 3),
         "peer_note_rtf_cpu": NOTE_RTF_50HZ,
         "ratio_vs_note": round(rtf_cpu / NOTE_RTF_50HZ, 2),
+        "load_average": round(load, 1),
     }
     print(json.dumps(out))
 

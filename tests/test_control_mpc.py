@@ -260,3 +260,16 @@ def test_robust_to_20pct_gain_mismatch(gain_factor):
     assert m["overshoot_pct"] <= 8.0 and m["settle_s"] <= 7.5  # measured 5.6 % / 6.8 s at 0.8
     assert np.linalg.norm(log.state[:, 3:5], axis=1).max() <= 1.03 * 2.0
     assert np.abs(log.state[:, 5]).max() <= 1.03 * 2.0
+
+
+def test_lqr_backup_when_infeasible():
+    mpc = LinearMPC(MPCParams(use_observer=False), VP)
+    s = hover_state((0.0, 0.0, 1.0))
+    mpc.reset(s)
+    mpc._solve = lambda: (3, 0, np.zeros(mpc.qp["n"]))  # OSQP_PRIMAL_INFEASIBLE
+    ref = np.array([0.02, -0.01, 1.01])  # small: the LQR law stays inside the input bounds
+    cmd = mpc.step(s[:3], s[3:6], 0.0, 0.0, 0.0, ref)
+    x0 = np.r_[s[:6], 0.0, 0.0]
+    u = mpc.model.K_lqr @ (np.r_[ref, np.zeros(5)] - x0)
+    np.testing.assert_allclose(cmd[[0, 1, 3]], u, atol=1e-9)
+    assert mpc.stats.n_fallbacks == 1
