@@ -273,3 +273,13 @@ def test_lqr_backup_when_infeasible():
     u = mpc.model.K_lqr @ (np.r_[ref, np.zeros(5)] - x0)
     np.testing.assert_allclose(cmd[[0, 1, 3]], u, atol=1e-9)
     assert mpc.stats.n_fallbacks == 1
+
+
+def test_deterministic():
+    """Same inputs, same commands bit for bit (adaptive rho is iteration-based, not time-based)."""
+    runs = []
+    for _ in range(2):
+        mpc = LinearMPC(MPCParams(), VP)
+        ref = cl.waypoint_reference(cl.NOTE_WAYPOINTS, cl.NOTE_YAWS, 3.0)
+        runs.append(cl.simulate(mpc, hover_state((0, 0, 1)), 8.0, ref, pos_noise_m=0.005, seed=3).cmd)
+    np.testing.assert_array_equal(runs[0], runs[1])
