@@ -13,8 +13,10 @@ to world + ``integrate_cloud``; Open3D VBG (tsdf + weight, float32, block resolu
 truncation 4 voxels) = ``compute_unique_block_coordinates`` + ``integrate``.
 
 Gain: 4 cameras (front/left/up IDS 84x68 deg, right Basler 83x65 deg, paper Table 1), each discretised
-into 24 x 18 rays at the pixel centres of a 24 x 18 image, d_sensed = 3.5 m (scenario III, the longest
-rays), ``count_only=True``, on the map after the 640x480 sequence, 400 random viewpoints.
+into 24 x 18 rays at the pixel centres of a 24 x 18 image (at d_sensed = 2.5 m neighbouring rays land
+about one 0.2 m voxel apart: 2 * 2.5 * tan(42 deg) / 24 = 0.19 m), ``count_only=True``, on the map after
+the 640x480 sequence, 400 random viewpoints, for d_sensed = 1.5 / 2.5 / 3.5 m (paper scenarios I-III; the
+JSON headline is 2.5 m, the scenario the discretisation is sized for).
 
 Usage: ``.venv/bin/python benchmarks/mapping_speed.py [--reps 9]``; the last line is JSON.
 """
@@ -212,6 +214,27 @@ def bench_gain(vmap: M.VoxelMap, n_views: int = 400, seed: int = 7, d_sensed: fl
             "mean_gain": float(np.mean(gains)), "Mrays_per_s": float(len(dirs_b) / np.median(t))}
 
 
+def bench_flight_64x48(n_frames: int = 170) -> dict:
+    """Onboard load: 64x48 depth at 10 Hz while flying 2 m/s along the tunnel (0.2 m between frames,
+    yaw sweeping +-55 deg), one map for the whole sequence; ms per frame."""
+    W, H, f = 64, 48, 52.5
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    vmap = M.VoxelMap()
+    times, cls = [], []
+    for n in range(n_frames):
+        T = camera_pose(4.0 + 0.2 * n, math.radians(55.0 * math.sin(n / 15.0)), math.radians(-5.0))
+        depth = render_cylinder_depth(K, W, H, T)
+        t0 = time.perf_counter()
+        M.integrate_depth(vmap, depth, K, T, RANGE_M, depth_scale=1e-3)
+        times.append((time.perf_counter() - t0) * 1e3)
+        t0 = time.perf_counter()
+        vmap.refresh_classes()  # what the planner pays before its first gain query after a frame
+        cls.append((time.perf_counter() - t0) * 1e3)
+    t = np.array(times[10:])
+    return {"frames": n_frames, "median_ms": float(np.median(t)), "p10_ms": float(np.percentile(t, 10)),
+            "p90_ms": float(np.percentile(t, 90)), "classify_median_ms": float(np.median(cls[10:]))}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=9, help="timed repetitions (after one warm-up)")
@@ -224,7 +247,10 @@ def main() -> None:
     small = bench_integration(64, 48, 52.5, args.reps)
     vmap = big.pop("map")
     small.pop("map")
-    gain = bench_gain(vmap)
+    flight = bench_flight_64x48()
+    vmap.refresh_classes()
+    gains = {ds: bench_gain(vmap, d_sensed=ds) for ds in (1.5, 2.5, 3.5)}
+    gain = gains[2.5]
     load1 = os.getloadavg()
     env = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
            "loadavg_before": load0, "loadavg_after": load1, "numpy": np.__version__, "numba": numba.__version__,
@@ -238,7 +264,9 @@ def main() -> None:
         print(f"  ratio vs VBG16 (median of same-frame ratios): ours_depth {r['ratio_ours_depth_vs_vbg16']:.3f}, "
               f"ours_cloud {r['ratio_ours_cloud_vs_vbg16']:.3f}, vbg8 {r['ratio_vbg8_vs_vbg16']:.3f}; "
               f"depth path == cloud path: {r['depth_path_equals_cloud_path']}")
-    print(f"--- gain: {gain}")
+    print(f"--- 64x48 flight sequence (one map, 0.2 m between frames): {flight}")
+    for ds, g in gains.items():
+        print(f"--- gain, d_sensed {ds} m: {g}")
     print(f"--- memory: {vmap.bytes_per_voxel():.3f} bytes per voxel of capacity, {vmap.n_blocks} blocks, "
           f"{vmap.nbytes() / 1e6:.2f} MB")
     summary = {
@@ -248,7 +276,10 @@ def main() -> None:
         "integrate_cloud_ratio_vs_open3d": big["ratio_ours_cloud_vs_vbg16"],
         "integrate_64x48_ms": small["ours_depth"]["median_ms"],
         "open3d_64x48_ms": small["vbg16"]["median_ms"],
+        "integrate_64x48_flight_ms": flight["median_ms"],
         "gain_eval_us_median": gain["median_us"],
+        "gain_eval_us_median_d1.5": gains[1.5]["median_us"],
+        "gain_eval_us_median_d3.5": gains[3.5]["median_us"],
         "gain_rays": gain["n_rays"],
         "bytes_per_voxel": vmap.bytes_per_voxel(),
         "loadavg_before": load0[0],

@@ -818,7 +818,7 @@ def _before(tm0, m, td, E, first):
     return t < E or (t == E and first)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _n_before(tm0, m, td, n, E, first):
     """How many of this axis' next n events (numbers m, m+1, ...) come before the event at time E."""
     if n <= 0:
@@ -844,18 +844,16 @@ def _block_base(hkeys, hvals, blk, i, j, k):
     return s * BLOCK_VOXELS + local_index(i, j, k), blk[s, 3] == 0
 
 
-@njit(cache=True)
-def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, dx, dy, dz, length, vs, inv_vs):
+@njit(cache=True, inline="always")
+def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, dy, dz, length, vs, inv_vs):
     """Walk a unit ray of ``length`` m from (ox, oy, oz); returns (flat index, i, j, k, entry distance m)
-    of the first occupied voxel, flat index -1 if none.
+    of the first occupied voxel, flat index -1 if none. (i, j, k) is the voxel of the origin, (v, skip) its
+    ``_block_base`` (shared by all rays of a camera, so computed once by the caller).
 
     Visits the voxels of ``dda_voxels`` in order, but jumps over a block that is missing or holds no
     occupied voxel straight to the event where the ray leaves it (exact: the jump counts each axis'
     crossings before that event with the same t formula and tie order as the voxel walk).
     """
-    i = vidx(ox, inv_vs)
-    j = vidx(oy, inv_vs)
-    k = vidx(oz, inv_vs)
     ex = ox + dx * length
     ey = oy + dy * length
     ez = oz + dz * length
@@ -868,7 +866,6 @@ def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, dx, dy, dz, length, vs
     Tx = tmx if nx > 0 else np.inf
     Ty = tmy if ny > 0 else np.inf
     Tz = tmz if nz > 0 else np.inf
-    v, skip = _block_base(hkeys, hvals, blk, i, j, k)
     bt = 0.0
     while True:
         if skip:
@@ -961,20 +958,26 @@ def raycast(hkeys, hvals, blk, flags, origins, dirs, max_dist, vs, inv_vs):
     ijk = np.full((R, 3), -1, np.int64)
     dist = np.full(R, np.inf)
     hit = np.zeros(R, np.bool_)
+    ox, oy, oz, i0, j0, k0, v0, skip0 = 0.0, 0.0, 0.0, np.int64(0), np.int64(0), np.int64(0), np.int64(-1), True
     for r in range(R):
         q = r if origins.shape[0] > 1 else 0
         dx = dirs[r, 0]
         dy = dirs[r, 1]
         dz = dirs[r, 2]
-        ox = origins[q, 0]
-        oy = origins[q, 1]
-        oz = origins[q, 2]
+        if r == 0 or origins.shape[0] > 1:
+            ox = origins[q, 0]
+            oy = origins[q, 1]
+            oz = origins[q, 2]
+            i0 = vidx(ox, inv_vs)
+            j0 = vidx(oy, inv_vs)
+            k0 = vidx(oz, inv_vs)
+            v0, skip0 = _block_base(hkeys, hvals, blk, i0, j0, k0)
         nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
         if not nrm > 0.0:
             continue
         inv = 1.0 / nrm
-        v, i, j, k, d = _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, dx * inv, dy * inv, dz * inv,
-                                        max_dist, vs, inv_vs)
+        v, i, j, k, d = _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i0, j0, k0, v0, skip0,
+                                        dx * inv, dy * inv, dz * inv, max_dist, vs, inv_vs)
         if v >= 0:
             ijk[r, 0] = i
             ijk[r, 1] = j
@@ -1021,21 +1024,27 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
     R = dirs.shape[0]
     gain = 0
     nused = 0
+    ox, oy, oz, i0, j0, k0, v0, skip0 = 0.0, 0.0, 0.0, np.int64(0), np.int64(0), np.int64(0), np.int64(-1), True
     for r in range(R):
         q = r if origins.shape[0] > 1 else 0
         c = cam_idx[r if cam_idx.shape[0] > 1 else 0]
         dx = dirs[r, 0]
         dy = dirs[r, 1]
         dz = dirs[r, 2]
-        ox = origins[q, 0]
-        oy = origins[q, 1]
-        oz = origins[q, 2]
+        if r == 0 or origins.shape[0] > 1:
+            ox = origins[q, 0]
+            oy = origins[q, 1]
+            oz = origins[q, 2]
+            i0 = vidx(ox, inv_vs)
+            j0 = vidx(oy, inv_vs)
+            k0 = vidx(oz, inv_vs)
+            v0, skip0 = _block_base(hkeys, hvals, blk, i0, j0, k0)
         nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
         if not nrm > 0.0:
             continue
         inv = 1.0 / nrm
-        v, _i, _j, _k, d = _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, dx * inv, dy * inv, dz * inv,
-                                           length, vs, inv_vs)
+        v, _i, _j, _k, d = _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i0, j0, k0, v0,
+                                           skip0, dx * inv, dy * inv, dz * inv, length, vs, inv_vs)
         if v < 0:
             continue
         f = flags[v]
