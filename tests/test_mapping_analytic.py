@@ -311,3 +311,18 @@ def test_bad_input_is_one_line():
     with pytest.raises(BadInput, match="voxel_size_m"):
         M.MapParams(voxel_size_m=0.0)
     assert K.EMPTY == -1
+
+
+def test_voxel_fields_report_weights_and_sensing():
+    """The TSDF-style weight of a wall voxel is the sum of 1/r^2 over the points that ended in it."""
+    vmap = M.VoxelMap()
+    pts = np.array([[2.05, 0.05, 0.05], [2.07, 0.06, 0.02], [2.09, 0.11, 0.13]])
+    M.integrate_cloud(vmap, pts, np.zeros(3), 6.0)
+    f = M.voxel_fields(vmap, np.array([[10, 0, 0], [0, 0, 0], [50, 50, 50]]))
+    r2 = float(pts[0] @ pts[0])  # bundled: all three points weighted at the first one's range
+    assert f.state.tolist() == [2, 1, 0]
+    assert abs(f.weight[0] - 3.0 / r2) < 2**-15 and f.weight[1] == 0.0
+    assert math.isnan(f.min_dist_m[0])
+    M.mark_inspected(vmap, np.zeros(3), np.array([[1.0, 0.03, 0.03]]), 6.0, 2.5, 1)
+    f = M.voxel_fields(vmap, np.array([[10, 0, 0]]))
+    assert abs(f.min_dist_m[0] - 2.0) < 0.002

@@ -202,3 +202,24 @@ def test_hash_table_survives_growth_and_negative_coordinates():
     assert K.get_slot(vmap.hkeys, vmap.hvals, 999, 999, 999) == -1
     # voxel -1 is in block -1, voxel -8 too, voxel -9 in block -2
     assert ((-1) >> K.BLOCK_SHIFT, (-8) >> K.BLOCK_SHIFT, (-9) >> K.BLOCK_SHIFT) == (-1, -1, -2)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), vs=VOXELS)
+def test_lookup_and_gather_surface_match_reference(seed, vs):
+    rng, vmap, rmap = _build_pair(seed, vs, 1, 3)
+    a = rmap.to_arrays()
+    ijk = np.concatenate([a["ijk"].astype(np.int64), rng.integers(-30, 30, (50, 3))])
+    f = M.voxel_fields(vmap, ijk)
+    for q, key in enumerate(map(tuple, ijk)):
+        v = rmap.vox.get(key, ref.RefVoxel())
+        assert f.state[q] == rmap.state(key) and f.hits[q] == v.hits
+        assert f.weight[q] * 65536 == v.weight_q and f.surface_class[q] == rmap.surface_class(key)
+    lo = rng.integers(-20, 0, 3)
+    hi = lo + rng.integers(0, 30, 3)
+    g_ijk, g_nrm, g_cls = K.gather_surface(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, lo, hi)
+    exp = sorted(k for k, v in rmap.vox.items() if v.occ and all(lo[c] <= k[c] <= hi[c] for c in range(3)))
+    order = np.lexsort((g_ijk[:, 2], g_ijk[:, 1], g_ijk[:, 0]))
+    assert [tuple(v) for v in g_ijk[order]] == exp
+    for q, key in zip(order, exp, strict=True):
+        assert tuple(g_nrm[q]) == rmap.normal(key)[:3] and g_cls[q] == rmap.surface_class(key)

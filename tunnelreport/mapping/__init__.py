@@ -6,6 +6,7 @@ from tunnelreport.mapping.voxel_map import (
     RaycastResult,
     SurfaceClass,
     UnknownPolicy,
+    VoxelFields,
     VoxelMap,
     VoxelState,
     WallEstimate,
@@ -22,12 +23,14 @@ from tunnelreport.mapping.voxel_map import (
     states_at,
     to_arrays,
     voxel_centres,
+    voxel_fields,
     voxel_index,
 )
 
 __all__ = [
-    "IntegrationStats", "MapParams", "RaycastResult", "SurfaceClass", "UnknownPolicy", "VoxelMap", "VoxelState",
+    "IntegrationStats", "MapParams", "RaycastResult", "SurfaceClass", "UnknownPolicy", "VoxelFields", "VoxelMap",
+    "VoxelState",
     "WallEstimate", "WallParams", "detect_walls", "from_arrays", "integrate_cloud", "integrate_depth",
     "is_free_segment", "maps_equal", "mark_inspected", "raycast", "segments_free", "states_at", "to_arrays",
-    "voxel_centres", "voxel_index",
+    "voxel_centres", "voxel_fields", "voxel_index",
 ]

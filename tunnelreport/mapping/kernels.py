@@ -811,6 +811,30 @@ def _base_of(hkeys, hvals, i, j, k):
     return s * BLOCK_VOXELS + local_index(i, j, k)
 
 
+@njit(cache=True)
+def lookup_voxels(hkeys, hvals, flags, hits, weight, min_mm, ijk):
+    """Raw fields of voxels ijk (N, 3): flags, hits, weight (2^-16), min distance (mm); zeros / 65535 for
+    voxels in missing blocks."""
+    n = ijk.shape[0]
+    f_out = np.zeros(n, np.uint8)
+    h_out = np.zeros(n, np.uint8)
+    w_out = np.zeros(n, np.uint32)
+    m_out = np.full(n, MIN_MM_NEVER, np.uint16)
+    for q in range(n):
+        i = ijk[q, 0]
+        j = ijk[q, 1]
+        k = ijk[q, 2]
+        s = get_slot(hkeys, hvals, i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
+        if s < 0:
+            continue
+        v = s * BLOCK_VOXELS + local_index(i, j, k)
+        f_out[q] = flags[v]
+        h_out[q] = hits[v]
+        w_out[q] = weight[v]
+        m_out[q] = min_mm[v]
+    return f_out, h_out, w_out, m_out
+
+
 @njit(cache=True, inline="always")
 def _before(tm0, m, td, E, first):
     """Is this axis' event number m (at t = tm0 + m td) before the event at time E (``first``: ties win)?"""

@@ -298,6 +298,35 @@ def states_at(vmap: VoxelMap, points_world: np.ndarray) -> np.ndarray:
     return K.states_at(vmap.hkeys, vmap.hvals, vmap.flags, pts, vmap.inv_voxel)
 
 
+@dataclass(frozen=True)
+class VoxelFields:
+    """Fields of a set of voxels (all (N,)): ``state`` (:class:`VoxelState`), ``hits``, ``weight``
+    (TSDF-style weight: sum of 1/r^2 over the points that ended in the voxel, saturating at
+    ``MapParams.weight_max``; the W_tsdf of the reconstruction-gain baseline, planner.md section 1),
+    ``min_dist_m`` (nan = never sensed by an inspection camera), ``surface_class``."""
+
+    state: np.ndarray
+    hits: np.ndarray
+    weight: np.ndarray
+    min_dist_m: np.ndarray
+    surface_class: np.ndarray
+
+
+def voxel_fields(vmap: VoxelMap, ijk: np.ndarray) -> VoxelFields:
+    """Vectorised look-up of voxels ijk (N, 3) int (e.g. ``raycast(...).ijk``); surface classes refreshed."""
+    q = np.asarray(ijk)
+    if q.ndim != 2 or q.shape[1] != 3 or q.dtype.kind not in "iu":
+        raise BadInput(f"voxel_fields: ijk must be an (N, 3) integer array, got {q.shape} {q.dtype}")
+    vmap.refresh_classes()
+    f, h, w, mm = K.lookup_voxels(vmap.hkeys, vmap.hvals, vmap.flags, vmap.hits, vmap.weight, vmap.min_mm,
+                                  np.ascontiguousarray(q, dtype=np.int64))
+    state = np.where((f & K.OCC) != 0, K.STATE_OCCUPIED, np.where((f & K.FREE) != 0, K.STATE_FREE,
+                                                                   K.STATE_UNKNOWN)).astype(np.uint8)
+    return VoxelFields(state, h, w.astype(np.float64) / K.WEIGHT_ONE,
+                       np.where(mm == K.MIN_MM_NEVER, np.nan, mm / 1000.0),
+                       ((f & K.CLASS_MASK) >> K.CLASS_SHIFT).astype(np.uint8))
+
+
 def voxel_index(vmap: VoxelMap, points_world: np.ndarray) -> np.ndarray:
     """(N, 3) int64 voxel indices of points; voxel (i, j, k) spans [i, i+1) * voxel_size_m on x, etc."""
     pts = _points(points_world, "voxel_index: points_world", allow_f32=False)
