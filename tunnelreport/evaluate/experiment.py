@@ -150,7 +150,7 @@ def _run_pool(specs, out_dir, processes, keep_logs, done) -> None:
             raise
 
 
-def connect(scheduler: str, timeout_s: float = 10.0):
+def connect(scheduler: str, timeout_s: float = 5.0):
     """A Dask client on ``scheduler``; an unreachable address is BadInput naming it."""
     from distributed import Client
 
@@ -174,16 +174,17 @@ def _run_dask(specs, out_dir, workers, scheduler, keep_logs, done) -> None:
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
         client = Client(cluster, set_as_default=False)
     try:
-        futs = {}
-        for s in specs:
-            f = client.submit(_task, s, _log_path(out_dir, s, keep_logs), key=f"run-{s.key}", pure=False)
-            futs[f] = s
-        for f in as_completed(list(futs)):
-            s = futs[f]
-            if f.status == "error":
-                done(s, None, f.exception())
-            else:
-                done(s, f.result(), None)
+        with client.as_current():
+            futs = {}
+            for s in specs:
+                f = client.submit(_task, s, _log_path(out_dir, s, keep_logs), key=f"run-{s.key}", pure=False)
+                futs[f] = s
+            for f in as_completed(list(futs)):
+                s = futs[f]
+                if f.status == "error":
+                    done(s, None, f.exception())
+                else:
+                    done(s, f.result(), None)
     finally:
         client.close()
         if cluster is not None:

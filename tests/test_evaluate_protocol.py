@@ -1,0 +1,68 @@
+"""``evaluate``: a local Dask cluster gives the same numbers as the process pool for the same seeds;
+finished runs are skipped; bad methods / scenarios / schedulers exit 2 with a one-line message."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tunnelreport.errors import BadInput
+from tunnelreport.evaluate import Protocol, collect, execute, pending, plan_runs
+
+TINY = Protocol(methods=("wall-following",), d_sensed=(2.5,), runs=2, duration_s=5.0, oracle_runs=0)
+COMPARED = ("voxels_sensed", "exploration_pct", "exploration_observed_pct", "path_length_m", "series_voxels_sensed",
+            "distance_counts", "flown_s", "collisions")
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tunnelreport.cli", "evaluate", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_dask_local_cluster_matches_process_pool(tmp_path: Path):
+    specs = plan_runs(TINY)
+    assert [s.seed for s in specs] == [0, 1]
+    a, b = tmp_path / "pool", tmp_path / "dask"
+    assert execute(specs, a, processes=2) == []
+    assert execute(specs, b, workers=2) == []
+    ra, rb = collect(a, specs), collect(b, specs)
+    assert len(ra) == len(rb) == 2
+    for x, y in zip(ra, rb, strict=True):
+        assert (x["method"], x["seed"]) == (y["method"], y["seed"])
+        for k in COMPARED:
+            assert x[k] == y[k], k
+    assert ra[0]["series_voxels_sensed"] != [] and ra[0]["flown_s"] == 5.0
+    # finished runs are skipped on a re-run; a lost result file is re-run
+    assert pending(specs, a) == []
+    (a / "runs" / f"{specs[1].key}.json").unlink()
+    assert pending(specs, a) == [specs[1]]
+
+
+def test_unknown_method_and_scenario_list_the_valid_ones():
+    with pytest.raises(BadInput, match="valid methods: .*ours.*reconstruction"):
+        plan_runs(Protocol(methods=("nope",)))
+    with pytest.raises(BadInput, match=r"valid scenarios: 1.5 \(I\), 2.5 \(II\), 3.5 \(III\)"):
+        plan_runs(Protocol(d_sensed=(2.0,)))
+    r = _cli("--methods", "ours,bogus", "--runs", "1", "--duration", "1", "-o", "/tmp/unused-evaluate")
+    assert r.returncode == 2 and "unknown method 'bogus'" in r.stderr and "wall-following" in r.stderr
+
+
+def test_unreachable_scheduler_exits_2_naming_it(tmp_path: Path):
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    addr = f"tcp://127.0.0.1:{port}"
+    out = tmp_path / "ev"
+    (out / "runs").mkdir(parents=True)
+    keep = out / "runs" / "kept.json"
+    keep.write_text("{}")
+    r = _cli("--methods", "wall-following", "--d-sensed", "2.5", "--runs", "1", "--duration", "1",
+             "--scheduler", addr, "-o", str(out))
+    assert r.returncode == 2, r.stderr
+    assert addr in r.stderr and r.stderr.count("\n") == 1
+    assert json.loads(keep.read_text()) == {}  # nothing lost
