@@ -239,10 +239,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         buf["cm"].append(np.asarray(cmd, float).copy())
         # ---- physics at the odometry rate ----
         tick_state, tick_est_p, tick_est_yaw = state.copy(), est_p.copy(), est_yaw
-        sub_states = np.empty((n_sub, 10))
-        for j in range(n_sub):
-            state = veh.step(state, cmd, dt_odom, vp)
-            sub_states[j] = state
+        sub_states = veh.step_samples(state, cmd, dt_odom, n_sub, vp)  # (n_sub, 10) at the odometry rate
+        state = sub_states[-1].copy()
         stamps = t_ns + np.round(np.arange(1, n_sub + 1) * dt_odom * 1e9).astype(np.int64)
         ep, ey = odo.update(sub_states[:, :3], sub_states[:, 8])
         est_p, est_yaw = ep[-1].copy(), float(ey[-1])
