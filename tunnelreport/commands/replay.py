@@ -1,0 +1,77 @@
+"""``tunnelreport replay``: a flight log through the onboard stack -> per-voxel coverage, GSD, plots."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    app.command("replay")(replay_cmd)
+
+
+def replay_cmd(
+    flight: Annotated[Path, typer.Argument(help="Flight log: .mcap, ROS 1 .bag or a ROS 2 bag folder.")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="Output folder (coverage.parquet, summary.json, "
+                                      "plots).")] = Path("replay"),
+    d_sensed: Annotated[float | None, typer.Option(help="Desired sensing distance (m); default: the log's.")]
+    = None,
+    tunnel: Annotated[str | None, typer.Option(help="Tunnel preset or TOML; default: the log's tunnel_spec.json. "
+                                               "Needed for coverage of logs without a depth topic.")] = None,
+    topics: Annotated[Path | None, typer.Option(help="TOML [topics] map of file topic -> contract topic.")]
+    = None,
+    poses: Annotated[Path | None, typer.Option(help="Corrected poses (TUM: t x y z qx qy qz qw) replacing "
+                                               "/odometry.")] = None,
+    z_correction: Annotated[str, typer.Option(help="Drift correction of z: off, range (downward rangefinder, "
+                                              "flat floor) or apriltag (floor tags).")] = "off",
+    allow_partial: Annotated[bool, typer.Option("--allow-partial", help="A damaged log is not an error "
+                                                "(outputs cover what was readable).")] = False,
+    no_shadow: Annotated[bool, typer.Option("--no-shadow", help="Skip the planner / MPC shadow re-runs.")]
+    = False,
+    rerun: Annotated[Path | None, typer.Option(help="Also write a Rerun recording (.rrd).")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Rebuild the map, per-voxel coverage and GSD of a flight; write coverage.parquet, summary.json, plots."""
+    import sys
+
+    from tunnelreport.commands._common import emit_summary, progress
+    from tunnelreport.errors import BadInput
+    from tunnelreport.replay.contract import load_topic_map
+    from tunnelreport.replay.engine import ReplayOptions, replay
+    from tunnelreport.replay.engine_outputs import write_outputs
+
+    write_recording = None
+    if rerun is not None:
+        try:
+            from tunnelreport.report.rerun_bridge import write_recording
+        except ImportError:
+            raise BadInput("Rerun export not available yet (tunnelreport.report.rerun_bridge)") from None
+    opts = ReplayOptions(d_sensed_m=d_sensed, tunnel=tunnel,
+                         topics_map=load_topic_map(topics) if topics is not None else None,
+                         poses_file=str(poses) if poses is not None else None,
+                         z_correction=z_correction,  # type: ignore[arg-type]
+                         allow_partial=allow_partial, shadow=not no_shadow)
+    with progress() as bar:
+        task = bar.add_task(f"replay {flight.name}", total=1.0)
+
+        def on_progress(t_s: float, dur_s: float) -> None:
+            bar.update(task, completed=min(1.0, t_s / dur_s if dur_s > 0 else 1.0))
+
+        result = replay(flight, opts, on_progress)
+    written = write_outputs(result, out)
+    if write_recording is not None:
+        write_recording(result, rerun)
+        written.append(rerun)
+    result.summary["outputs"] = [str(p) for p in written]
+    emit_summary(result.summary, out / "summary.json", json_out)
+    for w in result.summary.get("warnings", []):
+        print(f"tunnelreport: warning: {w}", file=sys.stderr)
+    if not json_out:
+        s = result.summary
+        print(f"{flight}: {s['duration_s']} s, {s['path_length_m']} m; {s['voxels_sensed']} of "
+              f"{s['voxels_observed']} observed surface voxels sensed within {s['d_sensed_m']} m "
+              f"({s['sensed_pct']} %); replay {s['real_time_factor']}x real time -> {out}")
+    if result.damage is not None and not allow_partial:
+        raise result.damage
