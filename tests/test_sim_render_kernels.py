@@ -26,13 +26,13 @@ def test_value_noise_matches_reference(x, y, salt):
 @settings(max_examples=40, deadline=None)
 @given(x=coord, y=coord, fp=st.floats(0.0, 0.2), salt=st.integers(0, 2**30))
 def test_fbm_matches_reference(x, y, fp, salt):
-    ref = K.fbm_ref(np.array([x]), np.array([y]), np.array([fp]), salt, 0.06, 5, 2.55, 0.85)[0]
-    assert K.fbm(x, y, fp, np.uint64(salt), 0.06, 5, 2.55, 0.85) == pytest.approx(ref, abs=1e-9)
+    ref = K.fbm_ref(np.array([x]), np.array([y]), np.array([fp]), salt, 0.045, 4, 2.8, 0.85)[0]
+    assert K.fbm(x, y, fp, np.uint64(salt), 0.045, 4, 2.8, 0.85) == pytest.approx(ref, abs=1e-9)
 
 
 def test_fbm_fades_to_mean_for_coarse_footprints():
     x = np.linspace(0, 10, 1000)
-    v = K.fbm_ref(x, 0.3 * x, np.full_like(x, 1.0), 7, 0.06, 5, 2.55, 0.85)
+    v = K.fbm_ref(x, 0.3 * x, np.full_like(x, 1.0), 7, 0.045, 4, 2.8, 0.85)
     assert np.allclose(v, 0.5)  # every octave (<= 6 cm) is below one 1 m footprint
 
 
@@ -115,3 +115,23 @@ def test_hybrid_cast_equals_open3d(pose):
     rel = np.abs(hits["t"].ravel()[ok] - ref.t[ok]) / ref.t[ok]
     # exact but for rare grazing self-occlusions (bench edge, floor bumps) that no grid ray saw
     assert np.mean(rel < 1e-5) > 0.9995
+
+
+def test_cached_noise_equals_uncached_along_a_pixel_row():
+    """The per-octave lattice cache of the renderer must not change a single value."""
+    cache = K.new_cache()
+    s = 10.0 + np.arange(3000) * 0.0007
+    u = 2.0 + np.arange(3000) * 0.0002
+    for x, y in zip(s, u, strict=True):
+        a = K._fbm_c(x, y, 0.001, np.uint64(99), 0.045, 4, 2.8, 0.85, cache, 2)
+        assert a == K.fbm(x, y, 0.001, np.uint64(99), 0.045, 4, 2.8, 0.85)
+
+
+def test_finish_visual_matches_reference():
+    rng = np.random.default_rng(0)
+    sig = rng.uniform(0, 12000, 5000).astype(np.float32)
+    noise = rng.standard_normal(5000).astype(np.float32)
+    out = np.empty(5000, np.uint8)
+    K.finish_visual(sig, noise, 0.7, 6.25, 255.0 / 10500.0, out)
+    ref = K.finish_visual_ref(sig, noise, 0.7, 6.25, 255.0 / 10500.0)
+    assert np.mean(out == ref) > 0.999 and np.abs(out.astype(int) - ref).max() <= 1  # float32 vs float64 rounding

@@ -29,7 +29,7 @@ from tunnelreport.errors import BadInput
 from tunnelreport.geometry.tunnel import Region, Tunnel
 from tunnelreport.sim import kernels as K
 
-GRID_CELL_M = 0.25  # defect lookup bins in (s, u); small enough that a pixel visits few items
+GRID_CELL_M = 0.1  # defect lookup bins in (s, u); small enough that a pixel visits few items
 
 
 @dataclass(frozen=True)

@@ -146,6 +146,66 @@ def fbm_ref(x, y, fp, salt, wl0, n_oct, lacunarity, gain):
     return total / norm
 
 
+# Cached variants: neighbouring pixels mostly fall in the same lattice cell of the coarser octaves,
+# so each octave keeps the last cell and its 4 corner values (a row of ``cache``: fx, fy, a, b, c, d).
+# The values are those of the uncached functions (same hashes), only fewer of them are computed.
+N_CACHE = 16
+
+
+def new_cache() -> np.ndarray:
+    return np.full((N_CACHE, 6), np.nan)
+
+
+@njit(cache=True, inline="always", fastmath=_FM)
+def _vn_c(x, y, salt, cache, slot):
+    fx = math.floor(x)
+    fy = math.floor(y)
+    if cache[slot, 0] != fx or cache[slot, 1] != fy:
+        ix = np.int64(fx)
+        iy = np.int64(fy)
+        cache[slot, 0] = fx
+        cache[slot, 1] = fy
+        cache[slot, 2] = _u01(_hash(ix, iy, salt))
+        cache[slot, 3] = _u01(_hash(ix + 1, iy, salt))
+        cache[slot, 4] = _u01(_hash(ix, iy + 1, salt))
+        cache[slot, 5] = _u01(_hash(ix + 1, iy + 1, salt))
+    tx = x - fx
+    ty = y - fy
+    tx = tx * tx * (3.0 - 2.0 * tx)
+    ty = ty * ty * (3.0 - 2.0 * ty)
+    a = cache[slot, 2]
+    b = cache[slot, 3]
+    c = cache[slot, 4]
+    d = cache[slot, 5]
+    return a + (b - a) * tx + (c - a) * ty + (a - b - c + d) * tx * ty
+
+
+@njit(cache=True, inline="always", fastmath=_FM)
+def _fbm_c(x, y, fp, salt, wl0, n_oct, lacunarity, gain, cache, slot0):
+    """:func:`fbm` with per-octave lattice caching (octave k uses cache row slot0 + k)."""
+    total = 0.0
+    norm = 0.0
+    amp = 1.0
+    wl = wl0
+    f = 1.0 / wl0
+    inv_lac = 1.0 / lacunarity
+    inv_fp = 1.0 / fp if fp > 0.0 else 1e300
+    off = 0.0
+    for k in range(n_oct):
+        w = min(wl * inv_fp - 1.0, 1.0)
+        if w > 0.0:
+            v = _vn_c(x * f + 0.37 * off, y * f + 0.61 * off, salt + np.uint64(k), cache, slot0 + k)
+            total += amp * (0.5 + w * (v - 0.5))
+        else:
+            total += amp * 0.5
+        norm += amp
+        amp *= gain
+        wl *= inv_lac
+        f *= lacunarity
+        off += 1.0
+    return total / norm
+
+
 # ----------------------------------------------------------------------------------------------
 # Coverage helpers (exact 1D box filter of a band by the pixel footprint)
 # ----------------------------------------------------------------------------------------------
@@ -205,7 +265,7 @@ def _smoothstep(e0, e1, x):
 
 
 @njit(cache=True, inline="always", fastmath=_FM)
-def _dots(x, y, fp, cell, salt, density):
+def _dots(x, y, fp, cell, salt, density, cache, slot):
     """Aggregate speckle: at most one disc per lattice cell of size ``cell`` (m).
 
     Returns (coverage, brightness in [0,1]). The disc radius is 0.15-0.35 cell and its centre keeps
@@ -219,7 +279,11 @@ def _dots(x, y, fp, cell, salt, density):
     gy = y / cell
     fx = math.floor(gx)
     fy = math.floor(gy)
-    h = np.int64(_hash(np.int64(fx), np.int64(fy), salt) >> np.uint64(24))  # 40 well-mixed bits, signed
+    if cache[slot, 0] != fx or cache[slot, 1] != fy:
+        cache[slot, 0] = fx
+        cache[slot, 1] = fy
+        cache[slot, 2] = float(np.int64(_hash(np.int64(fx), np.int64(fy), salt) >> np.uint64(24)))
+    h = np.int64(cache[slot, 2])  # 40 well-mixed bits, exact in a float64
     if float(h & 255) * (1.0 / 256.0) >= density:
         return 0.0, 0.5
     r = 0.15 + 0.2 * float((h >> 8) & 255) * (1.0 / 256.0)
@@ -246,27 +310,27 @@ T_SIZE = 17
 
 
 @njit(cache=True, fastmath=_FM)
-def albedo_px(s, u, fp, region, tex, joint_u):
+def albedo_px(s, u, fp, region, tex, joint_u, cache):
     """Diffuse albedo in [0, 1] of the lining or floor at surface coordinates (s, u) (m)."""
     salt = np.uint64(np.int64(tex[T_SALT]))
     floor = region == REGION_FLOOR
     base = tex[T_BASE_FLOOR] if floor else tex[T_BASE_LINING]
     # large-scale unevenness of the casting, 2 m and 0.45 m (lacunarity 4.5)
-    large = fbm(s, u, fp, salt, 2.0, 2, 4.5, 0.6)
-    # fine texture of the cement paste, 60 mm .. 1.4 mm (lacunarity 2.5, nearly flat spectrum so that
-    # the 1-5 mm scales carry contrast for SIFT at the paper's 1-2 mm GSD)
-    fine = fbm(s, u, fp, salt + np.uint64(101), 0.06, 5, 2.55, 0.85)
+    large = _fbm_c(s, u, fp, salt, 2.0, 2, 4.5, 0.6, cache, 0)
+    # fine texture of the cement paste, 45 mm .. 2 mm (lacunarity 2.8, nearly flat spectrum so that
+    # the 2-6 mm scales carry contrast at the paper's 1-2 mm GSD; the pores below add the blobs)
+    fine = _fbm_c(s, u, fp, salt + np.uint64(101), 0.045, 4, 2.8, 0.85, cache, 2)
     a = base * (1.0 + tex[T_LARGE_AMP] * (large - 0.5) * 2.0) * (1.0 + tex[T_FINE_AMP] * (fine - 0.5) * 2.0)
     # aggregate speckle: discs in 5 mm cells, darker or lighter than the paste
-    cov, b = _dots(s, u, fp, 0.005, salt + np.uint64(202), 0.5)
+    cov, b = _dots(s, u, fp, 0.005, salt + np.uint64(202), 0.5, cache, 7)
     if cov > 0.0:
         a += cov * tex[T_DOT_AMP] * (b - 0.5) * base * 2.0
     # air voids ("bug holes", 2-8 mm): dark pores in 12 mm cells, the blobs SIFT keys on
-    cov, b = _dots(s, u, fp, 0.012, salt + np.uint64(606), tex[T_PORE_DENSITY])
+    cov, b = _dots(s, u, fp, 0.012, salt + np.uint64(606), tex[T_PORE_DENSITY], cache, 8)
     if cov > 0.0:
         a *= 1.0 - cov * tex[T_PORE_DARK] * (0.5 + 0.5 * b)
     # stains (dark) and efflorescence (white deposits) from one slow noise: its high and low tails
-    st = value_noise(s * (1.0 / 3.1) + 11.3, u * (1.0 / 2.3) + 7.7, salt + np.uint64(404))
+    st = _vn_c(s * (1.0 / 3.1) + 11.3, u * (1.0 / 2.3) + 7.7, salt + np.uint64(404), cache, 9)
     stain = _smoothstep(0.62, 0.85, st)
     if stain > 0.0:
         a *= 1.0 - tex[T_STAIN_AMP] * stain * (0.6 + 0.4 * fine)
@@ -279,9 +343,13 @@ def albedo_px(s, u, fp, region, tex, joint_u):
             sp = tex[T_JOINT_SPACING]
             q = (s - tex[T_JOINT_OFFSET]) / sp
             d = (q - math.floor(q + 0.5)) * sp
-            cj = box_coverage(d, tex[T_JOINT_HALF_W], fp)
+            hw = tex[T_JOINT_HALF_W]
+            reach = hw + 0.5 * fp
+            cj = box_coverage(d, hw, fp) if abs(d) < reach else 0.0
             for k in range(joint_u.shape[0]):
-                cj = max(cj, box_coverage(u - joint_u[k], tex[T_JOINT_HALF_W], fp))
+                dj = u - joint_u[k]
+                if abs(dj) < reach:
+                    cj = max(cj, box_coverage(dj, hw, fp))
             if cj > 0.0:
                 a *= 1.0 - tex[T_JOINT_DARK] * cj
     return min(max(a, 0.0), 1.0)
@@ -289,9 +357,13 @@ def albedo_px(s, u, fp, region, tex, joint_u):
 
 @njit(cache=True, parallel=True, fastmath=_FM)
 def albedo_many(s, u, fp, region, tex, joint_u):
-    out = np.empty(s.shape[0], np.float32)
-    for i in prange(s.shape[0]):
-        out[i] = albedo_px(s[i], u[i], fp[i], region[i], tex, joint_u)
+    n = s.shape[0]
+    out = np.empty(n, np.float32)
+    nchunk = (n + 4095) // 4096
+    for c in prange(nchunk):
+        cache = np.full((N_CACHE, 6), np.nan)
+        for i in range(c * 4096, min(n, (c + 1) * 4096)):
+            out[i] = albedo_px(s[i], u[i], fp[i], region[i], tex, joint_u, cache)
     return out
 
 
@@ -334,6 +406,11 @@ def strokes_px(s, u, fp, grid, cell_start, cell_items, seg, seg_hw, seg_kind):
         return core, halo, tape
     for j in range(cell_start[c], cell_start[c + 1]):
         i = cell_items[j]
+        # reject by bounding box first (most segments of a cell are far from the pixel)
+        reach = 3.0 * max(seg_hw[i, 0], seg_hw[i, 1]) + fp
+        if (s < min(seg[i, 0], seg[i, 2]) - reach or s > max(seg[i, 0], seg[i, 2]) + reach
+                or u < min(seg[i, 1], seg[i, 3]) - reach or u > max(seg[i, 1], seg[i, 3]) + reach):
+            continue
         d, t = seg_distance(s, u, seg[i, 0], seg[i, 1], seg[i, 2], seg[i, 3])
         hw = seg_hw[i, 0] + t * (seg_hw[i, 1] - seg_hw[i, 0])
         if seg_kind[i] == KIND_CRACK:
@@ -403,14 +480,21 @@ def inlets_px(s, u, grid, cell_start, cell_items, inl):
 
 
 @njit(cache=True, fastmath=_FM)
-def tag_px(px, py, pz, fp, tag_s, tag_centre, tag_x, tag_y, tag_half, tag_bits, margin_cells):
-    """Tag texture at map point p: (inside, value). ``inside`` is 0 outside, 1 on the marker, 2 on
-    its white margin. tag_bits (n, c, c) uint8 is the marker image (row 0 at +x, column 0 at +y,
-    i.e. corners TL, TR, BR, BL of :meth:`Tunnel.tag_poses`). Cells are box-filtered."""
+def tag_px(px, py, pz, s, fp, tag_s, tag_centre, tag_x, tag_y, tag_half, tag_bits, margin_cells):
+    """Tag texture at map point p (chainage s, NaN if unknown): (inside, value). ``inside`` is 0
+    outside, 1 on the marker, 2 on its white margin. tag_bits (n, c, c) uint8 is the marker image
+    (row 0 at +x, column 0 at +y, i.e. corners TL, TR, BR, BL of :meth:`Tunnel.tag_poses`). Cells
+    are box-filtered. Tags are sorted by chainage; with s known only the two nearest are tested."""
     n = tag_s.shape[0]
     if n == 0:
         return 0, 0.0
-    for k in range(n):
+    k0 = 0
+    k1 = n
+    if s == s:  # not NaN
+        j = np.searchsorted(tag_s, s)
+        k0 = max(j - 1, 0)
+        k1 = min(j + 1, n)
+    for k in range(k0, k1):
         qx = px - tag_centre[k, 0]
         qy = py - tag_centre[k, 1]
         qz = pz - tag_centre[k, 2]
@@ -452,15 +536,15 @@ def tag_px(px, py, pz, fp, tag_s, tag_centre, tag_x, tag_y, tag_half, tag_bits, 
 
 
 @njit(cache=True, fastmath=_FM)
-def temperature_px(s, u, region, th, grid, cell_start, cell_items, inl):
+def temperature_px(s, u, region, th, grid, cell_start, cell_items, inl, cache):
     """Lining temperature (K): th = (mean_K, amp_s_K, wl_s_m, amp_u_K, u_crown, floor_offset_K,
     catenary_K, salt). Smooth variation along s (value noise of wavelength wl_s), a gradient up the
     ring (warmer towards the crown: warm air rises), plus the inlet anomalies."""
     if region == REGION_CATENARY:
         return th[6]
     salt = np.uint64(np.int64(th[7]))
-    ts = (fbm(s, 0.0, 0.0, salt, th[2], 3, 2.0, 0.5) - 0.5) * 2.0
-    tu = (fbm(s + 17.0, u, 0.0, salt + np.uint64(7), 4.0, 2, 2.0, 0.5) - 0.5) * 2.0
+    ts = (_fbm_c(s, 0.0, 0.0, salt, th[2], 3, 2.0, 0.5, cache, 10) - 0.5) * 2.0
+    tu = (_fbm_c(s + 17.0, u, 0.0, salt + np.uint64(7), 4.0, 2, 2.0, 0.5, cache, 13) - 0.5) * 2.0
     if region == REGION_FLOOR or region == REGION_TAG:
         ring = th[5]
     else:
@@ -659,6 +743,7 @@ def shade_visual(y0, h, w, fx, fy, cx, cy, R, o, t_arr, s_arr, u_arr, reg_arr, n
     m = vis[V_LED_M]
     for r in prange(h):
         y = y0 + r
+        cache = np.full((N_CACHE, 6), np.nan)
         for x in range(w):
             idx = r * w + x
             t = t_arr[idx]
@@ -682,30 +767,33 @@ def shade_visual(y0, h, w, fx, fy, cx, cy, R, o, t_arr, s_arr, u_arr, reg_arr, n
             if rg == REGION_CATENARY:
                 a = tex[T_CATENARY_ALBEDO]
             elif rg == REGION_TAG:
-                inside, v = tag_px(px, py, pz, fp, tag_s, tag_centre, tag_x, tag_y, tag_half, tag_bits,
+                inside, v = tag_px(px, py, pz, np.nan, fp, tag_s, tag_centre, tag_x, tag_y, tag_half, tag_bits,
                                    margin_cells)
                 a = 0.04 + 0.86 * v if inside == 1 else tex[T_MARGIN_ALBEDO]
             else:
                 s = s_arr[idx]
                 u = u_arr[idx]
-                a = albedo_px(s, u, fp, rg, tex, joint_u)
+                a = albedo_px(s, u, fp, rg, tex, joint_u, cache)
                 if rg == REGION_FLOOR and tag_s.shape[0] > 0:
-                    inside, v = tag_px(px, py, pz, fp, tag_s, tag_centre, tag_x, tag_y, tag_half, tag_bits,
+                    inside, v = tag_px(px, py, pz, s, fp, tag_s, tag_centre, tag_x, tag_y, tag_half, tag_bits,
                                        margin_cells)
                     if inside == 1:
                         a = 0.04 + 0.86 * v
                     elif inside == 2:
                         a = tex[T_MARGIN_ALBEDO]
-                wet, rim, dT = inlets_px(s, u, grid, cs_inl, ci_inl, inl)
-                if wet > 0.0:
-                    a *= 1.0 - wet
-                if rim > 0.0:
-                    a += (0.8 - a) * 0.35 * rim
-                core, halo, tape = strokes_px(s, u, fp, grid, cs_seg, ci_seg, seg, seg_hw, seg_kind)
-                if tape > 0.0:
-                    a += (0.92 - a) * tape
-                if halo > 0.0 or core > 0.0:
-                    a *= 1.0 - max(0.88 * core, 0.22 * halo)
+                c = _cell_of(s, u, grid)
+                if c >= 0 and cs_inl[c] != cs_inl[c + 1]:  # most cells hold no inlet: skip the call
+                    wet, rim, dT = inlets_px(s, u, grid, cs_inl, ci_inl, inl)
+                    if wet > 0.0:
+                        a *= 1.0 - wet
+                    if rim > 0.0:
+                        a += (0.8 - a) * 0.35 * rim
+                if c >= 0 and cs_seg[c] != cs_seg[c + 1]:
+                    core, halo, tape = strokes_px(s, u, fp, grid, cs_seg, ci_seg, seg, seg_hw, seg_kind)
+                    if tape > 0.0:
+                        a += (0.92 - a) * tape
+                    if halo > 0.0 or core > 0.0:
+                        a *= 1.0 - max(0.88 * core, 0.22 * halo)
             # 4 LEDs around the lens at +-led_r on the optical x and y axes, beams along the optical
             # axis with a cos^m profile; irradiance cos(incidence) / d^2 each. Beyond 10 ring radii
             # the ring acts as one source at the lens (relative error O((led_r / t)^2) < 1 %), whose
@@ -740,13 +828,50 @@ def shade_visual(y0, h, w, fx, fy, cx, cy, R, o, t_arr, s_arr, u_arr, reg_arr, n
 @njit(cache=True, parallel=True, fastmath=_FM)
 def shade_thermal(t_arr, s_arr, u_arr, reg_arr, th, grid, cs_inl, ci_inl, inl, out):
     """Temperature (K) per pixel, 0 where the ray escapes."""
-    for i in prange(t_arr.shape[0]):
-        rg = reg_arr[i]
-        if not (t_arr[i] < np.inf) or rg < 0:
-            out[i] = 0.0
-            continue
-        s = s_arr[i]
-        u = u_arr[i]
-        if rg == REGION_TAG:
-            u = th[8]  # thin plates on the floor: the floor's temperature at their chainage
-        out[i] = temperature_px(s, u, rg, th, grid, cs_inl, ci_inl, inl)
+    n = t_arr.shape[0]
+    nchunk = (n + 4095) // 4096
+    for c in prange(nchunk):
+        cache = np.full((N_CACHE, 6), np.nan)
+        for i in range(c * 4096, min(n, (c + 1) * 4096)):
+            rg = reg_arr[i]
+            if not (t_arr[i] < np.inf) or rg < 0:
+                out[i] = 0.0
+                continue
+            s = s_arr[i]
+            u = u_arr[i]
+            if rg == REGION_TAG:
+                u = th[8]  # thin plates on the floor: the floor's temperature at their chainage
+            out[i] = temperature_px(s, u, rg, th, grid, cs_inl, ci_inl, inl, cache)
+
+
+@njit(cache=True, parallel=True, fastmath=_FM)
+def finish_visual(sig, noise, gain, read_var, dn_per_e, out):
+    """Gain, shot + read noise (Gaussian approximation of Poisson: sigma^2 = signal + read^2) and
+    8-bit quantisation: out = clip(rint((g*sig + n*sqrt(g*sig + read^2)) * dn_per_e), 0, 255).
+    ``noise`` may be empty (noiseless); rays that escape stay 0 before noise, like a dark pixel."""
+    has_noise = noise.shape[0] == sig.shape[0]
+    for i in prange(sig.shape[0]):
+        e = sig[i] * gain
+        if has_noise:
+            e += noise[i] * math.sqrt(max(e, 0.0) + read_var)
+        v = math.floor(e * dn_per_e + 0.5)
+        out[i] = np.uint8(min(max(v, 0.0), 255.0))
+
+
+def finish_visual_ref(sig, noise, gain, read_var, dn_per_e):
+    e = sig.astype(np.float64) * gain
+    if noise.shape[0] == sig.shape[0]:
+        e = e + noise * np.sqrt(np.maximum(e, 0.0) + read_var)
+    return np.clip(np.floor(e * dn_per_e + 0.5), 0, 255).astype(np.uint8)
+
+
+@njit(cache=True, parallel=True)
+def pixel_dirs(sel, w, y0, fx, fy, cx, cy, R, out):
+    """Unit map-frame ray directions (n, 3) of the pixels ``sel`` (flat indices of rows from y0)."""
+    for j in prange(sel.shape[0]):
+        x = sel[j] % w
+        y = y0 + sel[j] // w
+        dx, dy, dz, _ = _ray_dir(x, y, fx, fy, cx, cy, R)
+        out[j, 0] = dx
+        out[j, 1] = dy
+        out[j, 2] = dz
