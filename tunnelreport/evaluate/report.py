@@ -24,24 +24,23 @@ def _write_frame(df, path: Path) -> None:
 
 
 def format_table5(rows: list[dict[str, Any]]) -> str:
-    """Table 5 as text: ours measured (mean +- std) | paper, per method and scenario."""
-    ds = sorted({r["d_sensed"] for r in rows})
-    head = "method           " + "".join(f"| {SCENARIOS.get(d, '?'):>3} d={d:g} m: measured / paper      " for d in ds)
+    """Table 5 as text, one line per method and scenario: exploration % seen from <= d_sensed (mean +- std),
+    observed from <= 6 m (docs/metrics.md), the paper's figure, voxels sensed, path length, oracle ratio."""
+    head = (f"{'method':<16}{'scen.':<10}{'expl. <= d_sensed %':>21}{'observed %':>12}{'paper %':>14}"
+            f"{'voxels sensed':>15}{'path m':>9}{'oracle':>8}")
     lines = [head, "-" * len(head)]
-    methods = sorted({r["method"] for r in rows}, key=lambda m: METHODS.index(m) if m in METHODS else 99)
-    for m in methods:
-        cells = []
-        for d in ds:
-            r = next((x for x in rows if x["method"] == m and x["d_sensed"] == d), None)
-            if r is None:
-                cells.append(f"| {'-':>38} ")
-                continue
-            meas = f"{r['exploration_pct_mean']:5.1f}" + (f" +- {r['exploration_pct_std']:4.1f}"
-                                                         if r["exploration_pct_std"] is not None else "        ")
-            pap = "   -" if r["paper_pct"] is None else f"{r['paper_pct']:4.1f}" + (
-                f" +- {r['paper_std']:3.1f}" if r["paper_std"] is not None else "")
-            cells.append(f"| {meas} % / {pap:<13}")
-        lines.append(f"{m:<17}" + "".join(c.ljust(41) for c in cells))
+
+    def pm(m, s):
+        return "-" if m is None else (f"{m:.1f}" + (f" +- {s:.1f}" if s is not None else ""))
+
+    for r in sorted(rows, key=lambda r: (METHODS.index(r["method"]) if r["method"] in METHODS else 99,
+                                         r["d_sensed"])):
+        scen = f"{SCENARIOS.get(r['d_sensed'], '?')} {r['d_sensed']:g} m"
+        obs = r.get("exploration_observed_pct_mean")
+        lines.append(f"{r['method']:<16}{scen:<10}{pm(r['exploration_pct_mean'], r['exploration_pct_std']):>21}"
+                     f"{pm(obs, None):>12}{pm(r['paper_pct'], r['paper_std']):>14}"
+                     f"{r['voxels_sensed_mean']:>15.0f}{r['path_length_m_mean']:>9.1f}"
+                     f"{pm(r['oracle_ratio_mean'], None):>8}")
     return "\n".join(lines)
 
 
