@@ -1,5 +1,5 @@
 """Short closed loops: the inspection planner approaches the wall of a straight tunnel; the oracle's
-coverage path keeps its standoff; the reconstruction baseline flies without collision."""
+coverage path keeps its standoff and is flown without collision."""
 
 from __future__ import annotations
 

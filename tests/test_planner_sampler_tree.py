@@ -112,3 +112,19 @@ def test_next_best_is_the_root_child_of_the_best_branch():
     assert pl._next_best() == 4  # 0 -> 4 (38) beats 0 -> 1 -> 3 (36)
     pl.tree.gain[4] = 0.0
     assert pl._next_best() == 1  # now the best node is 3, whose root child is 1
+
+
+def test_reconstruction_value_is_gain_over_time_from_the_root():
+    from tunnelreport.planner.base import Limits
+    from tunnelreport.planner.reconstruction import ReconstructionPlanner
+
+    pl = ReconstructionPlanner(load_rig(), limits=Limits(v_max_m_s=2.0))
+    tr = pl.tree
+    tr.add(np.array([0.0, 0.0, 2.0]), 0.0, -1, 0.0, 0.0, 0)
+    tr.add(np.array([2.0, 0.0, 2.0]), 0.0, 0, 10.0, 2.0, 0)  # 1 s at v_max
+    tr.add(np.array([6.0, 0.0, 2.0]), 0.0, 1, 30.0, 4.0, 0)  # 2 s more
+    tr.add(np.array([-1.0, 0.0, 2.0]), 0.0, 0, 6.0, 1.0, 0)  # 0.5 s
+    v = pl.branch_values()
+    # MA3P GlobalNormalizedGain: sum G / sum T along the branch
+    assert v.tolist() == [0.0, 10.0, 40.0 / 3.0, 12.0]
+    assert pl._next_best() == 1  # node 2 (13.3) is best; its root child is 1
