@@ -326,3 +326,12 @@ def test_voxel_fields_report_weights_and_sensing():
     M.mark_inspected(vmap, np.zeros(3), np.array([[1.0, 0.03, 0.03]]), 6.0, 2.5, 1)
     f = M.voxel_fields(vmap, np.array([[10, 0, 0]]))
     assert abs(f.min_dist_m[0] - 2.0) < 0.002
+
+
+def test_fov_ray_grid():
+    d = M.fov_ray_grid(84.0, 68.0, 24, 18)
+    assert d.shape == (432, 3) and np.allclose(np.linalg.norm(d, axis=1), 1.0) and np.all(d[:, 2] > 0)
+    half_h = math.degrees(math.atan2(np.abs(d[:, 0]).max(), d[np.abs(d[:, 0]).argmax(), 2]))
+    assert 40.0 < half_h < 42.0  # outermost pixel centre is just inside the 42 deg half FOV
+    with pytest.raises(BadInput):
+        M.fov_ray_grid(190.0, 10.0)

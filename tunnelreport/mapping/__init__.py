@@ -12,6 +12,7 @@ from tunnelreport.mapping.voxel_map import (
     WallEstimate,
     WallParams,
     detect_walls,
+    fov_ray_grid,
     from_arrays,
     integrate_cloud,
     integrate_depth,
@@ -30,7 +31,7 @@ from tunnelreport.mapping.voxel_map import (
 __all__ = [
     "IntegrationStats", "MapParams", "RaycastResult", "SurfaceClass", "UnknownPolicy", "VoxelFields", "VoxelMap",
     "VoxelState",
-    "WallEstimate", "WallParams", "detect_walls", "from_arrays", "integrate_cloud", "integrate_depth",
+    "WallEstimate", "WallParams", "detect_walls", "fov_ray_grid", "from_arrays", "integrate_cloud", "integrate_depth",
     "is_free_segment", "maps_equal", "mark_inspected", "raycast", "segments_free", "states_at", "to_arrays",
     "voxel_centres", "voxel_fields", "voxel_index",
 ]

@@ -843,11 +843,14 @@ def _before(tm0, m, td, E, first):
 
 
 @njit(cache=True, inline="always")
-def _n_before(tm0, m, td, n, E, first):
-    """How many of this axis' next n events (numbers m, m+1, ...) come before the event at time E."""
+def _n_before(tm0, m, td, inv_td, n, E, first):
+    """How many of this axis' next n events (numbers m, m+1, ...) come before the event at time E.
+
+    ``inv_td`` only seeds the estimate (1 / td, approximately); the count is then corrected with the exact
+    event times, so the result does not depend on its rounding."""
     if n <= 0:
         return 0
-    x = (E - tm0) / td - m
+    x = (E - tm0) * inv_td - m
     c = 0
     if x > 0.0:
         c = np.int64(min(x, float(n)))
@@ -890,6 +893,10 @@ def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, 
     Tx = tmx if nx > 0 else np.inf
     Ty = tmy if ny > 0 else np.inf
     Tz = tmz if nz > 0 else np.inf
+    # 1 / t_delta = |segment component| / voxel, no division needed (only seeds _n_before's estimate)
+    itx = abs(ex - ox) * inv_vs
+    ity = abs(ey - oy) * inv_vs
+    itz = abs(ez - oz) * inv_vs
     bt = 0.0
     while True:
         if skip:
@@ -904,17 +911,17 @@ def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, 
                 if E == np.inf:
                     break  # the ray ends inside this block
                 cx = kx
-                cy = _n_before(tmy, my, tdy, ny, E, False)
-                cz = _n_before(tmz, mz, tdz, nz, E, False)
+                cy = _n_before(tmy, my, tdy, ity, ny, E, False)
+                cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
             elif Ey <= Ez:
                 E = Ey
-                cx = _n_before(tmx, mx, tdx, nx, E, True)
+                cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
                 cy = ky
-                cz = _n_before(tmz, mz, tdz, nz, E, False)
+                cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
             else:
                 E = Ez
-                cx = _n_before(tmx, mx, tdx, nx, E, True)
-                cy = _n_before(tmy, my, tdy, ny, E, True)
+                cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
+                cy = _n_before(tmy, my, tdy, ity, ny, E, True)
                 cz = kz
             i += sx * cx
             j += sy * cy

@@ -387,6 +387,23 @@ def raycast(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_dist: flo
     return RaycastResult(ijk, dist, hit)
 
 
+def fov_ray_grid(hfov_deg: float, vfov_deg: float, n_u: int = 24, n_v: int = 18) -> np.ndarray:
+    """(n_u * n_v, 3) unit rays in an optical frame (z forward, x right, y down) through the pixel centres
+    of an n_u x n_v pinhole image with that field of view: the discretised FOV of Eq. 5.
+
+    24 x 18 (the default) puts neighbouring rays about one 0.2 m voxel apart at 2.5 m for the IDS camera
+    (84 x 68 deg, paper Table 1): 2 * 2.5 * tan(42 deg) / 24 = 0.19 m. Rotate by R_world_from_optical
+    (``rays @ R.T``) before ``mark_inspected``.
+    """
+    if not (0 < hfov_deg < 180 and 0 < vfov_deg < 180 and n_u >= 1 and n_v >= 1):
+        raise BadInput(f"fov_ray_grid: need 0 < fov < 180 deg and n >= 1, got {hfov_deg}, {vfov_deg}, {n_u}, {n_v}")
+    u = ((np.arange(n_u) + 0.5) / n_u * 2 - 1) * math.tan(math.radians(hfov_deg) / 2)
+    v = ((np.arange(n_v) + 0.5) / n_v * 2 - 1) * math.tan(math.radians(vfov_deg) / 2)
+    uu, vv = np.meshgrid(u, v)
+    d = np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)], axis=1)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
 def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_dist: float, d_sensed: float,
                    camera_idx: int | np.ndarray, count_only: bool = False) -> int:
     """Inspection gain of a set of camera rays (paper Eq. 5-6) and, unless ``count_only``, record it.
