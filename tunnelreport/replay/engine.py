@@ -651,7 +651,13 @@ class _Engine:
             from tunnelreport.replay.reader import LogDamageError
 
             off, last = log.stats.damage
-            self.damage = LogDamageError(log.path, off, last, "log damaged")
+            what = "log damaged"
+            for w in log.stats.warnings:  # the reader's own description ("... (truncated)")
+                head = f"{log.path}: "
+                if w.startswith(head) and (off is None or f" at byte {off}" in w):
+                    what = w[len(head):].split(" at byte")[0].split("; last good")[0]
+                    break
+            self.damage = LogDamageError(log.path, off, last, what)
         self.drain(final=True)
         if self.progress is not None:
             self.progress(dur, dur)
@@ -856,7 +862,7 @@ class _Engine:
                     coverage_rays_y=ctx.rays_y, triggers=ctx.trigger_mode,
                     tunnel=self.opt.tunnel or (ctx.tunnel.spec.name if ctx.tunnel is not None else None))
         if self.damage is not None:
-            self.warnings.append(f"log damaged: {self.damage}; outputs cover the flight up to the damage")
+            self.warnings.append("outputs cover the flight up to the damage")
         summary = {
             **summary_cov,
             "path_length_m": round(self.path_len, 3),
@@ -885,12 +891,12 @@ class _Engine:
                 "simulated": ctx.simulated,
             },
             "options": opts,
-            "warnings": list(stats.warnings) + self.warnings,
+            "warnings": list(dict.fromkeys(list(stats.warnings) + self.warnings)),
         }
         names = tuple(c.name for c in self.visual)
         return ReplayResult(self.vmap, cov_cols, poses, sorted(self.captures, key=lambda c: (c.stamp_ns, c.camera)),
                             shadow, summary, names, ctx.tunnel, ctx.rig, ctx.cfg,
-                            list(stats.warnings) + self.warnings, self.damage, self.sensed_series)
+                            summary["warnings"], self.damage, self.sensed_series)
 
     def _pose_table(self) -> PoseTable:
         # the decimated table is rebuilt from the kept raw poses
