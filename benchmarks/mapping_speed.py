@@ -8,9 +8,10 @@ methods interleaved frame by frame in rotating order; the figure of merit is the
 ratios. Single thread (OMP_NUM_THREADS = NUMBA_NUM_THREADS = 1, set before the imports).
 
 Methods: ``ours_depth`` = ``integrate_depth`` (back-projection fused into the bundling pass, full
-free-space carving, hit counts and weights); ``ours_cloud`` = numpy transform of the optical-frame cloud
-to world + ``integrate_cloud``; Open3D VBG (tsdf + weight, float32, block resolution 16 and 8,
-truncation 4 voxels) = ``compute_unique_block_coordinates`` + ``integrate``.
+free-space carving, hit counts and weights); ``ours_cloud`` = ``integrate_sensor_cloud`` of the
+optical-frame cloud (the PointCloud2 of a log; transform fused into the kernel); Open3D VBG (tsdf +
+weight, float32, block resolution 16 and 8, truncation 4 voxels) = ``compute_unique_block_coordinates``
++ ``integrate``.
 
 Gain: 4 cameras (front/left/up IDS 84x68 deg, right Basler 83x65 deg, paper Table 1), each discretised
 into 24 x 18 rays at the pixel centres of a 24 x 18 image (at d_sensed = 2.5 m neighbouring rays land
@@ -134,9 +135,7 @@ def bench_integration(W: int, H: int, f: float, reps: int) -> dict:
                 if m == "ours_depth":
                     st = M.integrate_depth(ours_d, depths[n], K, poses[n], RANGE_M, depth_scale=1e-3)
                 elif m == "ours_cloud":
-                    T = poses[n]
-                    pw = clouds_cam[n] @ T[:3, :3].T + T[:3, 3]
-                    M.integrate_cloud(ours_c, pw, T[:3, 3], RANGE_M)
+                    M.integrate_sensor_cloud(ours_c, clouds_cam[n], poses[n], RANGE_M)
                 else:
                     vbg[m].integrate(imgs[n], intr, extrs[n])
                 row[m].append(time.perf_counter() - t0)

@@ -335,3 +335,20 @@ def test_fov_ray_grid():
     assert 40.0 < half_h < 42.0  # outermost pixel centre is just inside the 42 deg half FOV
     with pytest.raises(BadInput):
         M.fov_ray_grid(190.0, 10.0)
+
+
+def test_sensor_cloud_path_equals_world_cloud_path():
+    rng = np.random.default_rng(8)
+    p_s = rng.normal(size=(3000, 3)) * np.array([1.0, 1.0, 0.3]) + np.array([0.0, 0.0, 4.0])
+    p_s[::50] = np.nan
+    T = np.eye(4)
+    a = 0.7
+    T[:3, :3] = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    T[:3, 3] = [1.0, -2.0, 0.5]
+    va = M.VoxelMap()
+    M.integrate_sensor_cloud(va, p_s, T, 5.0)
+    R, t = T[:3, :3], T[:3, 3]
+    p_w = np.stack([R[q, 0] * p_s[:, 0] + R[q, 1] * p_s[:, 1] + R[q, 2] * p_s[:, 2] + t[q] for q in range(3)], -1)
+    vb = M.VoxelMap()
+    M.integrate_cloud(vb, p_w, t, 5.0)
+    assert M.maps_equal(va, vb)

@@ -223,3 +223,21 @@ def test_lookup_and_gather_surface_match_reference(seed, vs):
     assert [tuple(v) for v in g_ijk[order]] == exp
     for q, key in zip(order, exp, strict=True):
         assert tuple(g_nrm[q]) == rmap.normal(key)[:3] and g_cls[q] == rmap.surface_class(key)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 300))
+def test_bundle_points_tf_matches_reference(seed, n):
+    rng = np.random.default_rng(seed)
+    p_s = _points_cloud(rng, np.zeros(3), n, 3.0)
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    t = rng.uniform(-2, 2, 3)
+    e, h, c = K.bundle_points_tf(p_s, R, t, 3.0, 5.0)
+    p_w = np.stack([R[a, 0] * p_s[:, 0] + R[a, 1] * p_s[:, 1] + R[a, 2] * p_s[:, 2] + t[a] for a in range(3)], -1)
+    re_, rh, rc = ref.bundle_ref(p_w, t, 3.0, 5.0)
+    assert np.array_equal(e, re_) and np.array_equal(h, rh) and np.array_equal(c, rc)

@@ -16,6 +16,7 @@ from tunnelreport.mapping.voxel_map import (
     from_arrays,
     integrate_cloud,
     integrate_depth,
+    integrate_sensor_cloud,
     is_free_segment,
     maps_equal,
     mark_inspected,
@@ -32,6 +33,7 @@ __all__ = [
     "IntegrationStats", "MapParams", "RaycastResult", "SurfaceClass", "UnknownPolicy", "VoxelFields", "VoxelMap",
     "VoxelState",
     "WallEstimate", "WallParams", "detect_walls", "fov_ray_grid", "from_arrays", "integrate_cloud", "integrate_depth",
+    "integrate_sensor_cloud",
     "is_free_segment", "maps_equal", "mark_inspected", "raycast", "segments_free", "states_at", "to_arrays",
     "voxel_centres", "voxel_fields", "voxel_index",
 ]

@@ -491,6 +491,53 @@ def bundle_points(points, origin, max_range, inv_vs):
 
 
 @njit(cache=True)
+def bundle_points_tf(points, R, t, max_range, inv_vs):
+    """``bundle_points`` of sensor-frame points (N, 3) mapped to the world as R @ p + t (R (3, 3), t (3,)
+    = world_from_sensor; the sensor origin is t), the transform fused into the first pass."""
+    CH = 1024
+    tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_alloc(4096)
+    st = np.array([0, -1, -1], np.int64)
+    ox = t[0]
+    oy = t[1]
+    oz = t[2]
+    r00 = R[0, 0]
+    r01 = R[0, 1]
+    r02 = R[0, 2]
+    r10 = R[1, 0]
+    r11 = R[1, 1]
+    r12 = R[1, 2]
+    r20 = R[2, 0]
+    r21 = R[2, 1]
+    r22 = R[2, 2]
+    maxr2 = max_range * max_range
+    xs = np.empty(CH, np.float64)
+    ys = np.empty(CH, np.float64)
+    zs = np.empty(CH, np.float64)
+    kb = np.empty(CH, np.int64)
+    N = points.shape[0]
+    for c0 in range(0, N, CH):
+        n = min(CH, N - c0)
+        for u in range(n):
+            px = np.float64(points[c0 + u, 0])
+            py = np.float64(points[c0 + u, 1])
+            pz = np.float64(points[c0 + u, 2])
+            x = r00 * px + r01 * py + r02 * pz + ox
+            y = r10 * px + r11 * py + r12 * pz + oy
+            z = r20 * px + r21 * py + r22 * pz + oz
+            xs[u] = x
+            ys[u] = y
+            zs[u] = z
+            kb[u] = _point_key(x, y, z, ox, oy, oz, maxr2, inv_vs)
+        if 2 * (st[0] + n) >= tkeys.shape[0]:
+            tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_grow(
+                tkeys, tidx, ends, ends_hit, ends_count, used, st[0], n)
+        _bundle_scan_xyz(xs, ys, zs, kb, n, ox, oy, oz, max_range, inv_vs, tkeys, tidx, ends, ends_hit, ends_count,
+                         used, st)
+    m = st[0]
+    return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
+
+
+@njit(cache=True)
 def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
     """``bundle_points`` fused with back-projection of a depth image (pinhole, optical frame z forward).
 

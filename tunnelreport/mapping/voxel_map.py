@@ -259,6 +259,25 @@ def integrate_cloud(vmap: VoxelMap, points_world: np.ndarray, origin_world: np.n
                             int(counters[3]))
 
 
+def integrate_sensor_cloud(vmap: VoxelMap, points_sensor: np.ndarray, world_from_sensor: np.ndarray,
+                           max_range: float) -> IntegrationStats:
+    """``integrate_cloud`` of a cloud in the sensor frame (e.g. a PointCloud2 in the depth optical frame),
+    transformed by ``world_from_sensor`` (4, 4) inside the kernel; the origin is the sensor position."""
+    pts = _points(points_sensor, "integrate_sensor_cloud: points_sensor")
+    T = np.asarray(world_from_sensor, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise BadInput(f"integrate_sensor_cloud: world_from_sensor must be a finite (4, 4) matrix, got {T.shape}")
+    r = _positive(max_range, "integrate_sensor_cloud: max_range")
+    R = np.ascontiguousarray(T[:3, :3])
+    t = np.ascontiguousarray(T[:3, 3])
+    vmap._check_extent(t, r, "integrate_sensor_cloud: sensor position + max_range")
+    ends, ends_hit, ends_count = K.bundle_points_tf(pts, R, t, r, vmap.inv_voxel)
+    counters = np.zeros(4, np.int64)
+    vmap._run_cast(ends, ends_hit, ends_count, t, counters)
+    return IntegrationStats(int(ends_count.sum()), int(counters[0]), int(counters[1]), int(counters[2]),
+                            int(counters[3]))
+
+
 def integrate_depth(vmap: VoxelMap, depth: np.ndarray, K_px: np.ndarray, world_from_camera: np.ndarray,
                     max_range: float, depth_scale: float = 1.0) -> IntegrationStats:
     """Integrate a depth image directly (back-projection fused into the bundling pass).
