@@ -9,10 +9,12 @@ STAMP   := $(VENV)/.synced
 
 setup: $(STAMP)
 
+# --compile-bytecode: imports stay fast even where PYTHONDONTWRITEBYTECODE is set (open3d pulls in
+# plotly/dash: ~1 s of compiling per process otherwise).
 $(STAMP): pyproject.toml uv.lock
 	@bash scripts/system_deps.sh
 	@if ! command -v uv >/dev/null 2>&1; then $(PY) -m pip install --quiet uv; fi
-	@uv sync --frozen --python $(PY) --quiet
+	@uv sync --frozen --compile-bytecode --python $(PY) --quiet
 	@touch $(STAMP)
 
 lint: setup
