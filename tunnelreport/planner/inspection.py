@@ -65,7 +65,11 @@ class InspectionParams:
     clearing_radius_m: float = 1.5
     takeoff_height_m: float = 2.5
     min_node_spacing_m: float = 0.5
-    p_goal: float = 2.0  # goal-return missions: value per metre of progress towards the mission goal
+    # goal-return missions: value per metre of progress towards the mission goal. A viewpoint near the
+    # wall gains up to ~200 voxels per camera (16 x 12 rays), so 25 per metre (100 per 4 m segment)
+    # makes progress matter without drowning the inspection gain.
+    p_goal: float = 25.0
+    mission_behind_m: float = 1.0  # goal-return: samples at most this far behind the vehicle
     seed: int = 0
 
 
@@ -89,9 +93,12 @@ class GuidedSampler:
     weights: np.ndarray = field(default_factory=lambda: np.zeros(0))
     resets: int = 0
     guided: bool = False
+    behind_m: float = -1.0
 
     def __post_init__(self) -> None:
         self.weights = np.zeros(self.params.n_bins)
+        if self.behind_m < 0:
+            self.behind_m = self.params.sample_behind_m
 
     def set_volume(self, centre, axis, lat_lo, lat_hi, z_lo, z_hi) -> None:
         self.centre, self.axis = np.asarray(centre, float), np.asarray(axis, float)
@@ -111,7 +118,7 @@ class GuidedSampler:
             rng.integers(len(self.weights)))
         width = self.lateral_hi_m - self.lateral_lo_m
         lat = self.lateral_lo_m + (b + rng.random()) * width / len(self.weights)
-        along = rng.uniform(-p.sample_behind_m, p.sample_ahead_m)
+        along = rng.uniform(-self.behind_m, p.sample_ahead_m)
         z = rng.uniform(self.z_lo_m, self.z_hi_m)
         left = np.array([-self.axis[1], self.axis[0], 0.0])
         x = self.centre + along * self.axis + lat * left
@@ -428,6 +435,7 @@ class InspectionPlanner:
             self.takeoff = p.copy()
             if self.mission == "goal-return":
                 self.mission_goal = p + self.axis * self.goal_distance_m
+                self.sampler.behind_m = self.p.mission_behind_m
         self._robot = p
         if self.phase == "takeoff":  # climb vertically clear of the floor before planning
             h = min(self.p.takeoff_height_m, self.limits.max_height_m)
@@ -448,6 +456,8 @@ class InspectionPlanner:
                 self.returning = True
                 self.mission_goal = self.takeoff.copy()
                 self.axis = -self.axis
+                for i in range(1, tr.n):  # progress is measured towards the new goal now
+                    tr.goal_progress[i] = self._progress(tr.pos[tr.parent[i]], tr.pos[i])
             else:
                 self.done = True
         root = tr.pos[0]

@@ -195,6 +195,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     buf: dict[str, list] = {k: [] for k in ("ts", "tp", "tr", "tv", "ep", "ey", "cs", "cm")}
     crashed = False
     pending_pts: list[np.ndarray] = []
+    done_at: int | None = None
+    last_tick_forced = False
     win_start_tick = 0
     for k in range(n_ticks):
         t_ns = int(round(k * dt * 1e9))
@@ -226,6 +228,11 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             stats["planner_s"].append(time.perf_counter() - tic)
             other.append(M.PlannerGoal(t_ns, setpoint.position.copy(), float(setpoint.yaw)))
             other.append(M.Reference(t_ns, setpoint.position.copy(), setpoint.velocity.copy(), float(setpoint.yaw)))
+            if setpoint.done and done_at is None:
+                done_at = k
+                events.append(Event(t_ns, "mission-complete", "the planner reports the mission complete"))
+        if done_at is not None and k - done_at >= int(2.0 / dt) and not last_tick_forced:
+            last_tick_forced = True  # hover 2 s at the end point, then end the flight at this window
         # ---- control ----
         tic = time.perf_counter()
         override = world.command_schedule(k * dt) if getattr(world, "command_schedule", None) else None
@@ -282,7 +289,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                 stats["render_s"] += time.perf_counter() - tic
             n_trig += 1
         # ---- window flush: collision check, range batch, write ----
-        last = k == n_ticks - 1
+        last = k == n_ticks - 1 or last_tick_forced
         if (k + 1 - win_start_tick) >= win_ticks or last:
             w, crash_ev = _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo.scale,
                                  rng_noise)
@@ -293,6 +300,9 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             win_start_tick = k + 1
             if progress is not None:
                 progress((k + 1) * dt)
+            if last_tick_forced:
+                true_log, est_log = true_log[: k + 2], est_log[: k + 2]
+                break
             if crash_ev is not None:
                 events.append(crash_ev)
                 crashed = True
