@@ -1,0 +1,95 @@
+"""Replaying a simulated log rebuilds the simulation's onboard map and coverage exactly; the shadow runs;
+z correction from the rangefinder reduces the z error of a drifting flight."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tunnelreport.config import to_dict
+from tunnelreport.mapping.voxel_map import maps_equal, to_arrays
+from tunnelreport.replay.engine import ReplayOptions, replay
+from tunnelreport.sim.sensors import OdometryDrift
+from tunnelreport.sim.world import SimConfig, build_world
+
+
+def simulate_with_world(cfg: SimConfig, out):
+    """simulate_to_log, keeping the world (its onboard map) and the flight result."""
+    from tunnelreport.replay.writer import FlightLogWriter
+    from tunnelreport.sim.closed_loop import run_flight
+    from tunnelreport.sim.logsink import LogSink
+
+    world = build_world(cfg)
+    meta = {"tunnel": cfg.tunnel, "seed": str(cfg.seed), "planner": cfg.planner, "mission": cfg.mission,
+            "d_sensed_m": str(cfg.d_sensed_m), "config": json.dumps(to_dict(cfg), sort_keys=True),
+            "source": "simulation"}
+    with FlightLogWriter(out, meta) as w:
+        w.add_attachment("tunnel_spec.json", json.dumps(to_dict(world.tunnel.spec)).encode(), "application/json")
+        res = run_flight(cfg, world, LogSink(w, world.rig.rangefinder))
+    return world, res
+
+
+# The logged orientation carries the VIO output jitter (attitude_noise_rad) that the onboard stack did
+# not use; without it the logged poses are the ones the simulator mapped with. A strong z bias (3 cm per
+# m flown) so that the same log shows the z correction.
+EXACT = SimConfig(duration_s=8.0, images=False,
+                  drift=OdometryDrift(attitude_noise_rad=0.0, z_bias_sigma_m_per_m=0.03))
+
+
+@pytest.fixture(scope="module")
+def sim_log(tmp_path_factory):
+    p = tmp_path_factory.mktemp("sim") / "exact.mcap"
+    world, res = simulate_with_world(EXACT, p)
+    return p, world, res
+
+
+def test_replay_reproduces_the_onboard_map_and_coverage(sim_log):
+    p, world, res = sim_log
+    r = replay(p, ReplayOptions())
+    assert maps_equal(r.map, world.onboard_map)
+    # the coverage marks: same triggers, same newly sensed voxels per trigger
+    assert [t for t, _ in r.sensed_series] == [t for t, _ in res.sensed_series]
+    assert [n for _, n in r.sensed_series] == [n for _, n in res.sensed_series]
+    a = to_arrays(world.onboard_map)
+    occ = (a["state"] == 2) & (a["surface_class"] != 1)
+    assert r.summary["voxels_sensed"] == int((occ & (a["min_dist_m"] <= EXACT.d_sensed_m)).sum()) > 0
+    # the per-voxel table's distances are the map's (mm rounding), camera of the best view the map's
+    cov = r.coverage
+    seen = np.isfinite(cov["min_dist_m"])
+    np.testing.assert_allclose(cov["min_dist_m"][seen], cov["map_min_dist_m"][seen], atol=5.1e-4)
+    assert r.summary["triggers"] == len(res.trigger_stamps)
+    # the poses the replay used at the triggers are the simulator's estimates
+    i = np.searchsorted(r.poses.stamp_ns, res.trigger_stamps[-1])
+    if i < len(r.poses.stamp_ns) and r.poses.stamp_ns[i] == res.trigger_stamps[-1]:
+        np.testing.assert_allclose(r.poses.raw_position[i], res.trigger_T_est[-1][:3, 3], atol=1e-12)
+    # chainage of the seen voxels lies along the flown section
+    s = cov["chainage_m"][seen]
+    assert np.isfinite(s).all() and s.min() > 0 and s.max() < world.tunnel.length
+    assert set(np.unique(cov["surface_class"])) <= {0, 1, 2, 3}
+
+
+def test_shadow_planner_and_mpc(sim_log):
+    p, _, _ = sim_log
+    r = replay(p, ReplayOptions(shadow_planner_every_s=1.0, shadow_mpc_every_s=2.0, shadow_mpc_window_s=1.5))
+    pl = r.shadow["planner"]
+    assert pl["error"] is None and pl["n"] >= 4
+    assert all("goal_distance_m" in d for d in pl["decisions"])
+    mpc = r.shadow["mpc"]
+    assert mpc["error"] is None and mpc["matched"] > 20
+    # the same MPC on nearly the same inputs (logged velocity noise): commands agree closely
+    assert max(mpc["command_rms_diff"].values()) < 0.1
+    assert "planner" in r.summary["shadow"] and "decisions" not in r.summary["shadow"]["planner"]
+
+
+def test_range_z_correction_reduces_drift(sim_log):
+    p, _, _ = sim_log
+    r = replay(p, ReplayOptions(z_correction="range", shadow=False))
+    z = r.summary["z_correction"]
+    before, after = z["z_error_before_m"], z["z_error_after_m"]
+    assert abs(before["final"]) > 0.05  # the flight drifted
+    assert abs(after["final"]) < 0.5 * abs(before["final"])
+    assert after["rms"] < before["rms"]
+    zc = r.poses.corrected_position[:, 2] - r.poses.raw_position[:, 2]
+    assert np.ptp(zc) > 0.02  # the correction was applied to the poses the replay used
