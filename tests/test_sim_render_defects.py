@@ -23,6 +23,7 @@ def test_placement_is_deterministic_and_in_range(tunnel):
     b = place_defects(tunnel, seed=4, cracks_per_100m2=3.0, inlets_per_100m=10.0)
     assert a.to_json(tunnel) == b.to_json(tunnel)
     assert a.to_json() != place_defects(tunnel, seed=5, cracks_per_100m2=3.0, inlets_per_100m=10.0).to_json()
+    assert json.loads(a.to_json())["cracks"][0]["points_map"] is not None  # placed sets remember their tunnel
     assert len(a.cracks) > 10 and len(a.inlets) > 2
     for c in a.cracks:
         assert 0.09 <= c.length_m <= 3.2  # the walk is clipped at the lining edges, so a bit shorter is possible

@@ -143,6 +143,8 @@ class DefectSet:
     inlets: tuple[WaterInlet, ...] = ()
     references: tuple[ReferenceElement, ...] = ()
     params: dict = field(default_factory=dict)
+    # the tunnel the set was placed in (not compared, not serialised): to_json's default for map points
+    tunnel: Tunnel | None = field(default=None, compare=False, repr=False)
 
     # -- renderer arrays -------------------------------------------------------------------
     @cached_property
@@ -193,7 +195,9 @@ class DefectSet:
 
     # -- ground truth JSON ---------------------------------------------------------------
     def to_json(self, tunnel: Tunnel | None = None) -> str:
-        """Ground truth: per defect its (s, u) geometry, and with ``tunnel`` its map-frame points."""
+        """Ground truth: per defect its (s, u) geometry and its map-frame points (``tunnel`` defaults to
+        the tunnel the set was placed in; without one the points are null)."""
+        tunnel = tunnel if tunnel is not None else self.tunnel
 
         def pts(su):
             if tunnel is None:
@@ -364,4 +368,4 @@ def place_defects(tunnel: Tunnel, seed: int | None = None, cracks_per_100m2: flo
               "reference_s_m": refs[0].a_su[0] if refs else None,
               "reference_heights_m": list(reference_heights_m)}
     return DefectSet(tunnel.spec.name, seed, (float(s_lo), float(s_hi)), float(p.perimeter), cracks,
-                     tuple(inlets), refs, params)
+                     tuple(inlets), refs, params, tunnel=tunnel)

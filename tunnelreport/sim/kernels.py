@@ -135,7 +135,7 @@ def fbm_ref(x, y, fp, salt, wl0, n_oct, lacunarity, gain):
     total = np.zeros(x.shape)
     norm, amp, wl, f = 0.0, 1.0, wl0, 1.0 / wl0
     for k in range(n_oct):
-        with np.errstate(divide="ignore"):
+        with np.errstate(divide="ignore", over="ignore"):
             w = np.where(fp > 0, np.minimum(wl * (1.0 / np.where(fp > 0, fp, 1.0)) - 1.0, 1.0), 1.0)
         v = value_noise_ref(x * f + 0.37 * k, y * f + 0.61 * k, int(salt) + k)
         total += amp * np.where(w > 0, 0.5 + np.maximum(w, 0) * (v - 0.5), 0.5)
@@ -614,12 +614,13 @@ def _ray_tri(ox, oy, oz, dx, dy, dz, verts, tris, k):
 
 @njit(cache=True, parallel=True)
 def cast_hybrid(y0, h, w, fx, fy, cx, cy, R, o, node_x, node_y, node_prim, stride,
-                verts, tris, tri_region, tri_normal, vertex_su,
+                verts, tris, tri_region, tri_normal, vertex_su, tri_adj,
                 out_t, out_s, out_u, out_reg, out_n, out_ok):
     """Hits for pixel rows [y0, y0+h) of a w-wide image, from the triangles the 4 surrounding
     coarse-grid rays hit (``node_prim`` (ny, nx), -1 for a miss; node_x/node_y the node pixel
     coordinates, every ``stride`` px). A pixel is resolved (out_ok = 1) when one of those
-    candidate triangles contains its ray's hit (nearest such). Cells with a missing corner or a
+    candidate triangles contains its ray's hit (nearest such); failing that, their edge neighbours
+    (``tri_adj`` (T, 3), -1 on open edges) are tried. Cells with a missing corner or a
     corner on the catenary or a tag (thin or raised objects that could hide in between) are left
     to the caller (out_ok = 0), as are pixels no candidate contains (an edge between triangles
     that no corner saw). Outputs are (h*w,) arrays, normals (h*w, 3) face the camera."""
@@ -665,6 +666,22 @@ def cast_hybrid(y0, h, w, fx, fy, cx, cy, R, o, node_x, node_y, node_prim, strid
                     bk = c
                     bb1 = b1
                     bb2 = b2
+            if bk < 0:
+                # the hit lies on a triangle between the corners' ones (far, grazing surfaces)
+                for j in range(4):
+                    c = c0 if j == 0 else (c1 if j == 1 else (c2 if j == 2 else c3))
+                    if (j >= 1 and c == c0) or (j >= 2 and c == c1) or (j == 3 and c == c2):
+                        continue
+                    for e in range(3):
+                        nb = tri_adj[c, e]
+                        if nb < 0 or nb == c0 or nb == c1 or nb == c2 or nb == c3:
+                            continue
+                        t, b1, b2 = _ray_tri(ox, oy, oz, dx, dy, dz, verts, tris, nb)
+                        if t < best:
+                            best = t
+                            bk = nb
+                            bb1 = b1
+                            bb2 = b2
             if bk < 0:
                 continue
             w0 = 1.0 - bb1 - bb2

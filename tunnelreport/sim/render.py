@@ -102,6 +102,7 @@ class RenderScene:
     tri_region: np.ndarray
     tri_normal: np.ndarray
     vertex_su: np.ndarray
+    tri_adj: np.ndarray
     tex: np.ndarray
     joint_u: np.ndarray
     tags: TagArrays
@@ -120,8 +121,25 @@ class RenderScene:
         tex = texture or LiningTexture.for_tunnel(tunnel)
         th = thermal or ThermalField.for_tunnel(tunnel)
         return cls(tunnel, ds, v, tri, m.triangle_region.astype(np.int64), nrm,
-                   np.ascontiguousarray(m.vertex_su, np.float64), tex.pack(tunnel), joint_u(tunnel),
+                   np.ascontiguousarray(m.vertex_su, np.float64), triangle_adjacency(tri), tex.pack(tunnel),
+                   joint_u(tunnel),
                    tag_arrays(tunnel), th.pack(tunnel))
+
+
+def triangle_adjacency(tris: np.ndarray) -> np.ndarray:
+    """(T, 3) index of the triangle across edge e (vertices e, e+1) of each triangle, -1 if none."""
+    T = len(tris)
+    a = tris[:, [0, 1, 2]].ravel()
+    b = tris[:, [1, 2, 0]].ravel()
+    key = np.minimum(a, b).astype(np.int64) * (int(tris.max()) + 1) + np.maximum(a, b)
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    adj = np.full(3 * T, -1, np.int64)
+    same = np.flatnonzero(ks[1:] == ks[:-1])  # manifold mesh: each shared edge appears exactly twice
+    e0, e1 = order[same], order[same + 1]
+    adj[e0] = e1 // 3
+    adj[e1] = e0 // 3
+    return adj.reshape(T, 3)
 
 
 _SCENES: list[tuple[Tunnel, DefectSet | None, RenderScene]] = []
@@ -208,7 +226,7 @@ def cast_bands(scene: RenderScene, Km: np.ndarray, w: int, h: int, T_map_from_op
             ok = np.zeros(n, np.uint8)
             tic = time.process_time()
             K.cast_hybrid(y0, nr, w, fx, fy, cx, cy, R, o, node_x, node_y, node_prim, k, scene.verts, scene.tris,
-                          scene.tri_region, scene.tri_normal, scene.vertex_su, t, s, u, reg, nrm, ok)
+                          scene.tri_region, scene.tri_normal, scene.vertex_su, scene.tri_adj, t, s, u, reg, nrm, ok)
             sel = np.flatnonzero(ok == 0)
             toc = time.process_time()
             tm["hybrid"] = tm.get("hybrid", 0.0) + toc - tic
