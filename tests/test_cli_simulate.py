@@ -82,10 +82,22 @@ def test_malformed_tunnel_file_names_the_key(tmp_path):
 
 
 def test_every_command_has_help():
+    from typer.testing import CliRunner
+
     from tunnelreport.cli import app
 
     names = [c.name or c.callback.__name__ for c in app.registered_commands]
-    assert {"simulate", "gsd", "info"} <= set(names)
+    assert {"simulate", "gsd", "info", "sysid", "demo"} <= set(names)
+    runner = CliRunner()
     for name in names:
-        r = run(name, "--help")
-        assert r.returncode == 0 and "Usage" in r.stdout
+        r = runner.invoke(app, [name, "--help"])
+        assert r.exit_code == 0 and "Usage" in r.output, name
+        # every option carries a help text
+        cmd = next(c for c in app.registered_commands if (c.name or c.callback.__name__) == name)
+        import typing
+
+        for pname, ann in typing.get_type_hints(cmd.callback, include_extras=True).items():
+            if pname == "return":
+                continue
+            meta = getattr(ann, "__metadata__", ())
+            assert any(getattr(m, "help", None) for m in meta), f"{name}: option {pname} has no help"

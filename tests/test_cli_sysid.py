@@ -17,7 +17,7 @@ def run(*args, check=True):
 
 def test_sysid_flight_recovers_table2(tmp_path):
     log = tmp_path / "sysid.mcap"
-    run("simulate", "--planner", "sysid", "--no-images", "--duration", "56", "--seed", "2", "-o", str(log))
+    run("simulate", "--planner", "sysid", "--no-images", "--duration", "34", "--seed", "2", "-o", str(log))
     fit = json.loads(run("sysid", str(log), "--json").stdout)
     for axis, (k, tau) in TABLE2.items():
         assert fit[axis]["k"] == pytest.approx(k, rel=0.05), axis

@@ -15,7 +15,7 @@ from tunnelreport.planner.base import PlannerInput, Setpoint, register
 class SysIdPlanner:
     name = "sysid"
 
-    def __init__(self, height_m: float = 3.0, start_s: float = 8.0, rate_hz: float = 50.0, repeats: int = 2):
+    def __init__(self, height_m: float = 3.0, start_s: float = 5.0, rate_hz: float = 50.0, repeats: int = 1):
         from tunnelreport.control.sysid import identification_schedule
 
         self.height_m = height_m
