@@ -33,6 +33,8 @@ def reconstruct(
     rig_verification: Annotated[bool, typer.Option("--rig-verification/--no-rig-verification",
                                                    help="COLMAP's rig verification of frame pairs (slow).")]
     = False,
+    mapper: Annotated[str, typer.Option(help="sfm mapper: global (GLOMAP; the rig fixes the metric scale) or "
+                                        "incremental.")] = "global",
     pose_source: Annotated[str, typer.Option(help="poses mode: odometry or ground_truth (simulated flights).")]
     = "odometry",
     threads: Annotated[int, typer.Option(help="pycolmap threads.", min=1)] = 2,
@@ -61,7 +63,7 @@ def reconstruct(
                                      num_threads=threads),
         matching=dataclasses.replace(MatchOptions(), overlap=overlap, max_neighbors=spatial_neighbors,
                                      rig_verification=rig_verification, num_threads=threads),
-        mapper=dataclasses.replace(MapperOptions(), num_threads=threads),
+        mapper=dataclasses.replace(MapperOptions(), mapper=mapper, num_threads=threads),
         pose_source=pose_source,  # type: ignore[arg-type]
     )
     stages = ("frames", "features", "matching", mode, "outputs")

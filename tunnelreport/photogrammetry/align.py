@@ -97,11 +97,16 @@ def align_poses(T_src: np.ndarray, T_dst: np.ndarray, weights: np.ndarray | None
     keep = np.ones(n, bool)
     sim = Sim3(1.0, np.eye(3), np.zeros(3))
     for _ in range(max(1, iterations)):
-        ps = pose_points(T_src[keep], arm_m / scale).reshape(-1, 3)
         pd = pose_points(T_dst[keep], arm_m).reshape(-1, 3)
         ww = np.repeat(w[keep], 4)
-        sim = umeyama(ps, pd, ww, with_scale)
-        scale = sim.scale
+        # fixed point: the source arms must be arm_m / scale for the arms to correspond
+        for _ in range(50):
+            ps = pose_points(T_src[keep], arm_m / scale).reshape(-1, 3)
+            sim = umeyama(ps, pd, ww, with_scale)
+            done = abs(sim.scale - scale) <= 1e-12 * max(1.0, scale)
+            scale = sim.scale
+            if done:
+                break
         res = np.linalg.norm(sim.apply(cs) - cd, axis=1)
         if outlier_m is None:
             break

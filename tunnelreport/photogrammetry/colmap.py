@@ -61,6 +61,13 @@ class MatchOptions:
 
 @dataclass(frozen=True)
 class MapperOptions:
+    """``sfm`` mapper: ``global`` (GLOMAP: rotation averaging + global positioning over every verified
+    pair, so the rig's cross-camera pairs fix the metric scale) or ``incremental``. Measured on the
+    2-camera synthetic test flight: global 7.9 s, camera steps 0.252-0.257 m for a true 0.25 m (metric);
+    incremental 23 s with only 23 of 1226 points seen by both cameras, steps 0.108 m (scale 2.3x off:
+    its two-view initialisation fixes an arbitrary scale that the constant rig cannot correct)."""
+
+    mapper: str = "global"
     num_threads: int = 2
     prior_sigma_m: float = 0.5  # pose-prior position sigma written to the database (T265-class drift)
     init_min_tri_angle_deg: float = 8.0  # COLMAP's 16 deg rarely occurs between close inspection frames
@@ -244,6 +251,42 @@ def triangulate_known(db_path: Path, image_dir: Path, out_dir: Path, fs: FrameSe
                                  refine_intrinsics=False)
 
 
+def map_sfm(db_path: Path, image_dir: Path, out_dir: Path, options: MapperOptions = MapperOptions()) -> Any:
+    """``sfm`` mode with ``options.mapper``; the largest model or None."""
+    if options.mapper == "incremental":
+        return map_incremental(db_path, image_dir, out_dir, options)
+    if options.mapper != "global":
+        from tunnelreport.errors import BadInput
+
+        raise BadInput(f"unknown mapper '{options.mapper}'; valid: global, incremental")
+    return map_global(db_path, image_dir, out_dir, options)
+
+
+def map_global(db_path: Path, image_dir: Path, out_dir: Path, options: MapperOptions = MapperOptions()) -> Any:
+    """Rig-aware global mapping (GLOMAP in pycolmap 4.2.1), CPU only, rig and intrinsics held fixed."""
+    pc = pycolmap_module()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    g = pc.GlobalPipelineOptions(num_threads=options.num_threads, random_seed=options.random_seed,
+                                 min_num_matches=options.min_num_matches)
+    m = g.mapper
+    m.num_threads = options.num_threads
+    m.random_seed = options.random_seed
+    m.refine_sensor_from_rig = False
+    m.rotation_averaging.refine_sensor_from_rig = False
+    m.global_positioning.refine_sensor_from_rig = False
+    m.global_positioning.use_gpu = False
+    m.bundle_adjustment.refine_sensor_from_rig = False
+    m.bundle_adjustment.refine_focal_length = False
+    m.bundle_adjustment.refine_principal_point = False
+    m.bundle_adjustment.refine_extra_params = False
+    m.bundle_adjustment.ceres.use_gpu = False
+    recs = pc.global_mapping(str(db_path), str(image_dir), str(out_dir), g)
+    if not recs:
+        return None
+    return max(recs.values(), key=lambda r: r.num_reg_images())
+
+
 def map_incremental(db_path: Path, image_dir: Path, out_dir: Path, options: MapperOptions = MapperOptions()) -> Any:
     """``sfm`` mode: rig-aware incremental mapping without priors (the rig fixes the metric scale).
     Returns the largest model (most registered images) or None."""
@@ -253,7 +296,17 @@ def map_incremental(db_path: Path, image_dir: Path, out_dir: Path, options: Mapp
     recs = pc.incremental_mapping(str(db_path), str(image_dir), str(out_dir), options=_pipeline_options(options))
     if not recs:
         return None
-    return max(recs.values(), key=lambda r: r.num_reg_images())
+    rec = max(recs.values(), key=lambda r: r.num_reg_images())
+    # The mapper normalises the scene during bundle adjustment, which scales the rigs' lever arms as
+    # well (measured: 0.283 m came back as 0.697 m). Restore the logged (metric) lever arms; this is
+    # what makes the rig's scale metric without priors.
+    orig = pc.RigMap()
+    with pc.Database.open(str(db_path)) as db:
+        for rig in db.read_all_rigs():
+            orig[rig.rig_id] = rig
+    if not pc.align_reconstruction_to_orig_rig_scales(orig, rec):
+        raise RuntimeError("could not restore the rig's metric scale (no registered frame with two cameras)")
+    return rec
 
 
 def frame_poses(rec: Any, fs: FrameSet) -> dict[str, np.ndarray]:

@@ -12,8 +12,8 @@ matches are reused; the model stage is recomputed)::
     DIR/summary.json                      figures (see :func:`summarise`)
 
 Modes: ``poses`` holds the logged poses fixed and triangulates (fast; its accuracy is the
-odometry's); ``sfm`` runs rig-aware incremental mapping without priors (the rig's lever arms give
-metric scale) and aligns the model to the logged trajectory with a similarity fitted to positions
+odometry's); ``sfm`` runs rig-aware global (default) or incremental mapping without priors (the rig's
+lever arms give metric scale) and aligns the model to the logged trajectory with a similarity fitted to positions
 and attitude, weighted by the odometry's growing uncertainty (:func:`align.drift_weights`). The
 aligned SfM trajectory is the drift-corrected pose estimate.
 """
@@ -43,13 +43,18 @@ MIN_FRAMES = 3
 
 @dataclass(frozen=True)
 class AlignOptions:
-    """Similarity alignment of the SfM model to the logged trajectory (see align.align_poses)."""
+    """Alignment of the SfM model to the logged trajectory (see align.align_poses).
+
+    The rig's lever arms make the SfM model metric, so by default the applied alignment is rigid
+    (``with_scale=False``): a similarity would hand the odometry's scale error (T265-class: ~1-3 %)
+    back to the model. The similarity is still fitted and its scale reported (``alignment.scale``:
+    odometry scale / model scale, a check of the metric rig)."""
 
     arm_m: float = 2.0
     outlier_m: float = 0.5
     sigma0_m: float = 0.02
     rw_m_per_sqrt_m: float = 0.05
-    with_scale: bool = True
+    with_scale: bool = False
 
 
 @dataclass(frozen=True)
@@ -132,23 +137,24 @@ def reconstruct(log: str | Path, out_dir: str | Path, opts: ReconstructOptions =
     stage(opts.mode)
     t1 = time.perf_counter()
     sim: A.Sim3 | None = None
+    fitted_scale = 1.0
     if opts.mode == "poses":
         fs_fixed = fs if opts.pose_source == "odometry" else _with_true_poses(fs)
         rec = pcm.triangulate_known(db, image_dir, out_dir / "work" / "poses", fs_fixed, opts.mapper)
         est = {f.key: f.T_world_from_base for f in fs_fixed.frames}
     else:
-        rec = pcm.map_incremental(db, image_dir, out_dir / "work" / "sfm", opts.mapper)
+        rec = pcm.map_sfm(db, image_dir, out_dir / "work" / "sfm", opts.mapper)
         if rec is None or rec.num_reg_frames() < MIN_FRAMES:
             raise BadInput(f"{log}: SfM registered fewer than {MIN_FRAMES} frames (too little texture or "
                            f"overlap); try --mode poses")
-        est, sim = align_model(rec, fs, opts.alignment)
+        est, sim, fitted_scale = align_model(rec, fs, opts.alignment)
     timings["model_s"] = time.perf_counter() - t1
     stage("outputs")
     write_model(rec, out_dir / "sparse")
     xyz, err, tl = pcm.points(rec)
     write_ply(out_dir / "points.ply", xyz, _colors(rec))
     write_tum(out_dir / "trajectory_tum.txt", fs, est)
-    summary = summarise(fs, rec, est, xyz, err, tl, opts, sim)
+    summary = summarise(fs, rec, est, xyz, err, tl, opts, sim, fitted_scale)
     summary["pairs"] = mt["pairs"]
     summary["verified_pairs"] = mt["verified_pairs"]
     summary["features_extracted_this_run"] = feat["extracted"]
@@ -168,9 +174,10 @@ def _with_true_poses(fs: FrameSet) -> FrameSet:
     return dataclasses.replace(fs, frames=frames)
 
 
-def align_model(rec: Any, fs: FrameSet, opts: AlignOptions) -> tuple[dict[str, np.ndarray], A.Sim3]:
+def align_model(rec: Any, fs: FrameSet, opts: AlignOptions) -> tuple[dict[str, np.ndarray], A.Sim3, float]:
     """Fit the similarity (positions + attitude, drift-weighted) taking the SfM frames onto the logged
-    trajectory, apply it to the model, and return the corrected base_link poses by frame key."""
+    trajectory, apply it to the model; returns the corrected base_link poses by frame key, the applied
+    transform and the scale of the similarity fit (odometry scale / model scale)."""
     from tunnelreport.photogrammetry import colmap as pcm
 
     pc = pcm.pycolmap_module()
@@ -181,11 +188,14 @@ def align_model(rec: Any, fs: FrameSet, opts: AlignOptions) -> tuple[dict[str, n
     T_dst = np.stack([logged[k] for k in keys])
     w = A.drift_weights(np.stack([f.T_world_from_base for f in fs.frames]), opts.sigma0_m, opts.rw_m_per_sqrt_m)
     w_by_key = {f.key: w[i] for i, f in enumerate(fs.frames)}
-    sim = A.align_poses(T_src, T_dst, np.array([w_by_key[k] for k in keys]), opts.arm_m, opts.with_scale,
-                        iterations=3, outlier_m=opts.outlier_m)
+    ww = np.array([w_by_key[k] for k in keys])
+    sim = A.align_poses(T_src, T_dst, ww, opts.arm_m, True, iterations=3, outlier_m=opts.outlier_m)
+    fitted_scale = sim.scale
+    if not opts.with_scale:
+        sim = A.align_poses(T_src, T_dst, ww, opts.arm_m, False, iterations=3, outlier_m=opts.outlier_m)
     rec.transform(pc.Sim3d(sim.scale, pc.Rotation3d(np.ascontiguousarray(sim.R)), sim.t.reshape(3, 1)))
     corrected = sim.apply_pose(T_src)
-    return {k: corrected[i] for i, k in enumerate(keys)}, sim
+    return {k: corrected[i] for i, k in enumerate(keys)}, sim, fitted_scale
 
 
 # ----------------------------------------------------------------------------------------------
@@ -300,7 +310,7 @@ def matrix(r: Any) -> np.ndarray:
 
 
 def summarise(fs: FrameSet, rec: Any, est: dict[str, np.ndarray], xyz: np.ndarray, err: np.ndarray, tl: np.ndarray,
-              opts: ReconstructOptions, sim: A.Sim3 | None) -> dict[str, Any]:
+              opts: ReconstructOptions, sim: A.Sim3 | None, fitted_scale: float = 1.0) -> dict[str, Any]:
     """summary.json: the contract keys of issue 5 plus details.
 
     gsd_mm : Equation 1 at each registered image's median point depth d, GSD = d / f_px (the same as
@@ -336,7 +346,8 @@ def summarise(fs: FrameSet, rec: Any, est: dict[str, np.ndarray], xyz: np.ndarra
         "counts": fs.counts,
     }
     if sim is not None:
-        out["alignment"] = {"scale": round(sim.scale, 6), "rotation_deg": round(sim.rotation_deg, 4),
+        out["alignment"] = {"scale": round(fitted_scale, 6),
+                            "applied_scale": round(sim.scale, 6), "rotation_deg": round(sim.rotation_deg, 4),
                             "translation_m": [round(float(v), 4) for v in sim.t]}
     if fs.tunnel_spec is not None and fs.has_ground_truth:
         out.update(_ground_truth_figures(fs, rec, est, xyz, opts, sim))
@@ -344,7 +355,7 @@ def summarise(fs: FrameSet, rec: Any, est: dict[str, np.ndarray], xyz: np.ndarra
 
 
 def _ground_truth_figures(fs: FrameSet, rec: Any, est: dict[str, np.ndarray], xyz: np.ndarray,
-                          opts: ReconstructOptions, sim: A.Sim3 | None) -> dict[str, Any]:
+                          opts: ReconstructOptions, sim: A.Sim3 | None, fitted_scale: float = 1.0) -> dict[str, Any]:
     from tunnelreport.config import load_dataclass
     from tunnelreport.geometry.tunnel import Tunnel, TunnelSpec
 

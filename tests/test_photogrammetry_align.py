@@ -1,0 +1,116 @@
+"""Pure maths of the photogrammetry stage: similarity alignment, pose interpolation, pairs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tunnelreport.geometry.se3 import make_T, matrix_to_quat_xyzw, rpy_to_matrix
+from tunnelreport.photogrammetry.align import (
+    Sim3,
+    align_poses,
+    drift_weights,
+    position_errors,
+    rotation_errors_deg,
+    select_pairs,
+    umeyama,
+)
+from tunnelreport.photogrammetry.frames import interpolate_poses, select_keyframes, slerp_xyzw
+
+
+def _random_sim(rng: np.random.Generator) -> Sim3:
+    R = rpy_to_matrix(*rng.uniform(-np.pi, np.pi, 3))
+    return Sim3(float(rng.uniform(0.3, 3.0)), R, rng.normal(0, 5, 3))
+
+
+def _straight_poses(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Poses along a straight line (x axis) with small attitude jitter: the roll-ambiguous case."""
+    T = np.empty((n, 4, 4))
+    for i in range(n):
+        T[i] = make_T(rpy_to_matrix(*rng.normal(0, 0.03, 3)), np.array([0.3 * i, 0.0, 2.0]) + rng.normal(0, 0.01, 3))
+    return T
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_umeyama_recovers_known_similarity(seed):
+    rng = np.random.default_rng(seed)
+    sim = _random_sim(rng)
+    src = rng.normal(0, 2, (50, 3))
+    est = umeyama(src, sim.apply(src))
+    assert est.scale == pytest.approx(sim.scale, rel=1e-9)
+    np.testing.assert_allclose(est.R, sim.R, atol=1e-9)
+    np.testing.assert_allclose(est.t, sim.t, atol=1e-8)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_align_poses_recovers_similarity_along_a_straight_line(seed):
+    """Centres almost on a line leave the roll about it free; attitude (virtual axis points) pins it."""
+    rng = np.random.default_rng(seed)
+    sim = _random_sim(rng)
+    T_dst = _straight_poses(30, rng)
+    inv = Sim3(1.0 / sim.scale, sim.R.T, -(sim.R.T @ sim.t) / sim.scale)  # src = sim^-1(dst)
+    T_src = inv.apply_pose(T_dst)
+    est = align_poses(T_src, T_dst, arm_m=2.0)
+    assert est.scale == pytest.approx(sim.scale, rel=1e-6)
+    np.testing.assert_allclose(est.R, sim.R, atol=1e-6)
+    np.testing.assert_allclose(est.apply_pose(T_src), T_dst, atol=1e-6)
+    # with noisy destination positions the attitude still holds the roll to well under a degree
+    noisy = T_dst.copy()
+    noisy[:, :3, 3] += rng.normal(0, 0.05, (30, 3))
+    est2 = align_poses(T_src, noisy, arm_m=2.0)
+    ang = np.degrees(np.arccos(np.clip((np.trace(est2.R.T @ sim.R) - 1) / 2, -1, 1)))
+    assert ang < 1.0
+
+
+def test_align_poses_rejects_an_outlier():
+    rng = np.random.default_rng(3)
+    T = _straight_poses(20, rng)
+    bad = T.copy()
+    bad[7, :3, 3] += [0.0, 3.0, 0.0]
+    est = align_poses(T, bad, outlier_m=0.2)
+    assert abs(est.scale - 1.0) < 1e-6
+    assert np.median(position_errors(est.apply_pose(T), T)) < 1e-6
+
+
+def test_drift_weights_decrease_with_distance():
+    T = _straight_poses(10, np.random.default_rng(0))
+    w = drift_weights(T)
+    assert np.all(np.diff(w) < 0) and w[0] == pytest.approx(1 / 0.02**2)
+
+
+def test_interpolate_poses_linear_and_slerp():
+    t = np.array([0, 1_000_000_000], np.int64)
+    p = np.array([[0.0, 0, 0], [2.0, 0, 0]])
+    R1 = rpy_to_matrix(0, 0, np.pi / 2)
+    q = np.stack([matrix_to_quat_xyzw(np.eye(3)), matrix_to_quat_xyzw(R1)])
+    ok, T = interpolate_poses(np.array([500_000_000, 2_000_000_000, 1_000_000_000]), t, p, q, max_gap_s=2.0)
+    assert ok.tolist() == [True, False, True]
+    np.testing.assert_allclose(T[0, :3, 3], [1.0, 0, 0])
+    np.testing.assert_allclose(T[0, :3, :3], rpy_to_matrix(0, 0, np.pi / 4), atol=1e-12)
+    np.testing.assert_allclose(T[2, :3, :3], R1, atol=1e-12)
+    ok_gap, _ = interpolate_poses(np.array([500_000_000]), t, p, q, max_gap_s=0.1)
+    assert not ok_gap[0]
+    qa = slerp_xyzw(q[:1], -q[1:], np.array([0.5]))  # antipodal input takes the short way
+    np.testing.assert_allclose(np.abs(qa), np.abs(matrix_to_quat_xyzw(rpy_to_matrix(0, 0, np.pi / 4))[None]),
+                               atol=1e-12)
+
+
+def test_rotation_errors_and_keyframes():
+    T = _straight_poses(10, np.random.default_rng(1))
+    assert rotation_errors_deg(T, T).max() < 1e-5
+    keep = select_keyframes(T, min_spacing_m=0.55, min_rotation_deg=90)
+    assert keep.tolist() == [0, 2, 4, 6, 8]
+
+
+def test_select_pairs_sequential_and_spatial():
+    rng = np.random.default_rng(0)
+    T = _straight_poses(6, rng)
+    # two cameras per frame, the second looking the same way (spatial pairs across cameras)
+    Tc = np.concatenate([T, T])
+    fi = np.concatenate([np.arange(6), np.arange(6)])
+    cam = np.repeat([0, 1], 6)
+    pairs = select_pairs(fi, cam, Tc, overlap=2, max_distance_m=0.1, max_angle_deg=30, max_neighbors=1)
+    s = {tuple(p) for p in pairs.tolist()}
+    assert (0, 1) in s and (0, 2) in s and (0, 3) not in s  # sequential, overlap 2
+    assert (0, 6) in s  # the other camera of the same frame (same centre and direction)
+    assert all(i < j for i, j in s)
