@@ -347,7 +347,7 @@ def place_defects(tunnel: Tunnel, seed: int | None = None, cracks_per_100m2: flo
         u = float(rng.uniform(0.8, lining - 0.8))
         s = float(rng.uniform(s_lo + 0.5, s_hi - 0.5))
         a_s, a_u = float(rng.uniform(0.1, 0.6)), float(rng.uniform(0.1, 0.5))
-        harm = np.column_stack([rng.uniform(0.0, 0.08, 4), rng.uniform(0, 2 * np.pi, 4)])
+        harm = np.column_stack([rng.uniform(0.0, 0.12, 4) / np.arange(1, 5), rng.uniform(0, 2 * np.pi, 4)])
         down = -1.0 if u < p.u_crown else 1.0
         room = u if down < 0 else lining - u  # the streak stops at the wall base
         inlets.append(WaterInlet(

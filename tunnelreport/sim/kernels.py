@@ -455,7 +455,7 @@ def inlets_px(s, u, grid, cell_start, cell_items, inl):
         rho = inlet_rho(ds, du, p)
         w = p[I_WET] * (1.0 - _smoothstep(0.85, 1.05, rho))
         if rho < 1.6:
-            rim = max(rim, 1.0 - abs(rho - 1.08) / 0.12 if abs(rho - 1.08) < 0.12 else 0.0)
+            rim = max(rim, 1.0 - abs(rho - 1.06) / 0.07 if abs(rho - 1.06) < 0.07 else 0.0)
         # cold core with a Gaussian falloff: exp(-rho^2 / (2 * 0.6^2)), 0.25 x offset at the edge
         t_off = p[I_DT] * math.exp(-1.3888888888888888 * rho * rho)  # 0.5 / 0.6^2
         # the streak runs "down" the lining (towards the base of the nearer wall)
@@ -467,7 +467,7 @@ def inlets_px(s, u, grid, cell_start, cell_items, inl):
             x = (ds - mid * min(1.0, along / p[I_AU])) / width
             if abs(x) < 3.0:
                 g = math.exp(-0.5 * x * x) * (1.0 - f) ** 0.7 * _smoothstep(0.0, 0.6 * p[I_AU], along)
-                w = max(w, p[I_WET] * 0.8 * g)
+                w = max(w, p[I_WET] * g)
                 t_off = min(t_off, p[I_DT] * 0.4 * g) if p[I_DT] < 0 else max(t_off, p[I_DT] * 0.4 * g)
         wet = max(wet, w)
         dT = min(dT, t_off) if p[I_DT] < 0 else max(dT, t_off)
@@ -804,7 +804,7 @@ def shade_visual(y0, h, w, fx, fy, cx, cy, R, o, t_arr, s_arr, u_arr, reg_arr, n
                     if wet > 0.0:
                         a *= 1.0 - wet
                     if rim > 0.0:
-                        a += (0.8 - a) * 0.35 * rim
+                        a += (0.8 - a) * 0.2 * rim
                 if c >= 0 and cs_seg[c] != cs_seg[c + 1]:
                     core, halo, tape = strokes_px(s, u, fp, grid, cs_seg, ci_seg, seg, seg_hw, seg_kind)
                     if tape > 0.0:
