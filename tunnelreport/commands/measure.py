@@ -344,8 +344,11 @@ def reference_element(fc: FlightCameras, name: str, tunnel: Any) -> tuple[np.nda
 
 
 def choose_image(fc: FlightCameras, ends_map: np.ndarray, tunnel: Any, camera: str | None = None,
-                 target_d_m: float = PAPER_D_SENSED_M) -> tuple[str, int, float]:
+                 target_d_m: float = PAPER_D_SENSED_M, max_range_m: float = 6.0) -> tuple[str, int, float]:
     """The image (camera, stamp) that sees both ends (true pose) with d_sensed closest to ``target_d_m``.
+
+    Both ends must lie in the image, unoccluded, within ``max_range_m`` (the depth camera's 6 m range:
+    farther, the map has no surface and the pixels are too coarse to click).
 
     The Basler ("right") camera is preferred, as in the paper; other visual cameras only if it never
     sees the whole element. d_sensed here is true (the optical axis cast on the tunnel model with the
@@ -370,7 +373,7 @@ def choose_image(fc: FlightCameras, ends_map: np.ndarray, tunnel: Any, camera: s
         margin = 0.01 * pin.width_px
         for i in np.flatnonzero(ok):
             _, vis, depth = project_ends(ends_map, pin, T[i], margin)
-            if not vis:
+            if not vis or depth.max() > max_range_m:
                 continue
             o = T[i][:3, 3]
             if model is not None:
@@ -389,7 +392,8 @@ def choose_image(fc: FlightCameras, ends_map: np.ndarray, tunnel: Any, camera: s
                 best = (score, int(st[i]), d)
         if best is not None:
             return cam, best[1], best[2]
-    raise BadInput("no logged image sees the whole element (true pose); pass --image CAMERA@STAMP")
+    raise BadInput(f"no logged image sees the whole element within {max_range_m:g} m (true pose); "
+                   "pass --image CAMERA@STAMP")
 
 
 def build_surface(fc: FlightCameras, flight: Path, stamp_ns: int, window_s: float, voxel_size_m: float | None = None,

@@ -357,7 +357,8 @@ def measure_element(uv_px: np.ndarray, camera: PinholeCamera, T_map_from_optical
     axis = R[:, 2]
     ha = surface.cast(o[None], axis[None])
     if not ha.hit[0]:
-        raise BadInput(f"the optical axis of {camera_name or 'the camera'} at {stamp_ns} ns hits no surface")
+        raise BadInput(f"the optical axis of {camera_name or 'the camera'} at {stamp_ns} ns hits no surface "
+                       f"({type(surface).__name__}; on a map, no depth cloud saw that part: try the model)")
     d_sensed = float(ha.t[0])
     K = np.asarray(camera.K, float)
     w = camera.width_px
