@@ -118,3 +118,34 @@ def test_cli_exit_2_on_too_few_frames(tmp_path_factory):
     assert r.exit_code != 0
     assert isinstance(r.exception, BadInput)
     assert np.isfinite(2.0)
+
+
+def test_interrupted_run_leaves_a_resumable_database(log, tmp_path, monkeypatch):
+    """Ctrl-C after feature extraction (before the rig is applied): the rerun reuses every feature."""
+    from tunnelreport.photogrammetry import colmap as pcm
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    opts = dataclasses.replace(OPTS, mode="poses", pose_source="ground_truth")
+    with monkeypatch.context() as m:
+        m.setattr(pcm, "apply_rig", interrupt)
+        with pytest.raises(KeyboardInterrupt):
+            reconstruct(log, tmp_path, opts)
+    assert (tmp_path / "database.db").exists() and not (tmp_path / "summary.json").exists()
+    s = reconstruct(log, tmp_path, opts)
+    assert s["features_extracted_this_run"] == 0
+    assert s["median_surface_error_mm"] < 0.5 * s["gsd_mm"]
+
+
+def test_mosaic_cli_on_a_reconstruction(poses_run, tmp_path):
+    from typer.testing import CliRunner
+
+    from tunnelreport.cli import app
+
+    out, _ = poses_run
+    r = CliRunner().invoke(app, ["mosaic", str(out), "-o", str(tmp_path), "--gsd", "20", "--poses", "ground_truth",
+                                 "--json"])
+    assert r.exit_code == 0, r.output
+    geo = json.loads(tmp_path.joinpath("georeference.json").read_text())
+    assert geo["gsd_mm"] == 20.0 and geo["layers"]["visual"]["tiles"]
