@@ -892,3 +892,15 @@ def pixel_dirs(sel, w, y0, fx, fy, cx, cy, R, out):
         out[j, 0] = dx
         out[j, 1] = dy
         out[j, 2] = dz
+
+
+@njit(cache=True, parallel=True)
+def grid_dirs(node_x, node_y, fx, fy, cx, cy, R, out):
+    """Unit map-frame ray directions (ny * nx, 3) of the coarse grid nodes, row-major."""
+    nx = node_x.shape[0]
+    for j in prange(node_y.shape[0]):
+        for i in range(nx):
+            dx, dy, dz, _ = _ray_dir(node_x[i], node_y[j], fx, fy, cx, cy, R)
+            out[j * nx + i, 0] = dx
+            out[j * nx + i, 1] = dy
+            out[j * nx + i, 2] = dz

@@ -173,17 +173,18 @@ def _pixel_dirs(xs: np.ndarray, ys: np.ndarray, Km: np.ndarray, R: np.ndarray) -
     return d @ R.T
 
 
-def _o3d_cast(tunnel: Tunnel, o: np.ndarray, d: np.ndarray, threads: int):
+def _o3d_cast(tunnel: Tunnel, o: np.ndarray, d: np.ndarray, threads: int, want_uv: bool = True):
+    """Open3D cast on the tunnel's scene (Tunnel.cast without its per-ray Python post-processing)."""
     import open3d as o3d
 
     rays = np.empty((len(d), 6), np.float32)
     rays[:, :3] = o
     rays[:, 3:] = d
-    ans = tunnel._scene.cast_rays(o3d.core.Tensor(rays), nthreads=threads)
+    ans = tunnel._scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=threads)
     t = ans["t_hit"].numpy().astype(np.float64)
     prim = ans["primitive_ids"].numpy().astype(np.int64)
     prim[~np.isfinite(t)] = -1
-    return t, prim, ans["primitive_uvs"].numpy().astype(np.float64)
+    return t, prim, (ans["primitive_uvs"].numpy().astype(np.float64) if want_uv else None)
 
 
 def cast_bands(scene: RenderScene, Km: np.ndarray, w: int, h: int, T_map_from_optical: np.ndarray,
@@ -199,18 +200,19 @@ def cast_bands(scene: RenderScene, Km: np.ndarray, w: int, h: int, T_map_from_op
     k = max(1, int(settings.coarse_stride_px))
     node_x = np.unique(np.minimum(np.arange(0, w - 1 + k, k), w - 1)).astype(np.int64)
     node_y = np.unique(np.minimum(np.arange(0, h - 1 + k, k), h - 1)).astype(np.int64)
-    gx, gy = np.meshgrid(node_x.astype(float), node_y.astype(float))
-    nd = _pixel_dirs(gx.ravel(), gy.ravel(), Km, R)
+    fx, fy, cx, cy = Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2]
+    nd = np.empty((len(node_x) * len(node_y), 3))
+    K.grid_dirs(node_x, node_y, fx, fy, cx, cy, R, nd)
     node_prim = np.empty(len(nd), np.int64)
     node_t = np.empty(len(nd))
     for a in range(0, len(nd), settings.chunk_px):
-        t, prim, _ = _o3d_cast(scene.tunnel, o, nd[a:a + settings.chunk_px], settings.o3d_threads)
+        t, prim, _ = _o3d_cast(scene.tunnel, o, nd[a:a + settings.chunk_px], settings.o3d_threads, want_uv=False)
         node_prim[a:a + len(t)] = prim
         node_t[a:a + len(t)] = t
     node_prim = node_prim.reshape(len(node_y), len(node_x))
-    finite = node_t[np.isfinite(node_t)]
+    sub = node_t[::5]  # the median depth drives only the blur length: a subsample is plenty
+    finite = sub[np.isfinite(sub)]
     median_t = float(np.median(finite)) if finite.size else math.inf
-    fx, fy, cx, cy = Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2]
     rows_per = max(1, settings.chunk_px // w)
     tm["coarse"] = tm.get("coarse", 0.0) + time.process_time() - tic
 
