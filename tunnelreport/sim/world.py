@@ -100,7 +100,11 @@ def build_world(cfg: SimConfig, rig_name: str = "paper") -> World:
 
     onboard_map = VoxelMap(MapParams(voxel_size_m=cfg.voxel_size_m))
     # what the inspection cameras actually sensed, marked on the onboard map at every trigger
-    gain = InspectionGain(make_bundle(rig.visual, cfg.coverage_rays_x, cfg.coverage_rays_y), cfg.d_sensed_m)
+    # Tree planners evaluate gains with their own ray bundle: marking captures with the same rays makes a
+    # visited viewpoint's gain drop to ~0 (with other rays the gaps between them keep it positive, and the
+    # planner oscillates between nodes it has already inspected).
+    bundle = getattr(planner, "bundle", None) or make_bundle(rig.visual, cfg.coverage_rays_x, cfg.coverage_rays_y)
+    gain = InspectionGain(bundle, cfg.d_sensed_m)
     from tunnelreport.sim.defects import place_defects
 
     defects = place_defects(tunnel, seed=cfg.seed)
