@@ -36,6 +36,7 @@ TIMELINE = "ros_time"
 APP_ID = "tunnelreport"
 _NS = 1_000_000_000
 _GREY = np.array([150, 150, 150], np.uint8)
+_EDGE_NS = 50_000_000  # stamps this close outside the pose range use the end pose
 
 
 @dataclass
@@ -176,7 +177,12 @@ def _scene_from_log(log: Path, image_stride: int = 1, rays: tuple[int, int] = (2
     def pose(stamp: int, T_bo: np.ndarray) -> np.ndarray | None:
         from tunnelreport.commands.measure import _T_batch
 
-        P, Q, ok = interp_poses(np.array([stamp]), t, p, q)
+        if not len(t):
+            return None
+        # a sample just outside the pose range (the first trigger precedes the first odometry by one
+        # period in simulated logs) takes the nearest pose
+        st = int(np.clip(stamp, t[0], t[-1])) if min(abs(stamp - t[0]), abs(stamp - t[-1])) <= _EDGE_NS else stamp
+        P, Q, ok = interp_poses(np.array([st]), t, p, q)
         return (_T_batch(P, Q)[0] @ T_bo) if ok[0] else None
 
     T_bd = fc.T_base_from_optical["depth"]
