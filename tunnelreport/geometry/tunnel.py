@@ -583,6 +583,14 @@ class Tunnel:
             s[hit], u[hit] = su[:, 0], su[:, 1]
         return RayHits(t=t, s=s, u=u, normal=nrm, region=region, primitive=prim)
 
+    def cast_raw(self, rays: np.ndarray, nthreads: int = 0) -> dict:
+        """Open3D ``cast_rays`` on the mesh for (N, 6) float32 rays [origin, unit direction]; returns its
+        dict of numpy arrays (t_hit, primitive_ids, primitive_uvs, primitive_normals). nthreads=0: all."""
+        import open3d as o3d
+
+        ans = self._scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)), nthreads=nthreads)
+        return {k: v.numpy() for k, v in ans.items()}
+
     def cast_distance(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """Only the hit distance (N,) along unit rays, inf for no hit: the cheap path for depth sensors."""
         import open3d as o3d

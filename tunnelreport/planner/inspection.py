@@ -340,6 +340,7 @@ class InspectionPlanner:
                 tr.parent[c] = i
                 tr.seg_len[c] = float(dn[c])
                 tr.cost_to_come[c] = new_cost
+                tr.goal_progress[c] = self._progress(x, pos[c])
         self.iter_times.append(time.perf_counter() - t0)
 
     def _refresh(self, vmap) -> None:
@@ -396,7 +397,14 @@ class InspectionPlanner:
         par = tr.parent[order]
         tr.parent[: tr.n] = np.where(par >= 0, remap[np.clip(par, 0, tr.n - 1)], -1)
         tr.recompute_costs()
-        # progress values change with the new root only through the mission goal, kept per edge
+        self._recompute_progress()
+
+    def _recompute_progress(self) -> None:
+        """Goal progress of every edge from its (possibly new or reversed) parent."""
+        tr = self.tree
+        tr.goal_progress[0] = 0.0
+        for i in range(1, tr.n):
+            tr.goal_progress[i] = self._progress(tr.pos[tr.parent[i]], tr.pos[i])
 
     def _backtrack(self, p: np.ndarray, yaw: float) -> Setpoint | None:
         """No branch has positive value: rotate in place to map the surroundings (MA3P's RotateReverse
@@ -456,8 +464,7 @@ class InspectionPlanner:
                 self.returning = True
                 self.mission_goal = self.takeoff.copy()
                 self.axis = -self.axis
-                for i in range(1, tr.n):  # progress is measured towards the new goal now
-                    tr.goal_progress[i] = self._progress(tr.pos[tr.parent[i]], tr.pos[i])
+                self._recompute_progress()  # progress is measured towards the new goal now
             else:
                 self.done = True
         root = tr.pos[0]
