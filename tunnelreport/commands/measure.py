@@ -225,7 +225,7 @@ def load_flight(flight: Path, poses_file: Path | None = None) -> FlightCameras:
         cams: dict[str, Any] = {}
         stamps: dict[str, list[int]] = {}
         tfs: list[Any] = []
-        native = {c.name: c.width_px for c in rig.cameras}
+        native = {c.name: (c.width_px, c.height_px) for c in rig.cameras}
         for _, msg in log.messages(want):
             tp = msg.topic
             if tp == C.ODOMETRY:
@@ -241,10 +241,12 @@ def load_flight(flight: Path, poses_file: Path | None = None) -> FlightCameras:
             else:
                 name = msg.camera
                 if name not in cams:
-                    nat = native.get(name)
-                    # the native width only applies when the logged image is a scaled copy (same aspect)
+                    nw, nh = native.get(name, (0, 0))
+                    # the rig's native width only applies when the logged image is a scaled copy of that
+                    # sensor's image (same aspect, not larger); otherwise the logged image is the native one
+                    same = nh > 0 and abs(nw / nh - msg.width / msg.height) < 0.01 and nw >= msg.width
                     cams[name] = PinholeCamera(np.asarray(msg.K, float), int(msg.width), int(msg.height),
-                                               np.asarray(msg.D, float), nat)
+                                               np.asarray(msg.D, float), nw if same else None)
                 stamps.setdefault(name, []).append(int(msg.stamp_ns))
 
     def arrays(t, p, q):
