@@ -104,3 +104,27 @@ def test_odometry_without_drift_is_exact():
     p = np.random.default_rng(1).normal(size=(50, 3)).cumsum(axis=0)
     est, yaw = odo.update(p, np.zeros(50))
     np.testing.assert_allclose(est, p, atol=1e-12)
+
+
+def test_drift_kernel_matches_reference():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from tunnelreport.sim.kernels import drift_update_kernel, drift_update_ref
+
+    @settings(max_examples=30, deadline=None)
+    @given(seed=st.integers(0, 10_000), n=st.integers(1, 50))
+    def check(seed, n):
+        rng = np.random.default_rng(seed)
+        p = rng.normal(size=(n, 3)).cumsum(axis=0)
+        normals = rng.standard_normal((n, 4))
+        last, est = rng.normal(size=3), rng.normal(size=3)
+        args = (0.01, 0.003, 0.02, 0.0015)
+        ref_est, ref_yaw = drift_update_ref(last.copy(), est.copy(), 0.1, p, normals, 1.0 + args[0], *args[1:])
+        out_e, out_y = np.empty((n, 3)), np.empty(n)
+        d = drift_update_kernel(last.copy(), est.copy(), 0.1, p, normals, 1.0 + args[0], *args[1:], out_e, out_y)
+        np.testing.assert_allclose(out_e, ref_est, atol=1e-9)
+        np.testing.assert_allclose(out_y, ref_yaw, atol=1e-12)
+        assert d == pytest.approx(ref_yaw[-1])
+
+    check()

@@ -79,8 +79,8 @@ class WallFollowing:
         if not self._buf:
             return None
         P = np.vstack([b[1] for b in self._buf])
-        if len(P) > 3000:  # enough for a line fit; bounds the cost per call
-            P = P[:: len(P) // 3000 + 1]
+        if len(P) > 1500:  # plenty for a line fit; bounds the cost per call
+            P = P[:: len(P) // 1500 + 1]
         t = np.array([math.cos(self.travel_yaw), math.sin(self.travel_yaw)])
         n = np.array([-t[1], t[0]])  # left of travel
         rel = P[:, :2] - position[:2]

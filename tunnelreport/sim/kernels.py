@@ -904,3 +904,47 @@ def grid_dirs(node_x, node_y, fx, fy, cx, cy, R, out):
             out[j * nx + i, 0] = dx
             out[j * nx + i, 1] = dy
             out[j * nx + i, 2] = dz
+
+
+# ---------------------------------------------------------------------------------------------------
+# Odometry drift (sim/sensors.py DriftingOdometry): one call per control tick
+# ---------------------------------------------------------------------------------------------------
+
+
+@njit(cache=True)
+def drift_update_kernel(last_true, est, dyaw, p_true, normals, scale, z_rate, sig_p, sig_yaw, out_est, out_dyaw):
+    """Integrate true increments into the drifting estimate.
+
+    last_true (3,), est (3,): previous true and estimated positions (updated in place); dyaw: yaw error;
+    p_true (N, 3) consecutive true positions; normals (N, 4) standard normal draws (yaw, x, y, z);
+    writes out_est (N, 3) and out_dyaw (N,); returns the new yaw error.
+    """
+    for i in range(p_true.shape[0]):
+        dx = p_true[i, 0] - last_true[0]
+        dy = p_true[i, 1] - last_true[1]
+        dz = p_true[i, 2] - last_true[2]
+        dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+        sq = np.sqrt(dist)
+        dyaw += normals[i, 0] * sig_yaw * sq
+        c, s = np.cos(dyaw), np.sin(dyaw)
+        est[0] += scale * (c * dx - s * dy) + normals[i, 1] * sig_p * sq
+        est[1] += scale * (s * dx + c * dy) + normals[i, 2] * sig_p * sq
+        est[2] += scale * dz + normals[i, 3] * sig_p * sq + z_rate * dist
+        out_est[i, 0], out_est[i, 1], out_est[i, 2] = est[0], est[1], est[2]
+        out_dyaw[i] = dyaw
+        last_true[0], last_true[1], last_true[2] = p_true[i, 0], p_true[i, 1], p_true[i, 2]
+    return dyaw
+
+
+def drift_update_ref(last_true, est, dyaw, p_true, normals, scale, z_rate, sig_p, sig_yaw):
+    """Plain-numpy reference of :func:`drift_update_kernel` (returns est (N,3), dyaws (N,))."""
+    prev = np.vstack([last_true, p_true[:-1]])
+    dp = p_true - prev
+    dist = np.linalg.norm(dp, axis=1)
+    sq = np.sqrt(dist)
+    dyaws = dyaw + np.cumsum(normals[:, 0] * sig_yaw * sq)
+    c, s = np.cos(dyaws), np.sin(dyaws)
+    dp_rot = np.column_stack([c * dp[:, 0] - s * dp[:, 1], s * dp[:, 0] + c * dp[:, 1], dp[:, 2]])
+    dp_est = scale * dp_rot + normals[:, 1:] * (sig_p * sq)[:, None]
+    dp_est[:, 2] += z_rate * dist
+    return est + np.cumsum(dp_est, axis=0), dyaws

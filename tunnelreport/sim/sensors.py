@@ -120,6 +120,8 @@ class DriftingOdometry:
         self._last_true: np.ndarray | None = None
         self._est = np.zeros(3)
         self._dyaw = 0.0
+        self._normals: np.ndarray | None = None
+        self._k = 0
 
     @property
     def yaw_error(self) -> float:
@@ -127,27 +129,29 @@ class DriftingOdometry:
 
     def update(self, p_true: np.ndarray, yaw_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Estimated positions (N,3) and yaws (N,) for consecutive true samples (N,3), (N,)."""
-        p_true = np.atleast_2d(p_true)
+        from tunnelreport.sim.kernels import drift_update_kernel
+
+        p_true = np.ascontiguousarray(np.atleast_2d(p_true), dtype=np.float64)
+        n = len(p_true)
         if self._last_true is None:
             self._last_true = p_true[0].copy()
             self._est = p_true[0].copy()
-        prev = np.vstack([self._last_true, p_true[:-1]])
-        dp = p_true - prev
-        dist = np.linalg.norm(dp, axis=1)
         if not self.p.enabled:
-            est = self._est + np.cumsum(dp, axis=0)
+            est = self._est + np.cumsum(p_true - np.vstack([self._last_true, p_true[:-1]]), axis=0)
             self._est, self._last_true = est[-1].copy(), p_true[-1].copy()
             return est, np.asarray(yaw_true, float).copy()
-        sq = np.sqrt(dist)
-        dyaw = self._dyaw + np.cumsum(self.rng.standard_normal(len(dist)) * self.p.yaw_rw_rad_per_sqrt_m * sq)
-        c, s = np.cos(dyaw), np.sin(dyaw)
-        dp_rot = np.column_stack([c * dp[:, 0] - s * dp[:, 1], s * dp[:, 0] + c * dp[:, 1], dp[:, 2]])
-        noise = self.rng.standard_normal((len(dist), 3)) * (self.p.position_rw_m_per_sqrt_m * sq)[:, None]
-        dp_est = self.scale * dp_rot + noise
-        dp_est[:, 2] += self.z_rate * dist
-        est = self._est + np.cumsum(dp_est, axis=0)
-        self._est, self._last_true, self._dyaw = est[-1].copy(), p_true[-1].copy(), float(dyaw[-1])
-        return est, np.asarray(yaw_true, float) + dyaw
+        # normal draws come from a pre-drawn block (one RNG call per 4096 samples, same stream)
+        if self._normals is None or self._k + n > len(self._normals):
+            self._normals = self.rng.standard_normal((max(4096, n), 4))
+            self._k = 0
+        normals = self._normals[self._k: self._k + n]
+        self._k += n
+        est = np.empty((n, 3))
+        dyaws = np.empty(n)
+        self._dyaw = float(drift_update_kernel(self._last_true, self._est, self._dyaw, p_true, normals, self.scale,
+                                               self.z_rate, self.p.position_rw_m_per_sqrt_m,
+                                               self.p.yaw_rw_rad_per_sqrt_m, est, dyaws))
+        return est, np.asarray(yaw_true, float) + dyaws
 
     def estimate_rotation(self, R_map_from_base: np.ndarray, dyaw: np.ndarray) -> np.ndarray:
         """Estimated orientation(s): the true attitude with the accumulated yaw error applied."""
