@@ -68,6 +68,7 @@ class MapperOptions:
     its two-view initialisation fixes an arbitrary scale that the constant rig cannot correct)."""
 
     mapper: str = "global"
+    refine_sensor_from_rig: bool = False  # lever arms free (the scale then comes from the alignment)
     num_threads: int = 2
     prior_sigma_m: float = 0.5  # pose-prior position sigma written to the database (T265-class drift)
     init_min_tri_angle_deg: float = 8.0  # COLMAP's 16 deg rarely occurs between close inspection frames
@@ -212,7 +213,7 @@ def _pipeline_options(m: MapperOptions) -> Any:
     o.ba_refine_focal_length = False
     o.ba_refine_principal_point = False
     o.ba_refine_extra_params = False
-    o.ba_refine_sensor_from_rig = False
+    o.ba_refine_sensor_from_rig = m.refine_sensor_from_rig
     o.min_num_matches = m.min_num_matches
     o.mapper.init_min_tri_angle = m.init_min_tri_angle_deg
     o.mapper.num_threads = m.num_threads
@@ -247,6 +248,7 @@ def triangulate_known(db_path: Path, image_dir: Path, out_dir: Path, fs: FrameSe
         for fr in frames:
             rec.register_frame(fr.frame_id)
     o = _pipeline_options(options)
+    o.ba_refine_sensor_from_rig = False  # the logged mounts are the truth here
     return pc.triangulate_points(rec, str(db_path), str(image_dir), str(out_dir), clear_points=True, options=o,
                                  refine_intrinsics=False)
 
@@ -272,11 +274,12 @@ def map_global(db_path: Path, image_dir: Path, out_dir: Path, options: MapperOpt
     m = g.mapper
     m.num_threads = options.num_threads
     m.random_seed = options.random_seed
-    m.refine_sensor_from_rig = False
-    m.rotation_averaging.refine_sensor_from_rig = False
-    m.global_positioning.refine_sensor_from_rig = False
+    r = options.refine_sensor_from_rig
+    m.refine_sensor_from_rig = r
+    m.rotation_averaging.refine_sensor_from_rig = r
+    m.global_positioning.refine_sensor_from_rig = r
     m.global_positioning.use_gpu = False
-    m.bundle_adjustment.refine_sensor_from_rig = False
+    m.bundle_adjustment.refine_sensor_from_rig = r
     m.bundle_adjustment.refine_focal_length = False
     m.bundle_adjustment.refine_principal_point = False
     m.bundle_adjustment.refine_extra_params = False
@@ -300,6 +303,8 @@ def map_incremental(db_path: Path, image_dir: Path, out_dir: Path, options: Mapp
     # The mapper normalises the scene during bundle adjustment, which scales the rigs' lever arms as
     # well (measured: 0.283 m came back as 0.697 m). Restore the logged (metric) lever arms; this is
     # what makes the rig's scale metric without priors.
+    if options.refine_sensor_from_rig:
+        return rec
     orig = pc.RigMap()
     with pc.Database.open(str(db_path)) as db:
         for rig in db.read_all_rigs():

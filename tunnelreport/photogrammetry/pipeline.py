@@ -55,6 +55,8 @@ class AlignOptions:
     sigma0_m: float = 0.02
     rw_m_per_sqrt_m: float = 0.05
     with_scale: bool = False
+    # 5 %: well above a T265-class odometry scale error (sim/sensors.py: sigma 0.4 %; real T265 ~1-2 %)
+    max_scale_error: float = 0.05
 
 
 @dataclass(frozen=True)
@@ -137,24 +139,20 @@ def reconstruct(log: str | Path, out_dir: str | Path, opts: ReconstructOptions =
     stage(opts.mode)
     t1 = time.perf_counter()
     sim: A.Sim3 | None = None
-    fitted_scale = 1.0
+    align_info: dict[str, Any] | None = None
     if opts.mode == "poses":
         fs_fixed = fs if opts.pose_source == "odometry" else _with_true_poses(fs)
         rec = pcm.triangulate_known(db, image_dir, out_dir / "work" / "poses", fs_fixed, opts.mapper)
         est = {f.key: f.T_world_from_base for f in fs_fixed.frames}
     else:
-        rec = pcm.map_sfm(db, image_dir, out_dir / "work" / "sfm", opts.mapper)
-        if rec is None or rec.num_reg_frames() < MIN_FRAMES:
-            raise BadInput(f"{log}: SfM registered fewer than {MIN_FRAMES} frames (too little texture or "
-                           f"overlap); try --mode poses")
-        est, sim, fitted_scale = align_model(rec, fs, opts.alignment)
+        rec, est, sim, align_info = map_and_align(db, image_dir, out_dir / "work", fs, opts)
     timings["model_s"] = time.perf_counter() - t1
     stage("outputs")
     write_model(rec, out_dir / "sparse")
     xyz, err, tl = pcm.points(rec)
     write_ply(out_dir / "points.ply", xyz, _colors(rec))
     write_tum(out_dir / "trajectory_tum.txt", fs, est)
-    summary = summarise(fs, rec, est, xyz, err, tl, opts, sim, fitted_scale)
+    summary = summarise(fs, rec, est, xyz, err, tl, opts, sim, align_info)
     summary["pairs"] = mt["pairs"]
     summary["verified_pairs"] = mt["verified_pairs"]
     summary["features_extracted_this_run"] = feat["extracted"]
@@ -174,13 +172,12 @@ def _with_true_poses(fs: FrameSet) -> FrameSet:
     return dataclasses.replace(fs, frames=frames)
 
 
-def align_model(rec: Any, fs: FrameSet, opts: AlignOptions) -> tuple[dict[str, np.ndarray], A.Sim3, float]:
-    """Fit the similarity (positions + attitude, drift-weighted) taking the SfM frames onto the logged
-    trajectory, apply it to the model; returns the corrected base_link poses by frame key, the applied
-    transform and the scale of the similarity fit (odometry scale / model scale)."""
+def fit_alignment(rec: Any, fs: FrameSet, opts: AlignOptions, with_scale: bool
+                  ) -> tuple[list[str], np.ndarray, A.Sim3]:
+    """(frame keys, SfM base poses (K,4,4), transform onto the logged trajectory) for a model: positions
+    and attitude, drift-weighted (:func:`align.drift_weights`), outliers dropped."""
     from tunnelreport.photogrammetry import colmap as pcm
 
-    pc = pcm.pycolmap_module()
     sfm = pcm.frame_poses(rec, fs)
     keys = [f.key for f in fs.frames if f.key in sfm]
     logged = {f.key: f.T_world_from_base for f in fs.frames}
@@ -189,13 +186,49 @@ def align_model(rec: Any, fs: FrameSet, opts: AlignOptions) -> tuple[dict[str, n
     w = A.drift_weights(np.stack([f.T_world_from_base for f in fs.frames]), opts.sigma0_m, opts.rw_m_per_sqrt_m)
     w_by_key = {f.key: w[i] for i, f in enumerate(fs.frames)}
     ww = np.array([w_by_key[k] for k in keys])
-    sim = A.align_poses(T_src, T_dst, ww, opts.arm_m, True, iterations=3, outlier_m=opts.outlier_m)
-    fitted_scale = sim.scale
-    if not opts.with_scale:
-        sim = A.align_poses(T_src, T_dst, ww, opts.arm_m, False, iterations=3, outlier_m=opts.outlier_m)
+    return keys, T_src, A.align_poses(T_src, T_dst, ww, opts.arm_m, with_scale, iterations=3,
+                                      outlier_m=opts.outlier_m)
+
+
+def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: ReconstructOptions
+                  ) -> tuple[Any, dict[str, np.ndarray], A.Sim3, dict[str, Any]]:
+    """SfM, then the alignment onto the logged trajectory, applied to the model.
+
+    Scale: the similarity fit's scale (odometry / model) is the check. Within ``max_scale_error`` of 1
+    the rig made the model metric and the applied transform is rigid (``with_scale=False``). Beyond it
+    the rig's cross-camera overlap was too weak to fix the scale (e.g. the paper's rig flying straight:
+    left, up and right barely overlap), and a model with fixed metric lever arms but a wrong scene
+    scale is also distorted (each camera displaced by scale error x lever arm); the mapping is then
+    redone with the lever arms free (``refine_sensor_from_rig``) and the similarity applied, so the
+    scale comes from the odometry (``scale_source: odometry``).
+
+    Returns (model, corrected base poses by key, applied transform, info).
+    """
+    from tunnelreport.photogrammetry import colmap as pcm
+
+    pc = pcm.pycolmap_module()
+    a = opts.alignment
+    rec = pcm.map_sfm(db, image_dir, work / "sfm", opts.mapper)
+    if rec is None or rec.num_reg_frames() < MIN_FRAMES:
+        raise BadInput(f"{fs.log}: SfM registered fewer than {MIN_FRAMES} frames (too little texture or "
+                       f"overlap); try --mode poses")
+    keys, T_src, sim = fit_alignment(rec, fs, a, True)
+    info: dict[str, Any] = {"scale": round(sim.scale, 6), "scale_source": "rig"}
+    if abs(sim.scale - 1.0) > a.max_scale_error:
+        info["scale_source"] = "odometry"
+        rec2 = pcm.map_sfm(db, image_dir, work / "sfm_free_rig",
+                           dataclasses.replace(opts.mapper, refine_sensor_from_rig=True))
+        if rec2 is not None and rec2.num_reg_frames() >= MIN_FRAMES:
+            rec = rec2
+            keys, T_src, sim = fit_alignment(rec, fs, a, True)
+            info["scale_free_rig"] = round(sim.scale, 6)
+    elif not a.with_scale:
+        keys, T_src, sim = fit_alignment(rec, fs, a, False)
     rec.transform(pc.Sim3d(sim.scale, pc.Rotation3d(np.ascontiguousarray(sim.R)), sim.t.reshape(3, 1)))
     corrected = sim.apply_pose(T_src)
-    return {k: corrected[i] for i, k in enumerate(keys)}, sim, fitted_scale
+    info.update({"applied_scale": round(sim.scale, 6), "rotation_deg": round(sim.rotation_deg, 4),
+                 "translation_m": [round(float(v), 4) for v in sim.t]})
+    return rec, {k: corrected[i] for i, k in enumerate(keys)}, sim, info
 
 
 # ----------------------------------------------------------------------------------------------
@@ -310,7 +343,8 @@ def matrix(r: Any) -> np.ndarray:
 
 
 def summarise(fs: FrameSet, rec: Any, est: dict[str, np.ndarray], xyz: np.ndarray, err: np.ndarray, tl: np.ndarray,
-              opts: ReconstructOptions, sim: A.Sim3 | None, fitted_scale: float = 1.0) -> dict[str, Any]:
+              opts: ReconstructOptions, sim: A.Sim3 | None, align_info: dict[str, Any] | None = None
+              ) -> dict[str, Any]:
     """summary.json: the contract keys of issue 5 plus details.
 
     gsd_mm : Equation 1 at each registered image's median point depth d, GSD = d / f_px (the same as
@@ -345,17 +379,16 @@ def summarise(fs: FrameSet, rec: Any, est: dict[str, np.ndarray], xyz: np.ndarra
         "skipped": {k: v for k, v in fs.counts.items() if k.startswith("skipped")},
         "counts": fs.counts,
     }
-    if sim is not None:
-        out["alignment"] = {"scale": round(fitted_scale, 6),
-                            "applied_scale": round(sim.scale, 6), "rotation_deg": round(sim.rotation_deg, 4),
-                            "translation_m": [round(float(v), 4) for v in sim.t]}
+    if align_info is not None:
+        out["alignment"] = align_info
     if fs.tunnel_spec is not None and fs.has_ground_truth:
         out.update(_ground_truth_figures(fs, rec, est, xyz, opts, sim))
     return out
 
 
 def _ground_truth_figures(fs: FrameSet, rec: Any, est: dict[str, np.ndarray], xyz: np.ndarray,
-                          opts: ReconstructOptions, sim: A.Sim3 | None, fitted_scale: float = 1.0) -> dict[str, Any]:
+                          opts: ReconstructOptions, sim: A.Sim3 | None, align_info: dict[str, Any] | None = None
+              ) -> dict[str, Any]:
     from tunnelreport.config import load_dataclass
     from tunnelreport.geometry.tunnel import Tunnel, TunnelSpec
 
