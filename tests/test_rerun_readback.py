@@ -113,3 +113,26 @@ def test_view_saves_without_display(flight, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "tunnelreport.cli", "view", str(tmp_path / "nope.mcap")],
                          capture_output=True, text=True, timeout=120, env=env)
     assert bad.returncode == 2 and "not found" in bad.stderr
+
+
+def test_view_replay_folder_with_log(flight, tmp_path):
+    """A replay output folder (coverage.parquet + summary.json) plus --log: voxels, poses and frusta."""
+    import json
+
+    import pandas as pd
+
+    d = tmp_path / "replay"
+    d.mkdir()
+    V = 50
+    pd.DataFrame({"x_m": np.linspace(0, 5, V), "y_m": np.full(V, -3.5), "z_m": np.full(V, 2.0),
+                  "min_dist_m": np.linspace(1, 4, V), "gsd_mm": np.linspace(0.5, 2, V),
+                  "surface_class": np.full(V, 2)}).to_parquet(d / "coverage.parquet")
+    (d / "summary.json").write_text(json.dumps({"d_sensed_m": 2.5}))
+    out = tmp_path / "d.rrd"
+    r = subprocess.run([sys.executable, "-m", "tunnelreport.cli", "view", str(d), "--log", str(flight), "--save",
+                        str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    paths, static, temporal, _ = _rows(out)
+    assert static["/world/map/sensing_distance"] == 1
+    assert temporal["/world/drone"] == _counts(flight)["/odometry"]
+    assert temporal["/world/cameras/right"] > 0 and "/world/trajectory/true" in paths

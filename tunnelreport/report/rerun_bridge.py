@@ -120,9 +120,25 @@ def _scene_from_result(res: Any, log: Path | None) -> Scene:
     cov_n = np.cumsum(np.array([n for _, n in series], np.int64)) if series else np.zeros(0, np.int64)
     scene = Scene(c, dist, gsd, vs, d_sensed, pt, pp, pq, tp, captures=caps, coverage_t=cov_t, coverage_n=cov_n,
                   tree=getattr(res, "tree", None))
+    if log is not None and not len(pt):
+        _add_log_poses(scene, log)  # a replay folder has no poses: take them (and the frusta) from the log
     if log is not None:
-        _add_log_images(scene, log, {(c, s) for c, s, _ in caps} or None)
+        _add_log_images(scene, log, {(c, s) for c, s, _ in scene.captures} or None)
     return scene
+
+
+def _add_log_poses(scene: Scene, log: Path) -> None:
+    from tunnelreport.commands.measure import _camera_pose, load_flight
+
+    fc = load_flight(log)
+    scene.pose_t, scene.pose_p, scene.pose_q = fc.est
+    if fc.gt is not None:
+        scene.true_p = _resample(fc.gt, scene.pose_t)
+    for cam, st in fc.stamps.items():
+        if cam not in fc.T_base_from_optical:
+            continue
+        T, ok = _camera_pose(fc, cam, st, "est")
+        scene.captures.extend((cam, int(s_), T[i]) for i, s_ in enumerate(st) if ok[i])
 
 
 def _add_log_images(scene: Scene, log: Path, wanted: set[tuple[str, int]] | None, stride: int = 1) -> None:
