@@ -591,15 +591,16 @@ class Tunnel:
         ans = self._scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)), nthreads=nthreads)
         return {k: v.numpy() for k, v in ans.items()}
 
-    def cast_distance(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-        """Only the hit distance (N,) along unit rays, inf for no hit: the cheap path for depth sensors."""
+    def cast_distance(self, origins: np.ndarray, dirs: np.ndarray, nthreads: int = 0) -> np.ndarray:
+        """Only the hit distance (N,) along unit rays, inf for no hit: the cheap path for depth sensors.
+        Small batches are faster with ``nthreads=1`` (no thread hand-off; measured on 2 busy cores)."""
         import open3d as o3d
 
         o = np.asarray(origins, np.float32).reshape(-1, 3)
         d = np.asarray(dirs, np.float32).reshape(-1, 3)
         o, d = np.broadcast_arrays(o, d)
         rays = o3d.core.Tensor(np.ascontiguousarray(np.hstack([o, d])))
-        return self._scene.cast_rays(rays)["t_hit"].numpy()
+        return self._scene.cast_rays(rays, nthreads=nthreads)["t_hit"].numpy()
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance (m) from points (N,3) to the nearest surface (lining, catenary, tags)."""
