@@ -52,7 +52,8 @@ class DepthCamera:
         T = T_map_from_base @ self.T_base_from_optical
         dirs = self.rays_optical @ T[:3, :3].T
         origin = np.broadcast_to(T[:3, 3], dirs.shape)
-        z = tunnel.cast_distance(origin, dirs, nthreads=1 if len(dirs) <= 20000 else 0) * self.rays_optical[:, 2]  # depth along the optical axis
+        nth = 1 if len(dirs) <= 20000 else 0
+        z = tunnel.cast_distance(origin, dirs, nthreads=nth) * self.rays_optical[:, 2]  # depth along the optical axis
         ok = np.isfinite(z) & (z >= self.spec.min_range_m) & (z <= self.spec.max_range_m)
         z = z[ok]
         z_noisy = z + rng.standard_normal(z.size) * self.spec.noise_a_per_m * z * z
