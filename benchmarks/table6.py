@@ -38,12 +38,13 @@ import numpy as np
 PAPER = {"1": {"reference_m": 1.5, "error_pct": 2.0}, "2": {"reference_m": 0.8, "error_pct": 1.65},
          "d_sensed_m": 2.52, "gsd_mm": 1.084}
 SIM_ARGS = ["--duration", "40", "--image-scale", "0.25", "--image-rate", "5", "--cameras", "right",
-            "--d-sensed", "3.693", "--max-height", "2.3", "--seed", "0"]
+            "--d-sensed", "3.693", "--max-height", "2.3"]
 
 
-def simulate(out: Path) -> None:
+def simulate(out: Path, seed: int) -> None:
     exe = Path(sys.executable).with_name("tunnelreport")
-    subprocess.run([str(exe), "simulate", *SIM_ARGS, "-o", str(out)], check=True, stdout=subprocess.DEVNULL)
+    subprocess.run([str(exe), "simulate", *SIM_ARGS, "--seed", str(seed), "-o", str(out)], check=True,
+                   stdout=subprocess.DEVNULL)
 
 
 def zcorrected(flight: Path):
@@ -65,13 +66,14 @@ def zcorrected(flight: Path):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--log", type=Path, default=None, help="reuse a flight simulated with SIM_ARGS")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the simulated flight (without --log)")
     ap.add_argument("--band", type=float, default=0.15, help="images with true d in 2.52 +- band (m)")
     args = ap.parse_args()
     t0 = time.perf_counter()
     if args.log is None:
         tmp = Path(tempfile.mkdtemp(prefix="table6-"))
         flight = tmp / "flight.mcap"
-        simulate(flight)
+        simulate(flight, args.seed)
     else:
         flight = args.log
     from tunnelreport.commands.measure import (
@@ -134,7 +136,7 @@ def main() -> None:
                 "3d_mean_abs_pct": round(float(np.nanmean(np.abs(errs_3))), 3) if errs_3 else None,
                 "3d_max_abs_pct": round(float(np.nanmax(np.abs(errs_3))), 3) if errs_3 else None}
     # ---- print ------------------------------------------------------------------------------------
-    print(f"flight: {flight}  (simulate {' '.join(SIM_ARGS)})")
+    print(f"flight: {flight}  (simulate {' '.join(SIM_ARGS)} --seed S)")
     print(f"z correction: {json.dumps(zinfo) if isinstance(zinfo, dict) else zinfo}")
     print()
     print("Table 6 (paper: Basler image, d_sensed 2.52 m, GSD 1.084 mm; element 1: 1.5 m, 2.0 %; "
