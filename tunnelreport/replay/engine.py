@@ -322,6 +322,7 @@ class _VoxelCoverage:
         st = np.concatenate([np.full(len(b[0]), b[3], np.int64) for b in self._buf])
         dr = np.vstack([b[4] for b in self._buf])
         hi = np.concatenate([b[5] for b in self._buf])
+        bufs = self._buf
         self._buf, self._n = [], 0
         allk = np.union1d(self.keys, k)
         if len(allk) != len(self.keys):
@@ -339,9 +340,10 @@ class _VoxelCoverage:
             self.img_stamp = grow(self.img_stamp, -1)
             self.keys = allk
         row = np.searchsorted(self.keys, k)
-        # views: distinct (voxel, trigger) pairs
-        pair = np.unique(np.column_stack([row, st]), axis=0)
-        np.add.at(self.views, pair[:, 0], 1)
+        # views: distinct (voxel, trigger) pairs; each buffered batch is one trigger
+        trig = np.concatenate([np.full(len(b[0]), i, np.int64) for i, b in enumerate(bufs)])
+        pair = np.unique(row.astype(np.int64) * (len(bufs) + 1) + trig)
+        np.add.at(self.views, pair // (len(bufs) + 1), 1)
         self._best(row, d, c, st, dr, None)
         if hi.any():
             self._best(row[hi], d[hi], c[hi], st[hi], dr[hi], "img")
@@ -364,23 +366,27 @@ class _VoxelCoverage:
             self.img_d[r], self.img_cam[r], self.img_stamp[r] = d[sel], c[sel], st[sel]
 
 
-def ring_coordinate(profile, y_l: np.ndarray, z_l: np.ndarray, chunk: int = 20000) -> np.ndarray:
-    """Ring coordinate u (m along the profile) of the closest profile point to each (y_l, z_l)."""
-    yz = profile.yz
-    a = yz
-    b = np.roll(yz, -1, axis=0)
-    ab = b - a
-    L2 = np.maximum((ab * ab).sum(axis=1), 1e-12)
-    seg_len = np.sqrt(L2)
-    out = np.empty(len(y_l))
-    P = np.column_stack([y_l, z_l])
-    for s in range(0, len(P), chunk):
-        q = P[s:s + chunk, None, :] - a[None]
-        t = np.clip((q * ab[None]).sum(axis=2) / L2[None], 0.0, 1.0)
-        dd = ((q - t[..., None] * ab[None]) ** 2).sum(axis=2)
-        j = np.argmin(dd, axis=1)
-        out[s:s + chunk] = profile.u[j] + t[np.arange(len(j)), j] * seg_len[j]
-    return np.mod(out, profile.perimeter)
+def ring_coordinate(profile, y_l: np.ndarray, z_l: np.ndarray, step_m: float = 0.005) -> np.ndarray:
+    """Ring coordinate u (m along the profile) of the closest profile point to each (y_l, z_l).
+
+    The closed profile polyline is resampled every ``step_m`` and queried with a k-d tree, so u is
+    exact to ``step_m / 2`` (2.5 mm, far below the 0.2 m voxels).
+    """
+    from scipy.spatial import cKDTree
+
+    a = profile.yz
+    b = np.roll(a, -1, axis=0)
+    seg = np.linalg.norm(b - a, axis=1)
+    pts, us = [], []
+    for i in range(len(a)):
+        n = max(1, int(math.ceil(seg[i] / step_m)))
+        t = np.arange(n) / n
+        pts.append(a[i] + t[:, None] * (b[i] - a[i]))
+        us.append(profile.u[i] + t * seg[i])
+    tree = cKDTree(np.vstack(pts))
+    u_all = np.concatenate(us)
+    _, j = tree.query(np.column_stack([y_l, z_l]))
+    return np.mod(u_all[j], profile.perimeter)
 
 
 # =============================================================================================
@@ -669,7 +675,8 @@ class _Engine:
                     self._keep_gt(msg)
                 return
             p, q = msg.position, msg.quat_xyzw
-            if not (np.isfinite(p).all() and np.isfinite(q).all()) or float(q @ q) < 1e-12:
+            qq = float(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+            if not (math.isfinite(float(p[0] + p[1] + p[2])) and math.isfinite(qq)) or qq < 1e-12:
                 self.nan_poses += 1
                 return
             if not self.est.add(msg.stamp_ns, p, q):
