@@ -627,10 +627,11 @@ class _Engine:
     # ---------------------------------------------------------------------------------------
     def run(self) -> None:
         log = self.log
-        want = [C.ODOMETRY, C.GROUND_TRUTH_ODOMETRY, C.DEPTH_POINTS, C.PLANNER_GOAL, C.CONTROL_REFERENCE,
-                C.CONTROL_COMMAND]
+        want = [C.ODOMETRY, C.GROUND_TRUTH_ODOMETRY, C.DEPTH_POINTS]
+        if self.shadow is not None:
+            want += [C.PLANNER_GOAL, C.CONTROL_REFERENCE, C.CONTROL_COMMAND]
         want += [C.camera_info_topic(c) for c in M.CAMERA_NAMES]
-        if self.opt.z_correction == "range" or self.shadow is not None:
+        if self.opt.z_correction == "range":
             want.append(C.RANGE)
         if self.opt.z_correction == "apriltag":
             want.append(C.APRILTAGS)
