@@ -347,7 +347,8 @@ def reference_element(fc: FlightCameras, name: str, tunnel: Any) -> tuple[np.nda
 
 def choose_image(fc: FlightCameras, ends_map: np.ndarray, tunnel: Any, camera: str | None = None,
                  target_d_m: float = PAPER_D_SENSED_M, max_range_m: float = 6.0) -> tuple[str, int, float]:
-    """The image (camera, stamp) that sees both ends (true pose) with d_sensed closest to ``target_d_m``.
+    """The image (camera, stamp) that sees both ends (true pose) with d_sensed closest to ``target_d_m``
+    (ties broken towards the element at the image centre).
 
     Both ends must lie in the image, unoccluded, within ``max_range_m`` (the depth camera's 6 m range:
     farther, the map has no surface and the pixels are too coarse to click).
@@ -374,7 +375,7 @@ def choose_image(fc: FlightCameras, ends_map: np.ndarray, tunnel: Any, camera: s
         best: tuple[float, int, float] | None = None
         margin = 0.01 * pin.width_px
         for i in np.flatnonzero(ok):
-            _, vis, depth = project_ends(ends_map, pin, T[i], margin)
+            uv, vis, depth = project_ends(ends_map, pin, T[i], margin)
             if not vis or depth.max() > max_range_m:
                 continue
             o = T[i][:3, 3]
@@ -389,7 +390,10 @@ def choose_image(fc: FlightCameras, ends_map: np.ndarray, tunnel: Any, camera: s
                 d = float(depth.mean())
             if not math.isfinite(d):
                 continue
-            score = abs(d - target_d_m)
+            # closest to the target distance; between images within a few cm, the element nearer the
+            # image centre (as an inspector frames it): 2 cm per half image width of offset
+            off = np.abs(uv.mean(axis=0) - [pin.K[0, 2], pin.K[1, 2]]) / [pin.width_px / 2, pin.height_px / 2]
+            score = abs(d - target_d_m) + 0.02 * float(np.hypot(*off))
             if best is None or score < best[0]:
                 best = (score, int(st[i]), d)
         if best is not None:
