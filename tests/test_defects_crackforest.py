@@ -15,7 +15,9 @@ from tunnelreport.defects import cracks as C
 from tunnelreport.defects.scoring import score_split
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "crackforest"
-FLOOR = {"classical": 0.0, "learned": 0.0}  # set below from the measured figures
+# Measured 2026-12-13: classical F1 0.7924 (P 0.849, R 0.743); learned (U-Net epoch 1 fused with the
+# classical evidence) F1 0.7771 (P 0.895, R 0.687).
+FLOOR = {"classical": 0.7924 - 0.01, "learned": 0.7771 - 0.01}
 
 pytestmark = pytest.mark.skipif(not (DATA / "images").is_dir(), reason="CrackForest data not present")
 
@@ -29,7 +31,7 @@ def _f1(method: str) -> float:
     return score_split(pairs).f1
 
 
-@pytest.mark.parametrize("method", ["classical", "learned"])
+@pytest.mark.parametrize("method", ["classical", pytest.param("learned", marks=pytest.mark.slow)])
 def test_crackforest_test_split_f1(method):
     if method == "learned" and not C.model_available():
         pytest.skip("no crack model file")

@@ -42,10 +42,7 @@ def post(raw: np.ndarray, shape: C.ShapeParams) -> np.ndarray:
     m = C.shape_filter(raw, shape)
     m, _ = C.reject_joints(m, shape)
     m = C.shape_filter(m, shape)
-    if shape.grow_px > 0:
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * shape.grow_px + 1,) * 2)
-        m = cv2.dilate(m.astype(np.uint8), k).astype(bool)
-    return m
+    return C.finish_mask(m, shape)
 
 
 def main() -> None:
@@ -53,6 +50,7 @@ def main() -> None:
     ap.add_argument("--method", default="classical", choices=["classical", "learned"])
     ap.add_argument("--model", type=Path, default=C.MODEL_PATH)
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--write-meta", type=Path, default=None, help="learned: write the model's JSON here")
     ap.add_argument("--quick", default="", help="comma-separated keys to search (default: all)")
     a = ap.parse_args()
     imgs, truths = load()
@@ -64,9 +62,10 @@ def main() -> None:
                 "lo_k": [1.0, 1.5, 2.0, 2.5, 3.0],
                 "min_length_px": [15.0, 20.0, 30.0, 40.0, 60.0],
                 "max_fill": [0.05, 0.08, 0.12, 0.2, 0.3],
-                "grow_px": [0, 1, 2], "line_length_px": [0, 9, 15, 21]}
+                "grow_px": [0, 1, 2], "line_length_px": [0, 9, 15, 21], "centreline_px": [-1, 0, 1, 2]}
         params = {"blackhat_sizes_px": (7, 11), "smooth_sigma_px": 1.5, "hi_k": 3.5, "lo_k": 1.0,
-                  "min_length_px": 40.0, "max_fill": 0.12, "grow_px": 0, "line_length_px": 15}
+                  "min_length_px": 40.0, "max_fill": 0.12, "grow_px": 0, "line_length_px": 0,
+                  "centreline_px": -1}
 
         @functools.lru_cache(maxsize=64)
         def responses(sizes, smooth, line):
@@ -75,19 +74,25 @@ def main() -> None:
 
         def evaluate(p):
             resp = responses(p["blackhat_sizes_px"], p["smooth_sigma_px"], p["line_length_px"])
-            shape = C.ShapeParams(min_length_px=p["min_length_px"], max_fill=p["max_fill"], grow_px=p["grow_px"])
+            shape = C.ShapeParams(min_length_px=p["min_length_px"], max_fill=p["max_fill"], grow_px=p["grow_px"],
+                                  centreline_px=p["centreline_px"])
             preds = [post(C.hysteresis(r, p["lo_k"], max(p["hi_k"], p["lo_k"])), shape) for r in resp]
             return score_split(zip(preds, truths, strict=True))
     else:
         probs = [C.learned_probability(g, a.model) for g in imgs]
+        pcls = [C.classical_probability(C.classical_response(g)) for g in imgs]
         grid = {"hi_prob": [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9], "lo_prob": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
                 "min_length_px": [0.0, 10.0, 20.0, 30.0, 45.0], "max_fill": [0.12, 0.25, 0.5, 1.0],
-                "grow_px": [0, 1, 2]}
-        params = {"hi_prob": 0.6, "lo_prob": 0.35, "min_length_px": 20.0, "max_fill": 0.25, "grow_px": 0}
+                "grow_px": [0, 1, 2], "centreline_px": [-1, 0, 1, 2], "classical_weight": [0.0, 0.2, 0.35, 0.5]}
+        params = {"hi_prob": 0.6, "lo_prob": 0.6, "min_length_px": 45.0, "max_fill": 0.25, "grow_px": 0,
+                  "centreline_px": -1, "classical_weight": 0.0}
 
         def evaluate(p):
-            shape = C.ShapeParams(min_length_px=p["min_length_px"], max_fill=p["max_fill"], grow_px=p["grow_px"])
-            preds = [post(C.hysteresis(pr, min(p["lo_prob"], p["hi_prob"]), p["hi_prob"]), shape) for pr in probs]
+            shape = C.ShapeParams(min_length_px=p["min_length_px"], max_fill=p["max_fill"], grow_px=p["grow_px"],
+                                  centreline_px=p["centreline_px"])
+            wc = p["classical_weight"]
+            preds = [post(C.hysteresis((1 - wc) * pr + wc * pc, min(p["lo_prob"], p["hi_prob"]), p["hi_prob"]), shape)
+                     for pr, pc in zip(probs, pcls, strict=True)]
             return score_split(zip(preds, truths, strict=True))
 
     if a.quick:
@@ -103,6 +108,15 @@ def main() -> None:
                     best, params = c, trial
                     print(f"{key}={v}", best.as_dict(), flush=True)
     print(json.dumps({"method": a.method, "params": params, "tune_split": best.as_dict()}))
+    if a.write_meta is not None and a.method == "learned":
+        log_path = a.model.parent / "train_log.json"
+        train = json.loads(log_path.read_text()) if log_path.exists() else {}
+        meta = {"input_scale": 3.0, "thresholds": params,
+                "thresholds_chosen_on": "CrackForest 001-072, 2 px tolerance (training/tune_crackforest.py)",
+                "tune_split": best.as_dict(), "model_file": a.model.name,
+                "training": {k: train.get(k) for k in ("seed", "n_train", "size", "params")},
+                "epochs": train.get("epochs", [])}
+        a.write_meta.write_text(json.dumps(meta, indent=2) + "\n")
 
 
 _ = dataclasses

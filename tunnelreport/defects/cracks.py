@@ -11,7 +11,8 @@ Two methods behind one call, :func:`detect_cracks`:
     OpenCV's DNN module from ``models/crack_unet.onnx``; its probability map is thresholded with
     hysteresis and passed through the same shape filter and joint rejection.
 
-``auto`` uses the learned model when its file is present, else the classical chain.
+``auto`` uses the method that scored better on the tuning split, as recorded beside the model
+(``models/crack_unet.json``, key ``auto_prefers``); without a model file, the classical chain.
 :func:`measure_cracks` turns a result into per-crack length and width in mm from a (per-pixel) GSD.
 """
 
@@ -73,6 +74,8 @@ class ShapeParams:
     joint_max_offset_px : ... whose pixels stay within this distance of one line is a joint.
     joint_band_px : half-width of the band removed around a detected joint, px.
     grow_px : dilation of the final mask, px (0 = none).
+    centreline_px : if >= 0, the output mask is the skeleton dilated by this radius, px, instead of
+        the thresholded region (whose frayed edges follow the aggregate, not the crack).
     """
 
     min_length_px: float = 40.0
@@ -82,14 +85,20 @@ class ShapeParams:
     joint_min_support: float = 0.9
     joint_band_px: int = 3
     grow_px: int = 0
+    centreline_px: int = -1
 
 
 @dataclass(frozen=True)
 class LearnedParams:
-    """Hysteresis on the network's crack probability (thresholds chosen on CrackForest 001-072)."""
+    """Hysteresis on the network's crack probability (thresholds chosen on CrackForest 001-072).
+
+    classical_weight : weight of the classical chain's evidence (:func:`classical_probability`) in a
+        convex blend with the network's probability before thresholding (0 = network only).
+    """
 
     hi_prob: float = 0.6
     lo_prob: float = 0.35
+    classical_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -203,7 +212,7 @@ def shape_filter(mask: np.ndarray, p: ShapeParams = ShapeParams()) -> np.ndarray
         ys, xs = np.nonzero(lab[y:y + h, x:x + w] == i)
         (_, _), (rw, rh), _ = cv2.minAreaRect(np.stack([xs, ys], 1).astype(np.float32))
         length = max(rw, rh)
-        if length >= p.min_length_px and area / (length * length) <= p.max_fill:
+        if length >= p.min_length_px and area / max(length * length, 1.0) <= p.max_fill:
             keep[i] = True
     return keep[lab]
 
@@ -298,6 +307,15 @@ def model_available(model_path: Path = MODEL_PATH) -> bool:
     return Path(model_path).exists()
 
 
+def auto_method(model_path: Path = MODEL_PATH) -> Method:
+    """The method ``auto`` runs: the learned model when present and its JSON does not say that the
+    classical chain scored better on the tuning split (``"auto_prefers"``), else the classical chain."""
+    if not model_available(model_path):
+        return Method.CLASSICAL
+    prefers = _model_meta(str(Path(model_path).with_suffix(".json"))).get("auto_prefers", "learned")
+    return Method(prefers)
+
+
 # ---------------------------------------------------------------------------------------------- API
 
 
@@ -325,26 +343,27 @@ def detect_cracks(
     """
     method = Method(method)
     if method is Method.AUTO:
-        method = Method.LEARNED if model_available(model_path) else Method.CLASSICAL
+        method = auto_method(model_path)
     gray = to_gray(image)
     if method is Method.CLASSICAL:
         resp = classical_response(gray, classical)
         raw = hysteresis(resp, classical.lo_k, classical.hi_k)
-        prob = (1.0 / (1.0 + np.exp(-(resp - classical.hi_k) / max(classical.hi_k - classical.lo_k, 1e-3))))
+        prob = classical_probability(resp, classical)
         shape = shape if shape is not None else ShapeParams()
     else:
-        prob = learned_probability(gray, model_path)
         if learned is None or shape is None:
             tuned_learned, tuned_shape = tuned_learned_params(model_path)
             learned = learned if learned is not None else tuned_learned
             shape = shape if shape is not None else tuned_shape
+        prob = learned_probability(gray, model_path)
+        if learned.classical_weight > 0:
+            pc = classical_probability(classical_response(gray, classical), classical)
+            prob = (1.0 - learned.classical_weight) * prob + learned.classical_weight * pc
         raw = hysteresis(prob, learned.lo_prob, learned.hi_prob)
     m = shape_filter(raw, shape)
     m, _ = reject_joints(m, shape)
     m = shape_filter(m, shape)  # pieces left after cutting a joint out must still look like cracks
-    if shape.grow_px > 0:
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * shape.grow_px + 1,) * 2)
-        m = cv2.dilate(m.astype(np.uint8), k).astype(bool)
+    m = finish_mask(m, shape)
     mask = m.astype(np.uint8) * 255
     return CrackResult(mask=mask, polylines=trace_polylines(mask), probability=prob.astype(np.float32),
                        method=method, darkness=darkness(gray))
@@ -374,13 +393,33 @@ def half_depth_mask(mask: np.ndarray, dark: np.ndarray, skel: np.ndarray, reach_
     return ((near > 0) & (peak > 0) & (dark >= 0.5 * peak)) | (skel > 0)
 
 
+def classical_probability(resp: np.ndarray, p: ClassicalParams = ClassicalParams()) -> np.ndarray:
+    """Logistic map of the classical response: 0.5 at ``hi_k``, 0.27 at ``lo_k``, (H, W) float32."""
+    return (1.0 / (1.0 + np.exp(-(resp - p.hi_k) / max(p.hi_k - p.lo_k, 1e-3)))).astype(np.float32)
+
+
+def finish_mask(m: np.ndarray, shape: ShapeParams) -> np.ndarray:
+    """Optional centre-line output and dilation of a filtered crack mask, (H, W) bool."""
+    from tunnelreport.defects.kernels import thin
+
+    if shape.centreline_px >= 0 and m.any():
+        m = thin(m) > 0
+        if shape.centreline_px > 0:
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * shape.centreline_px + 1,) * 2)
+            m = cv2.dilate(m.astype(np.uint8), k).astype(bool)
+    if shape.grow_px > 0:
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * shape.grow_px + 1,) * 2)
+        m = cv2.dilate(m.astype(np.uint8), k).astype(bool)
+    return m
+
+
 def tuned_learned_params(model_path: Path = MODEL_PATH) -> tuple[LearnedParams, ShapeParams]:
     """Thresholds chosen for a model on CrackForest 001-072, read from the JSON beside it."""
     meta = _model_meta(str(Path(model_path).with_suffix(".json")))
     t = meta.get("thresholds", {})
-    lp = LearnedParams(**{k: float(t[k]) for k in ("hi_prob", "lo_prob") if k in t})
-    sp = dataclasses.replace(ShapeParams(), **{k: type(getattr(ShapeParams(), k))(t[k])
-                                                for k in ("min_length_px", "max_fill", "grow_px") if k in t})
+    lp = LearnedParams(**{k: float(t[k]) for k in ("hi_prob", "lo_prob", "classical_weight") if k in t})
+    keys = ("min_length_px", "max_fill", "grow_px", "centreline_px")
+    sp = dataclasses.replace(ShapeParams(), **{k: type(getattr(ShapeParams(), k))(t[k]) for k in keys if k in t})
     return lp, sp
 
 
