@@ -34,13 +34,14 @@ def _wall_points_optical(rig) -> np.ndarray:
     return ((p_map - T[:3, 3]) @ T[:3, :3]).astype(np.float32)
 
 
-def write_wall_log(path, duration_s=2.0, nan_every=0, triggers_hz=5.0, with_depth=True, cameras=("right",)):
+def write_wall_log(path, duration_s=2.0, nan_every=0, triggers_hz=5.0, with_depth=True, cameras=("right",),
+                   body=BODY, odom_topic=C.ODOMETRY):
     """A hovering drone (yaw 0) with a wall on its right; odometry 200 Hz, depth 10 Hz, camera_info triggers."""
     rig = load_rig("paper")
     pts = _wall_points_optical(rig)
     n = int(duration_s * 200)
     st = np.arange(1, n + 1, dtype=np.int64) * (NS // 200)
-    pos = np.tile(BODY, (n, 1))
+    pos = np.tile(body, (n, 1))
     q = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
     if nan_every:
         pos[::nan_every] = np.nan
@@ -49,8 +50,8 @@ def write_wall_log(path, duration_s=2.0, nan_every=0, triggers_hz=5.0, with_dept
     with FlightLogWriter(path, {"source": "test"}) as w:
         for a in range(0, n, 200):
             s = slice(a, a + 200)
-            w.write_odometry_batch(C.ODOMETRY, st[s], pos[s], q[s], zero[s], zero[s])
-            w.write_odometry_batch(C.GROUND_TRUTH_ODOMETRY, st[s], np.tile(BODY, (len(st[s]), 1)), q[s], zero[s],
+            w.write_odometry_batch(odom_topic, st[s], pos[s], q[s], zero[s], zero[s])
+            w.write_odometry_batch(C.GROUND_TRUTH_ODOMETRY, st[s], np.tile(body, (len(st[s]), 1)), q[s], zero[s],
                                    zero[s], "map", "base_link")
             t0, t1 = int(st[s][0]), int(st[s][-1])
             if with_depth:
@@ -191,3 +192,25 @@ def test_cli_end_to_end_json(tmp_path):
     assert math.isclose(s["duration_s"], 1.995, abs_tol=0.01)
     res = CliRunner().invoke(app, ["replay", str(p), "-o", str(out), "--z-correction", "bogus"])
     assert res.exception is not None and res.exception.exit_code == 2
+
+
+def test_no_depth_topic_uses_the_tunnel_model_and_topic_map(tmp_path):
+    p = tmp_path / "nodepth.mcap"
+    write_wall_log(p, with_depth=False, body=np.array([10.0, 0.0, 1.5]), odom_topic="/vio/odom")
+    with pytest.raises(LogError) as ei:  # /odometry is not in the file under its contract name
+        replay(p, ReplayOptions(tunnel="rome-sim"))
+    assert "/vio/odom" in str(ei.value)
+    with pytest.raises(LogError) as ei:  # no depth and no tunnel model: nothing to cast on
+        replay(p, ReplayOptions(topics_map={"/vio/odom": C.ODOMETRY}))
+    assert "--tunnel" in str(ei.value)
+    r = replay(p, ReplayOptions(tunnel="rome-sim", topics_map={"/vio/odom": C.ODOMETRY}, shadow=False))
+    assert r.map is None and r.summary["coverage_source"] == "tunnel-model"
+    cov = r.coverage
+    right = r.camera_names.index("right")
+    sel = (cov["best_camera"] == right) & (cov["surface_class"] == 2)
+    # rome-sim: 7 m wide, straight along x for 50 m; the right camera at y = -0.25 m sees y = -3.5 m
+    assert np.min(cov["min_dist_m"][sel]) == pytest.approx(3.25, abs=0.02)
+    i = np.flatnonzero(sel)[np.argmin(cov["min_dist_m"][sel])]
+    assert abs(cov["chainage_m"][i] - 10.0) < 0.3  # abeam of the drone
+    assert np.all(np.abs(cov["chainage_m"] - 10.0) < 15.5)  # within the cameras' 15 m range
+    assert r.summary["voxels_observed"] > 100 and r.summary["voxels_sensed"] == 0  # nothing within 2.5 m
