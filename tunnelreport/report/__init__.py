@@ -1,0 +1,1 @@
+"""Reports: the HTML inspection report and the Rerun review bridge."""
