@@ -580,7 +580,6 @@ class _Engine:
         self.missing_pose = {"cloud": 0, "trigger": 0}
         self.clouds = 0
         self.duration_end = log.end_ns
-        self.z_err: list[tuple[float, float]] = []  # (before, after) per range stamp / kept pose
         # shadow
         self.shadow = _Shadow(self) if opt.shadow else None
         self.recent_clouds: list[tuple[int, np.ndarray]] = []
@@ -819,7 +818,6 @@ class _Engine:
         Tb = _T(T[0], _quat_to_R(T[1]))
         off = self.zc.update(r, Tb)
         self._zbuf.append((t, off))
-        self._z_error(t, Tb, off)
 
     def _on_tag(self, t: int, det: M.AprilTagDetection) -> None:
         if self.zc is None or self.zc.params.mode != "apriltag":
@@ -830,12 +828,6 @@ class _Engine:
         Tb = _T(pq[0], _quat_to_R(pq[1]))
         off = self.zc.update(det, Tb)
         self._zbuf.append((t, off))
-
-    def _z_error(self, t: int, Tb: np.ndarray, off: float) -> None:
-        pq = self.gt.at(t)
-        if pq is not None:
-            e = float(Tb[2, 3] - pq[0][2])
-            self.z_err.append((e, e + off))
 
     def _on_goal(self, t: int, g: M.PlannerGoal) -> None:
         self.shadow.on_goal(t, g)
@@ -861,10 +853,11 @@ class _Engine:
         if self.zc is not None:
             z = {"mode": self.opt.z_correction, "offset_m_final": round(self.zc.offset_m, 4),
                  **self.zc.stats.as_dict()}
-            if self.z_err:
-                a = np.asarray(self.z_err)
-                z["z_error_before_m"] = _err_stats(a[:, 0])
-                z["z_error_after_m"] = _err_stats(a[:, 1])
+            tp = poses.true_position
+            ok = np.isfinite(tp[:, 2]) if tp is not None else np.zeros(0, bool)
+            if ok.any():  # against /ground_truth/odometry at the pose-table stamps (simulation)
+                z["z_error_before_m"] = _err_stats(poses.raw_position[ok, 2] - tp[ok, 2])
+                z["z_error_after_m"] = _err_stats(poses.corrected_position[ok, 2] - tp[ok, 2])
         opts = dataclasses.asdict(self.opt)
         opts.update(d_sensed_m=ctx.d_sensed, voxel_size_m=ctx.voxel, coverage_rays_x=ctx.rays_x,
                     coverage_rays_y=ctx.rays_y, triggers=ctx.trigger_mode,
