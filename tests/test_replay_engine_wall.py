@@ -214,3 +214,27 @@ def test_no_depth_topic_uses_the_tunnel_model_and_topic_map(tmp_path):
     assert abs(cov["chainage_m"][i] - 10.0) < 0.3  # abeam of the drone
     assert np.all(np.abs(cov["chainage_m"] - 10.0) < 15.5)  # within the cameras' 15 m range
     assert r.summary["voxels_observed"] > 100 and r.summary["voxels_sensed"] == 0  # nothing within 2.5 m
+
+
+def test_unknown_types_are_counted(tmp_path):
+    p = tmp_path / "odd.mcap"
+    write_wall_log(p)
+    q = tmp_path / "odd2.mcap"
+    from tunnelreport.replay.reader import open_log
+
+    with open_log(p) as src, FlightLogWriter(q, {"source": "test"}) as w:
+        # a copy plus a type the replay has no use for (reordering is tested with the reader)
+        for t, msg in src.messages():
+            w.write(msg, log_time_ns=t)
+        ts = C.typestore()
+        T = ts.types
+        hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="x")
+        temp = ts.serialize_cdr(T["sensor_msgs/msg/Temperature"](header=hdr, temperature=20.0, variance=0.0),
+                                "sensor_msgs/msg/Temperature")
+        for k in range(5):
+            w.write_raw("/temperature", "sensor_msgs/msg/Temperature", bytes(temp), (k + 1) * NS // 10)
+    r = replay(q, ReplayOptions(shadow=False))
+    inp = r.summary["input"]
+    assert inp["unknown_types"] == {"sensor_msgs/msg/Temperature": 5} and inp["unknown"] == 5
+    assert inp["reordered"] == 0 and inp["late_dropped"] == 0
+    assert r.summary["voxels_observed"] > 50 and inp["pose_stamps_dropped"] == 0

@@ -577,6 +577,7 @@ class _Engine:
         self.path_len = 0.0
         self._prev_p: np.ndarray | None = None
         self.nan_poses = 0
+        self.pose_stamp_dropped = 0
         self.missing_pose = {"cloud": 0, "trigger": 0}
         self.clouds = 0
         self.duration_end = log.end_ns
@@ -680,6 +681,7 @@ class _Engine:
                 self.nan_poses += 1
                 return
             if not self.est.add(msg.stamp_ns, p, q):
+                self.pose_stamp_dropped += 1  # stamp not after the previous one (duplicate / out of order)
                 return
             self.t_last_odom = msg.stamp_ns
             self._keep_pose(msg)
@@ -885,6 +887,7 @@ class _Engine:
                 "late_dropped": stats.late_dropped,
                 "decode_errors": stats.decode_errors,
                 "missing_pose": dict(self.missing_pose),
+                "pose_stamps_dropped": self.pose_stamp_dropped,
                 "damage": None if self.damage is None else {
                     "offset": getattr(self.damage, "offset", None),
                     "last_good_ns": getattr(self.damage, "last_good_ns", None),
@@ -894,6 +897,15 @@ class _Engine:
             "options": opts,
             "warnings": list(dict.fromkeys(list(stats.warnings) + self.warnings)),
         }
+        # messages of types the replay has no decoder for, by type (counted from the log's index, not read)
+        from tunnelreport.replay.reader import _converter
+
+        unknown = dict(stats.unknown_types)
+        for t in self.topics.values():
+            if _converter(t.type, t.name) is None:
+                unknown[t.type] = unknown.get(t.type, 0) + t.count
+        summary["input"]["unknown_types"] = unknown
+        summary["input"]["unknown"] = sum(unknown.values())
         names = tuple(c.name for c in self.visual)
         return ReplayResult(self.vmap, cov_cols, poses, sorted(self.captures, key=lambda c: (c.stamp_ns, c.camera)),
                             shadow, summary, names, ctx.tunnel, ctx.rig, ctx.cfg,
