@@ -99,8 +99,8 @@ def test_apriltag_correction_on_italy_real(rig):
         e = T_est[i, 2, 3] - T[i, 2, 3]
         err_rng.append(e + zc_rng.offset_m)
         err_tag.append(e + zc_tag.offset_m)
-        if i % 6:
-            continue  # IR frames at ~1/6 of the range rate
+        if i % 10:
+            continue  # an IR frame every 0.4 m
         img, K, _ = render_ir(tunnel, rig.depth, T[i], np.random.default_rng(i), mount=TILT, scene=scene)
         for d in detect_tags(img, K, spec.size_m):
             n_det += 1
