@@ -7,7 +7,8 @@ Usage::
 
 Runs ``poses`` first (frame extraction, SIFT, matching, triangulation with the logged poses), then
 copies the frames and the database and runs ``sfm`` on them (features and matches are reused, so
-the two model stages run on exactly the same images and matches). Prints the figures and, last,
+the two model stages run on exactly the same images and matches). ``sfm`` includes its scale
+check and, when the rig could not fix the scale, the second mapping with free lever arms. Prints the figures and, last,
 one JSON line with ``frames``, ``registered_pct``, ``points``, ``mean_reprojection_error_px``,
 ``gsd_mm``, ``median_surface_error_mm``, ``drift_raw_m``, ``drift_corrected_m``,
 ``poses_vs_sfm_speedup`` (sfm model stage / poses model stage), ``poses_vs_sfm_speedup_total``
@@ -31,6 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("-o", "--out", type=Path, default=Path("/tmp/tunnelreport-bench-reconstruct"))
     ap.add_argument("--synthetic", action="store_true", help="use a synthetic textured flight (photogrammetry/"
                     "synthetic.py) instead of a simulator log")
+    ap.add_argument("--duration", type=float, default=20.0, help="synthetic flight length (s)")
     ap.add_argument("--min-spacing", type=float, default=0.3)
     ap.add_argument("--max-frames", type=int, default=0)
     ap.add_argument("--max-features", type=int, default=4096)
@@ -58,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             cams = (ids_camera("left", (0.0, 0.25, 0.05), (0.0, -10.0, 90.0)),
                     ids_camera("up", (0.0, 0.0, 0.2), (0.0, -90.0, 0.0)),
                     ids_camera("upleft", (0.0, 0.05, 0.25), (0.0, -45.0, 90.0)))
-            write_flight(flight, SyntheticFlight(duration_s=20.0, trigger_hz=2.0, scale=0.25, speed_m_s=0.5),
+            write_flight(flight, SyntheticFlight(duration_s=args.duration, trigger_hz=2.0, scale=0.25, speed_m_s=0.5),
                          cams, straight_tunnel_spec(length_m=20.0))
     if flight is None:
         ap.error("give a FLIGHT or --synthetic")
