@@ -20,7 +20,7 @@ def replay_cmd(
     = None,
     tunnel: Annotated[str | None, typer.Option(help="Tunnel preset or TOML; default: the log's tunnel_spec.json. "
                                                "Needed for coverage of logs without a depth topic.")] = None,
-    topics: Annotated[Path | None, typer.Option(help="TOML [topics] map of file topic -> contract topic.")]
+    topics: Annotated[Path | None, typer.Option(help="TOML \\[topics] map of file topic -> contract topic.")]
     = None,
     poses: Annotated[Path | None, typer.Option(help="Corrected poses (TUM: t x y z qx qy qz qw) replacing "
                                                "/odometry.")] = None,
@@ -62,7 +62,7 @@ def replay_cmd(
         result = replay(flight, opts, on_progress)
     written = write_outputs(result, out)
     if write_recording is not None:
-        write_recording(result, rerun)
+        write_recording(result, rerun, log=flight)  # the log lets the recording carry the images
         written.append(rerun)
     result.summary["outputs"] = [str(p) for p in written]
     emit_summary(result.summary, out / "summary.json", json_out)
