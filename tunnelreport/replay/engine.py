@@ -308,8 +308,26 @@ class _VoxelCoverage:
 
     def add(self, ijk: np.ndarray, d: np.ndarray, cam: np.ndarray, stamp: int, dirs: np.ndarray,
             has_image: np.ndarray) -> None:
-        self._buf.append((self.pack(ijk), d, cam.astype(np.int16), stamp, dirs, has_image))
-        self._n += len(d)
+        """First hits of one trigger's rays; reduced here to one row per voxel (its best ray), plus the
+        best ray among cameras with a logged image (flagged rows)."""
+        key = self.pack(ijk)
+        cam = cam.astype(np.int16)
+        order = np.lexsort((cam, d, key))
+        k = key[order]
+        first = np.ones(len(k), bool)
+        first[1:] = k[1:] != k[:-1]
+        sel = order[first]
+        rows = [(key[sel], d[sel], cam[sel], dirs[sel], np.zeros(len(sel), bool), np.ones(len(sel), bool))]
+        if has_image.any():
+            o2 = order[has_image[order]]
+            k2 = key[o2]
+            f2 = np.ones(len(k2), bool)
+            f2[1:] = k2[1:] != k2[:-1]
+            s2 = o2[f2]
+            rows.append((key[s2], d[s2], cam[s2], dirs[s2], np.ones(len(s2), bool), np.zeros(len(s2), bool)))
+        for r in rows:
+            self._buf.append((r[0], r[1], r[2], stamp, r[3], r[4], r[5]))
+            self._n += len(r[0])
         if self._n > 500_000:
             self.flush()
 
@@ -321,11 +339,12 @@ class _VoxelCoverage:
         c = np.concatenate([b[2] for b in self._buf])
         st = np.concatenate([np.full(len(b[0]), b[3], np.int64) for b in self._buf])
         dr = np.vstack([b[4] for b in self._buf])
-        hi = np.concatenate([b[5] for b in self._buf])
-        bufs = self._buf
+        img = np.concatenate([b[5] for b in self._buf])  # rows for the best-image columns
+        view = np.concatenate([b[6] for b in self._buf])  # rows for the best-view columns (one per voxel)
         self._buf, self._n = [], 0
-        allk = np.union1d(self.keys, k)
-        if len(allk) != len(self.keys):
+        new = np.setdiff1d(np.unique(k), self.keys, assume_unique=True)
+        if len(new):
+            allk = np.union1d(self.keys, new)
             idx_old = np.searchsorted(allk, self.keys)
             n = len(allk)
 
@@ -340,13 +359,11 @@ class _VoxelCoverage:
             self.img_stamp = grow(self.img_stamp, -1)
             self.keys = allk
         row = np.searchsorted(self.keys, k)
-        # views: distinct (voxel, trigger) pairs; each buffered batch is one trigger
-        trig = np.concatenate([np.full(len(b[0]), i, np.int64) for i, b in enumerate(bufs)])
-        pair = np.unique(row.astype(np.int64) * (len(bufs) + 1) + trig)
-        np.add.at(self.views, pair // (len(bufs) + 1), 1)
-        self._best(row, d, c, st, dr, None)
-        if hi.any():
-            self._best(row[hi], d[hi], c[hi], st[hi], dr[hi], "img")
+        # views: one best-view row per (voxel, trigger)
+        np.add.at(self.views, row[view], 1)
+        self._best(row[view], d[view], c[view], st[view], dr[view], None)
+        if img.any():
+            self._best(row[img], d[img], c[img], st[img], dr[img], "img")
 
     def _best(self, row, d, c, st, dr, which) -> None:
         # per row the smallest distance; ties: lower camera, then earlier stamp (the map's tie rule)
@@ -772,7 +789,7 @@ class _Engine:
             self.recent_clouds.append((t, pts_odom))
 
     def _on_trigger(self, t: int, _payload: Any) -> None:
-        from tunnelreport.mapping.voxel_map import raycast
+        from tunnelreport.mapping.voxel_map import mark_inspected, raycast
 
         T = self.pose(t)
         if T is None:
@@ -786,7 +803,8 @@ class _Engine:
             return
         o, d = self.bundle.world_pose(T)
         rc = raycast(self.vmap, o, d, self.mark_len)
-        newly = self.gain.mark(self.vmap, T)
+        # = InspectionGain.mark(vmap, T) (same rays, length and d_sensed), without recomputing the rays
+        newly = mark_inspected(self.vmap, o, d, self.mark_len, self.gain.d_sensed, self.bundle.camera_idx)
         self.sensed_series.append((t, newly))
         hit = rc.hit
         if hit.any():
