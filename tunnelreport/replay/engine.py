@@ -1245,8 +1245,12 @@ class _Shadow:
                 self.eng.push(t, 3, "goal_none", None)
         # the MPC tick at t used the odometry sample stamped t (sim/closed_loop.py); windows of
         # shadow_mpc_window_s every shadow_mpc_every_s, each started from the logged state
-        if t % self.mpc_period != 0 or self.win_len <= 0:
+        # MPC ticks: the first odometry sample at or after each period (the grid itself on simulated logs)
+        if self.win_len <= 0 or (self._next_tick is not None and t < self._next_tick):
             return
+        self._next_tick = (t if self._next_tick is None else self._next_tick) + self.mpc_period
+        if self._next_tick <= t:  # a gap in the odometry: restart the tick grid here
+            self._next_tick = t + self.mpc_period
         if self.t0 is None:
             self.t0 = t
         k, off = divmod(t - self.t0, max(1, self.win_every))
@@ -1255,6 +1259,7 @@ class _Shadow:
 
     t0: int | None = None
     _win_k: int = -1
+    _next_tick: int | None = None
 
     def mpc_event(self, t: int, payload: tuple[int, M.Odometry]) -> None:
         k, msg = payload
@@ -1335,7 +1340,16 @@ class _Shadow:
             "planner_ms_median": _r(np.median([x["planner_ms"] for x in dec])) if dec else None,
             "error": self.planner_error,
         }
-        rows = [(r[0], r[1], self.logged_cmd[r[0]], r[3]) for r in self.mpc_rows if r[0] in self.logged_cmd]
+        # logged command of each shadow tick: same stamp, or the nearest within half an MPC period
+        ct = np.array(sorted(self.logged_cmd), np.int64)
+        rows = []
+        for r in self.mpc_rows:
+            if not len(ct):
+                break
+            j = int(np.searchsorted(ct, r[0]))
+            best = min((abs(int(ct[i]) - r[0]), i) for i in (j - 1, j) if 0 <= i < len(ct))
+            if best[0] <= self.mpc_period // 2:
+                rows.append((r[0], r[1], self.logged_cmd[int(ct[best[1]])], r[3]))
         mpc: dict[str, Any] = {"windows": self.win_count, "steps": len(self.mpc_rows), "error": self.mpc_error}
         if self.mpc_rows:
             e = np.array([r[3] for r in self.mpc_rows])
