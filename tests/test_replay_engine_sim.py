@@ -31,11 +31,10 @@ def simulate_with_world(cfg: SimConfig, out):
     return world, res
 
 
-# The logged orientation carries the VIO output jitter (attitude_noise_rad) that the onboard stack did
-# not use; without it the logged poses are the ones the simulator mapped with. A strong z bias (3 cm per
-# m flown) so that the same log shows the z correction.
-EXACT = SimConfig(duration_s=8.0, images=False,
-                  drift=OdometryDrift(attitude_noise_rad=0.0, z_bias_sigma_m_per_m=0.03))
+# The default VIO output jitter stays on: the onboard stack maps with exactly the attitude it logs, so
+# the replay must rebuild its map bit for bit. A strong z bias (3 cm per m flown) so that the same log
+# shows the z correction.
+EXACT = SimConfig(duration_s=8.0, images=False, drift=OdometryDrift(z_bias_sigma_m_per_m=0.03))
 
 
 @pytest.fixture(scope="module")

@@ -188,11 +188,15 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     setpoint = None
     cmd = np.zeros(4)
     est_p, est_yaw = state[:3].copy(), float(state[8])
+    # the estimated attitude (roll, pitch, yaw) the onboard stack uses: exactly what /odometry logs, VIO
+    # jitter included, so that replaying the log rebuilds the onboard map bit for bit
+    est_att = state[6:9].copy()
+    att_sigma = cfg.drift.attitude_noise_rad if cfg.drift.enabled else 0.0
     stats: dict[str, Any] = {"mpc_step_s": [], "planner_s": [], "depth_s": [], "map_s": [], "mark_s": [],
                              "render_s": 0.0}
     other: list[Any] = [static_transforms(rig, cfg)]  # camera_info goes out with every image
 
-    buf: dict[str, list] = {k: [] for k in ("ts", "tp", "tr", "tv", "ep", "ey", "cs", "cm")}
+    buf: dict[str, list] = {k: [] for k in ("ts", "tp", "ep", "ey", "ea", "cs", "cm")}
     crashed = False
     pending_pts: list[np.ndarray] = []
     done_at: int | None = None
@@ -208,8 +212,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             T_true = _T_from(state[:3], R_true)
             pts_opt = depth_cam.capture(tunnel, T_true, rng_depth)
             other.append(M.PointCloud(t_ns, pts_opt, frame_id="depth_optical_frame"))
-            R_est = odo.estimate_rotation(R_true, dyaw)
-            T_est = _T_from(est_p, R_est) @ depth_cam.T_base_from_optical
+            T_est = _T_from(est_p, _R_batch(est_att[0], est_att[1], est_att[2])) @ depth_cam.T_base_from_optical
             pts_odom = pts_opt.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
             pending_pts.append(pts_odom)
             stats["depth_s"].append(time.perf_counter() - tic)
@@ -239,22 +242,26 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         if override is not None:
             cmd = np.asarray(override, float)
         else:
-            cmd = world.controller.step(est_p, est_v, float(state[6]), float(state[7]), est_yaw,
+            cmd = world.controller.step(est_p, est_v, float(est_att[0]), float(est_att[1]), est_yaw,
                                         setpoint.position, setpoint.velocity, float(setpoint.yaw))
         stats["mpc_step_s"].append(time.perf_counter() - tic)
         buf["cs"].append(t_ns)
         buf["cm"].append(np.asarray(cmd, float).copy())
         # ---- physics at the odometry rate ----
-        tick_state, tick_est_p, tick_est_yaw = state.copy(), est_p.copy(), est_yaw
+        tick_state, tick_est_p, tick_est_att = state.copy(), est_p.copy(), est_att.copy()
         sub_states = veh.step_samples(state, cmd, dt_odom, n_sub, vp)  # (n_sub, 10) at the odometry rate
         state = sub_states[-1].copy()
         stamps = t_ns + np.round(np.arange(1, n_sub + 1) * dt_odom * 1e9).astype(np.int64)
         ep, ey = odo.update(sub_states[:, :3], sub_states[:, 8])
-        est_p, est_yaw = ep[-1].copy(), float(ey[-1])
+        na = rng_noise.standard_normal((n_sub, 3)) * att_sigma
+        ea = np.column_stack([sub_states[:, 6] + na[:, 0], sub_states[:, 7] + na[:, 1], ey + na[:, 2]])
+        est_p, est_att = ep[-1].copy(), ea[-1].copy()
+        est_yaw = float(est_att[2])
         buf["ts"].append(stamps)
         buf["tp"].append(sub_states)
         buf["ep"].append(ep)
         buf["ey"].append(ey)
+        buf["ea"].append(ea)
         seg = np.linalg.norm(np.diff(np.vstack([true_log[k], sub_states[:, :3]]), axis=0), axis=1).sum()
         path_len += float(seg)
         true_log[k + 1] = state[:3]
@@ -266,12 +273,12 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             ts_i = trig_stamp(n_trig)
             j = int(np.searchsorted(stamps, ts_i))  # stamps[j] == ts_i, or ts_i == t_ns (the tick's start)
             if ts_i < stamps[0]:
-                st_j, ep_j, ey_j = tick_state, tick_est_p, tick_est_yaw
+                st_j, ep_j, ea_j = tick_state, tick_est_p, tick_est_att
             else:
-                st_j, ep_j, ey_j = sub_states[j], ep[j], float(ey[j])
+                st_j, ep_j, ea_j = sub_states[j], ep[j], ea[j]
             R_j = _R_batch(st_j[6], st_j[7], st_j[8])
             T_true_j = _T_from(st_j[:3], R_j)
-            T_est_j = _T_from(ep_j, odo.estimate_rotation(R_j, ey_j - st_j[8]))
+            T_est_j = _T_from(ep_j, _R_batch(ea_j[0], ea_j[1], ea_j[2]))
             trig_log.append((ts_i, T_true_j, T_est_j))
             if vmap is not None and world.inspection_gain is not None:
                 tic = time.perf_counter()
@@ -333,7 +340,7 @@ def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_sca
     ts = np.concatenate(buf["ts"])
     S = np.vstack(buf["tp"])
     ep = np.vstack(buf["ep"])
-    ey = np.concatenate(buf["ey"])
+    ea = np.vstack(buf["ea"])
     roll, pitch, yaw = S[:, 6], S[:, 7], S[:, 8]
     R = _R_batch(roll, pitch, yaw)
     v_body = np.einsum("nji,nj->ni", R, S[:, 3:6])  # R^T v
@@ -349,8 +356,7 @@ def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_sca
     dp = cfg.drift
     on = dp.enabled
     n = len(ts)
-    na = rng_noise.standard_normal((n, 3)) * (dp.attitude_noise_rad if on else 0.0)
-    q_est = _quat_batch(roll + na[:, 0], pitch + na[:, 1], ey + na[:, 2])
+    q_est = _quat_batch(ea[:, 0], ea[:, 1], ea[:, 2])  # the attitude the onboard stack used
     w_est = w_body + rng_noise.standard_normal((n, 3)) * (dp.rate_noise_rad_s if on else 0.0)
     v_est = v_body * odo_scale + rng_noise.standard_normal((n, 3)) * (dp.velocity_noise_m_s if on else 0.0)
     # the VIO's velocity in its own (drifted) body frame equals the true one up to the scale error
