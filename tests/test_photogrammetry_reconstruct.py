@@ -7,7 +7,6 @@ import dataclasses
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from tunnelreport.errors import BadInput
@@ -64,7 +63,7 @@ def test_known_pose_triangulation_lands_on_true_surface(poses_run):
     assert rec.num_points3D() == s["points"]
 
 
-def test_bad_images_are_skipped_and_counted(poses_run):
+def test_a_clean_flight_uses_every_image(poses_run):
     _, s = poses_run
     assert s["skipped"]["skipped_undecodable"] == 0
     assert s["images"] == 16
@@ -116,8 +115,7 @@ def test_cli_exit_2_on_too_few_frames(tmp_path_factory):
                         corrupt=frozenset({(1, "left")}), no_camera_info=frozenset({"upleft"}), odometry_from_s=0.4)
     r = CliRunner().invoke(app, ["reconstruct", str(log), "-o", str(tmp_path_factory.mktemp("cli"))])
     assert r.exit_code != 0
-    assert isinstance(r.exception, BadInput)
-    assert np.isfinite(2.0)
+    assert isinstance(r.exception, BadInput) and r.exception.exit_code == 2
 
 
 def test_interrupted_run_leaves_a_resumable_database(log, tmp_path, monkeypatch):
