@@ -51,6 +51,7 @@ def main() -> None:
     ap.add_argument("--model", type=Path, default=C.MODEL_PATH)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--write-meta", type=Path, default=None, help="learned: write the model's JSON here")
+    ap.add_argument("--start", default="", help="JSON object of starting parameter values")
     ap.add_argument("--quick", default="", help="comma-separated keys to search (default: all)")
     a = ap.parse_args()
     imgs, truths = load()
@@ -81,9 +82,10 @@ def main() -> None:
     else:
         probs = [C.learned_probability(g, a.model) for g in imgs]
         pcls = [C.classical_probability(C.classical_response(g)) for g in imgs]
-        grid = {"hi_prob": [0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9], "lo_prob": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6],
+        grid = {"hi_prob": [0.3, 0.35, 0.4, 0.45, 0.5, 0.6, 0.7, 0.8, 0.9],
+                "lo_prob": [0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6],
                 "min_length_px": [0.0, 10.0, 20.0, 30.0, 45.0], "max_fill": [0.12, 0.25, 0.5, 1.0],
-                "grow_px": [0, 1, 2], "centreline_px": [-1, 0, 1, 2], "classical_weight": [0.0, 0.2, 0.35, 0.5]}
+                "grow_px": [0, 1, 2], "centreline_px": [-1, 0, 1, 2], "classical_weight": [0.0, 0.2, 0.35, 0.5, 0.65]}
         params = {"hi_prob": 0.6, "lo_prob": 0.6, "min_length_px": 45.0, "max_fill": 0.25, "grow_px": 0,
                   "centreline_px": -1, "classical_weight": 0.0}
 
@@ -97,6 +99,8 @@ def main() -> None:
 
     if a.quick:
         grid = {k: v for k, v in grid.items() if k in a.quick.split(",")}
+    if a.start:
+        params.update(json.loads(a.start))
     best = evaluate(params)
     print("start", json.dumps({k: v for k, v in params.items()}), best.as_dict(), flush=True)
     for _ in range(a.rounds):
