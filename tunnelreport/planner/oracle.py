@@ -6,8 +6,9 @@ tunnel at a fixed cross-section position, each at ``standoff = standoff_factor *
 lining along its inward normal (0.75 like the paper's Table 4, 1.12 / 1.87 / 2.62 m for 1.5 / 2.5 /
 3.5 m), stacked around the profile so that neighbouring passes' camera footprints overlap by
 ``overlap``: the spacing along the profile is ``(1 - overlap) * 2 * standoff * tan(vfov / 2)`` with the
-narrowest vertical FOV of the side / up cameras (Basler 65 deg). Passes go from the base of the right
-wall over the crown to the base of the left wall, alternating direction (boustrophedon) and always
+narrowest vertical FOV of the side / up cameras (Basler 65 deg). Passes start on the right wall near the
+wall-following height, go over the crown to the base of the left wall and finish with the lower
+right-wall passes, alternating direction (boustrophedon) and always
 facing the direction of travel, so the forward depth camera maps the lining before the side cameras see
 it (only mapped voxels count as sensed, docs/metrics.md).
 
@@ -41,18 +42,20 @@ class OracleParams:
     min_height_m : lowest flight height above the floor; min_clearance_m : lowest distance to the lining.
     end_margin_m : distance kept from the far end of the section.
     corner_slow_m : the speed ramps down over this distance before a corner (to 30 %).
+    first_pass_height_m : the first pass is the right-wall pass nearest this height (Table 4's 4.5-5 m).
     """
 
     standoff_factor: float = 0.75
     overlap: float = 0.2
     vfov_deg: float = 65.0
-    speed_m_s: float = 1.9
-    lookahead_m: float = 1.5
+    speed_m_s: float = 2.0
+    lookahead_m: float = 2.0
     waypoint_step_m: float = 1.0
     min_height_m: float = 1.0
     min_clearance_m: float = 1.05
     end_margin_m: float = 2.0
     corner_slow_m: float = 3.0
+    first_pass_height_m: float = 4.75
 
 
 def _profile_lining(tunnel) -> tuple[np.ndarray, np.ndarray]:
@@ -124,9 +127,15 @@ def coverage_path(tunnel, d_sensed: float, s_start: float, s_end: float, params:
     s_fwd = np.linspace(s_start, s_end, n)
     c, t, nl = tunnel.centreline.frame(s_fwd)
     heading = np.arctan2(t[:, 1], t[:, 0])
+    # start with the right-wall pass nearest the wall-following height (Table 4: 4.5-5 m; the most surface
+    # per metre early on), go on over the crown and down the left wall, then do the lower right-wall passes
+    right = np.flatnonzero(pos[:, 0] < 0)
+    k0 = int(right[np.argmin(np.abs(pos[right, 1] - p.first_pass_height_m))]) if right.size else 0
+    order = list(range(k0, len(pos))) + list(range(k0 - 1, -1, -1))
     pts, yaws = [], []
-    for k, (y_l, z_l) in enumerate(pos):
-        fwd = k % 2 == 0
+    for n, k in enumerate(order):
+        y_l, z_l = pos[k]
+        fwd = n % 2 == 0
         sl = slice(None) if fwd else slice(None, None, -1)
         P = c[sl] + y_l * nl[sl] + np.array([0.0, 0.0, z_l])
         yw = heading[sl] if fwd else np.arctan2(np.sin(heading[sl] + math.pi), np.cos(heading[sl] + math.pi))
