@@ -33,12 +33,16 @@ def _wavy(h: int = 240, w: int = 360) -> tuple[np.ndarray, float]:
     return pts, float(np.hypot(*np.diff(pts, axis=0).T).sum())
 
 
-@pytest.mark.parametrize("width_px", [2.0, 3.0, 5.0])
-def test_known_crack_length_and_width(width_px):
+@pytest.mark.parametrize(("method", "width_px"), [("classical", 2.0), ("classical", 3.0), ("classical", 5.0),
+                                                 ("learned", 3.0), ("learned", 5.0)])
+def test_known_crack_length_and_width(method, width_px):
+    if method == "learned" and not C.model_available():
+        pytest.skip("no crack model file")
     rng = np.random.default_rng(7)
     pts, length = _wavy()
     img = _render(_surface(rng), pts, width_px, 70.0).astype(np.uint8)
-    res = C.detect_cracks(img, method="classical")
+    res = C.detect_cracks(img, method=method)
+    assert res.method.value == method
     cracks = C.measure_cracks(res, 0.4)
     assert cracks, "the drawn crack was not found"
     c = cracks[0]
@@ -105,6 +109,12 @@ def test_trace_polylines_straight_length():
     pls = C.trace_polylines(m)
     assert len(pls) == 1
     assert C._polyline_length(pls[0]) == pytest.approx(np.hypot(170, 12), rel=0.02)
+
+
+def test_auto_follows_model_metadata():
+    expected = C.Method(C._model_meta(str(C.MODEL_META_PATH)).get("auto_prefers", "learned")) \
+        if C.model_available() else C.Method.CLASSICAL
+    assert C.detect_cracks(np.full((32, 32), 100, np.uint8)).method is expected
 
 
 def test_bad_method_raises():
