@@ -86,3 +86,23 @@ def test_flying_into_the_wall_is_a_collision_event():
     s, y, z = world.tunnel.local_coordinates(res.true_positions[-1:])
     assert y[0] > -3.5  # stopped at the lining, not beyond it
     assert math.isfinite(res.path_length_m)
+
+
+def test_online_range_z_correction_reduces_z_error():
+    """A strong z bias (2 cm per m flown) over the flat floor of rome-sim: the rangefinder correction
+    brings the onboard height back to within a few cm of the truth."""
+    import dataclasses
+
+    from tunnelreport.sim.run import flight_metrics
+    from tunnelreport.sim.sensors import OdometryDrift
+
+    cfg = SimConfig(duration_s=30.0, images=False, seed=4, z_correction="range",
+                    drift=dataclasses.replace(OdometryDrift(), z_bias_sigma_m_per_m=0.0))
+    world = build_world(cfg)
+    world_drift = dataclasses.replace(cfg.drift, z_bias_sigma_m_per_m=0.02)
+    cfg = dataclasses.replace(cfg, drift=world_drift)
+    res = run_flight(cfg, world, ListSink())
+    z = flight_metrics(cfg, world, res)["z_error_m"]
+    assert z["raw_rms"] > 0.05  # the bias is there
+    assert z["corrected_rms"] < 0.5 * z["raw_rms"]
+    assert abs(z["corrected_final"]) < 0.06

@@ -53,6 +53,8 @@ def simulate(
     mpc_rate: Annotated[float, typer.Option(help="MPC rate (Hz), 50-100.", min=10, max=200)] = 50.0,
     drift: Annotated[bool, typer.Option("--drift/--no-drift", help="Odometry drift (T265-like) on/off.")]
     = True,
+    z_correction: Annotated[str, typer.Option(help="Online z correction: off, or range (downward rangefinder over "
+                                              "flat floor; map -> odom on /tf).")] = "off",
     initial_turn: Annotated[bool, typer.Option("--initial-turn", help="Tree planners: turn 360 deg after take-off "
                                                "so the depth camera maps both walls early.")] = False,
     goal_distance: Annotated[float, typer.Option(help="goal-return missions: the goal's distance ahead (m).")]
@@ -79,6 +81,9 @@ def simulate(
         raise BadInput(f"--image-rate must be in (0, 30] Hz, got {image_rate}")
     if d_sensed <= 0:
         raise BadInput(f"--d-sensed must be positive, got {d_sensed}")
+    if z_correction not in ("off", "range"):
+        raise BadInput(f"--z-correction for simulate must be off or range, got '{z_correction}' (AprilTag "
+                       "correction runs offline: replay --z-correction apriltag on a log with /apriltags)")
     dw, dh = _parse_wxh(depth_resolution)
     cams = tuple(c.strip() for c in cameras.split(",") if c.strip())
     cfg = SimConfig(tunnel=tunnel, planner=planner, mission=mission, d_sensed_m=d_sensed,  # type: ignore[arg-type]
@@ -88,7 +93,7 @@ def simulate(
                     limits=Limits(v_max_m_s=max_speed, max_height_m=max_height, collision_radius_m=safety_distance,
                                   safety_distance_m=safety_distance),
                     drift=dataclasses.replace(OdometryDrift(), enabled=drift), initial_turn=initial_turn,
-                    goal_distance_m=goal_distance)
+                    goal_distance_m=goal_distance, z_correction=z_correction)
     from tunnelreport.sim.run import simulate_to_log
 
     with progress() as bar:

@@ -74,7 +74,8 @@ class FlightResult:
     sensed_series: list[tuple[int, int]] = field(default_factory=list)  # (trigger stamp, newly sensed voxels)
     trigger_stamps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     trigger_T_true: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
-    trigger_T_est: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    trigger_T_est: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))  # z-corrected if enabled
+    trigger_z_offset: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def _quat_batch(roll, pitch, yaw) -> np.ndarray:
@@ -148,6 +149,12 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     veh = world.vehicle
     vp = world.vehicle_params
     depth_cam = DepthCamera(rig.depth, cfg.depth_width_px, cfg.depth_height_px)
+    zc = None
+    if cfg.z_correction != "off":  # online z correction (localization/): the map -> odom z offset
+        from tunnelreport.localization.zcorrect import ZCorrectionParams, ZCorrector
+
+        zc = ZCorrector.for_rig(rig, ZCorrectionParams(mode=cfg.z_correction), tunnel)
+    z_off = 0.0
     rangefinder = Rangefinder(rig.rangefinder)
     odo = DriftingOdometry(cfg.drift, rng_odom)
 
@@ -174,7 +181,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     n_trig = 0
     vmap = getattr(world, "onboard_map", None)
     sensed_series: list[tuple[int, int]] = []
-    trig_log: list[tuple[int, np.ndarray, np.ndarray]] = []  # (stamp, T_map_from_base true, estimated)
+    trig_log: list[tuple[int, np.ndarray, np.ndarray, float]] = []  # (stamp, T true, T estimated, z offset)
     from tunnelreport.mapping.voxel_map import integrate_cloud
     win_ticks = max(1, int(round(cfg.window_s / dt)))
 
@@ -196,7 +203,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                              "render_s": 0.0}
     other: list[Any] = [static_transforms(rig, cfg)]  # camera_info goes out with every image
 
-    buf: dict[str, list] = {k: [] for k in ("ts", "tp", "ep", "ey", "ea", "cs", "cm")}
+    buf: dict[str, list] = {k: [] for k in ("ts", "tp", "ep", "ey", "ea", "cs", "cm", "rs", "rr")}
     crashed = False
     pending_pts: list[np.ndarray] = []
     done_at: int | None = None
@@ -212,7 +219,10 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             T_true = _T_from(state[:3], R_true)
             pts_opt = depth_cam.capture(tunnel, T_true, rng_depth)
             other.append(M.PointCloud(t_ns, pts_opt, frame_id="depth_optical_frame"))
-            T_est = _T_from(est_p, _R_batch(est_att[0], est_att[1], est_att[2])) @ depth_cam.T_base_from_optical
+            T_est = _T_from(est_p + (0.0, 0.0, z_off), _R_batch(*est_att)) @ depth_cam.T_base_from_optical
+            if zc is not None:
+                other.append(M.TFMessage((M.Transform(t_ns, "map", "odom", np.array([0.0, 0.0, z_off]),
+                                                      np.array([0.0, 0.0, 0.0, 1.0])),), static=False))
             pts_odom = pts_opt.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
             pending_pts.append(pts_odom)
             stats["depth_s"].append(time.perf_counter() - tic)
@@ -227,7 +237,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
 
             pts = np.vstack(pending_pts) if pending_pts else None
             pending_pts = []
-            setpoint = world.planner.plan(PlannerInput(t_ns, est_p.copy(), est_yaw, est_v, pts, onboard_map=vmap))
+            setpoint = world.planner.plan(PlannerInput(t_ns, est_p + (0.0, 0.0, z_off), est_yaw, est_v, pts,
+                                                       onboard_map=vmap))
             stats["planner_s"].append(time.perf_counter() - tic)
             other.append(M.PlannerGoal(t_ns, setpoint.position.copy(), float(setpoint.yaw)))
             other.append(M.Reference(t_ns, setpoint.position.copy(), setpoint.velocity.copy(), float(setpoint.yaw)))
@@ -242,7 +253,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         if override is not None:
             cmd = np.asarray(override, float)
         else:
-            cmd = world.controller.step(est_p, est_v, float(est_att[0]), float(est_att[1]), est_yaw,
+            cmd = world.controller.step(est_p + (0.0, 0.0, z_off), est_v, float(est_att[0]), float(est_att[1]), est_yaw,
                                         setpoint.position, setpoint.velocity, float(setpoint.yaw))
         stats["mpc_step_s"].append(time.perf_counter() - tic)
         buf["cs"].append(t_ns)
@@ -262,6 +273,22 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         buf["ep"].append(ep)
         buf["ey"].append(ey)
         buf["ea"].append(ea)
+        # ---- rangefinder at its rate; online z correction from it ----
+        sel = np.flatnonzero((k * n_sub + np.arange(n_sub) + 1) % range_every == 0)
+        if len(sel):
+            Tr = np.zeros((len(sel), 4, 4))
+            Tr[:, :3, :3] = _R_batch(sub_states[sel, 6], sub_states[sel, 7], sub_states[sel, 8])
+            Tr[:, :3, 3] = sub_states[sel, :3]
+            Tr[:, 3, 3] = 1.0
+            rr = rangefinder.measure_many(tunnel, Tr, rng_range)
+            buf["rs"].append(stamps[sel])
+            buf["rr"].append(rr)
+            if zc is not None:
+                for i_s, r_i in zip(sel, rr, strict=True):
+                    # the logged Range is float32: correct with exactly what the log carries
+                    zc.update_range(float(np.float32(r_i)), _T_from(ep[i_s], _R_batch(*ea[i_s])),
+                                    rig.rangefinder.min_range_m, rig.rangefinder.max_range_m)
+                z_off = zc.offset_m
         seg = np.linalg.norm(np.diff(np.vstack([true_log[k], sub_states[:, :3]]), axis=0), axis=1).sum()
         path_len += float(seg)
         true_log[k + 1] = state[:3]
@@ -278,8 +305,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                 st_j, ep_j, ea_j = sub_states[j], ep[j], ea[j]
             R_j = _R_batch(st_j[6], st_j[7], st_j[8])
             T_true_j = _T_from(st_j[:3], R_j)
-            T_est_j = _T_from(ep_j, _R_batch(ea_j[0], ea_j[1], ea_j[2]))
-            trig_log.append((ts_i, T_true_j, T_est_j))
+            T_est_j = _T_from(ep_j + (0.0, 0.0, z_off), _R_batch(*ea_j))
+            trig_log.append((ts_i, T_true_j, T_est_j, z_off))
             if vmap is not None and world.inspection_gain is not None:
                 tic = time.perf_counter()
                 sensed_series.append((ts_i, world.inspection_gain.mark(vmap, T_est_j)))
@@ -298,7 +325,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         # ---- window flush: collision check, range batch, write ----
         last = k == n_ticks - 1 or last_tick_forced
         if (k + 1 - win_start_tick) >= win_ticks or last:
-            w, crash_ev = _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo.scale,
+            w, crash_ev = _flush(cfg, tunnel, buf, other, odo.scale,
                                  rng_noise)
             sink.write_window(w)
             _count(counts, w)
@@ -328,7 +355,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     return FlightResult(duration, wall, path_len, int(crashed), events, counts, true_log, est_log, st, sensed_series,
                         np.array([x[0] for x in trig_log], dtype=np.int64),
                         np.array([x[1] for x in trig_log]).reshape(-1, 4, 4),
-                        np.array([x[2] for x in trig_log]).reshape(-1, 4, 4))
+                        np.array([x[2] for x in trig_log]).reshape(-1, 4, 4),
+                        np.array([x[3] for x in trig_log], dtype=float))
 
 
 def _yaw_rotate(v: np.ndarray, a: float) -> np.ndarray:
@@ -336,7 +364,7 @@ def _yaw_rotate(v: np.ndarray, a: float) -> np.ndarray:
     return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]])
 
 
-def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_scale, rng_noise):
+def _flush(cfg, tunnel, buf, other, odo_scale, rng_noise):
     ts = np.concatenate(buf["ts"])
     S = np.vstack(buf["tp"])
     ep = np.vstack(buf["ep"])
@@ -360,13 +388,9 @@ def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_sca
     w_est = w_body + rng_noise.standard_normal((n, 3)) * (dp.rate_noise_rad_s if on else 0.0)
     v_est = v_body * odo_scale + rng_noise.standard_normal((n, 3)) * (dp.velocity_noise_m_s if on else 0.0)
     # the VIO's velocity in its own (drifted) body frame equals the true one up to the scale error
-    # ranges at the rangefinder rate
-    ridx = np.arange(range_every - 1, len(ts), range_every)
-    T = np.zeros((len(ridx), 4, 4))
-    T[:, :3, :3] = R[ridx]
-    T[:, :3, 3] = S[ridx, :3]
-    T[:, 3, 3] = 1
-    ranges = rangefinder.measure_many(tunnel, T, rng_range)
+    # ranges were measured in the loop at the rangefinder rate
+    r_st = np.concatenate(buf["rs"]) if buf["rs"] else np.zeros(0, np.int64)
+    ranges = np.concatenate(buf["rr"]) if buf["rr"] else np.zeros(0)
     # collision check on the true path: clearance to any surface smaller than the body radius,
     # or outside the lining (e.g. having crossed a wall between two samples)
     # (checked at 50 Hz: at <= 2 m/s the vehicle moves 4 cm between checks, far less than its radius,
@@ -388,8 +412,8 @@ def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_sca
         keep = ts <= ts[i]
         ts, S, ep, q_true, q_est, v_body, w_body, v_est, w_est = (
             a[keep] for a in (ts, S, ep, q_true, q_est, v_body, w_body, v_est, w_est))
-        rk = ridx < keep.sum()
-        ridx, ranges = ridx[rk], ranges[rk]
+        rk = r_st <= ts[-1]
+        r_st, ranges = r_st[rk], ranges[rk]
         other = [m for m in other if getattr(m, "stamp_ns", 0) <= ts[-1]]
     cs = np.asarray(buf["cs"], dtype=np.int64)
     cm = np.vstack(buf["cm"])
@@ -397,7 +421,7 @@ def _flush(cfg, tunnel, rangefinder, rng_range, buf, other, range_every, odo_sca
         ck = cs <= ts[-1]
         cs, cm = cs[ck], cm[ck]
     w = Window(int(ts[0]), ts, ep, q_est, v_est, w_est, S[:, :3].copy(), q_true, v_body, w_body,
-               ts[ridx] if len(ridx) else np.zeros(0, np.int64), ranges, cs, cm, other)
+               r_st, ranges, cs, cm, other)
     return w, crash
 
 

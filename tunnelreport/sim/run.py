@@ -99,4 +99,11 @@ def flight_metrics(cfg: SimConfig, world, result) -> dict[str, Any]:
     if len(result.trigger_T_true):
         err = np.linalg.norm(result.trigger_T_true[:, :3, 3] - result.trigger_T_est[:, :3, 3], axis=1)
         out["odometry_error_m"] = {"final": round(float(err[-1]), 4), "max": round(float(err.max()), 4)}
+        z_true = result.trigger_T_true[:, 2, 3]
+        z_corr = result.trigger_T_est[:, 2, 3]
+        z_raw = z_corr - result.trigger_z_offset
+        rms = lambda e: round(float(np.sqrt(np.mean(e**2))), 4)  # noqa: E731
+        out["z_error_m"] = {"mode": cfg.z_correction, "raw_rms": rms(z_raw - z_true), "raw_final": round(
+            float(z_raw[-1] - z_true[-1]), 4), "corrected_rms": rms(z_corr - z_true),
+            "corrected_final": round(float(z_corr[-1] - z_true[-1]), 4)}
     return out
