@@ -39,28 +39,33 @@ def bench_sim(duration: float) -> dict:
 
 
 def bench_render() -> dict:
-    try:
-        from tunnelreport.sim import render  # noqa: F401
-    except ImportError:
-        return {"render_mpx_per_s": None}
+    """IDS camera at full resolution, 2.5 m from the right wall of rome-sim (ray casting included)."""
     from tunnelreport.geometry.tunnel import Tunnel
     from tunnelreport.rig import load_rig
-    from tunnelreport.sim.render import Renderer
+    from tunnelreport.sim.defects import place_defects
+    from tunnelreport.sim.render import render_image, scene_for
 
     tunnel = Tunnel.from_preset("rome-sim")
-    rig = load_rig()
-    rend = Renderer(tunnel, seed=0)
-    cam = rig.camera("front")
-    T = np.eye(4)
-    T[:3, :3] = cam.mount.T_base_from_optical()[:3, :3]
-    T[:3, 3] = [20.0, -1.5, 4.5]
+    defects = place_defects(tunnel, seed=0)
+    scene = scene_for(tunnel, defects)
+    cam = load_rig().camera("right")
+    ids = load_rig().camera("front")
+    T_base = np.eye(4)
+    T_base[:3, 3] = [20.0, -1.0 + 0.25, 2.5]
     rng = np.random.default_rng(0)
-    rend.render(cam, T, np.zeros(3), rng, scale=1.0)  # warm-up (JIT, scene)
-    n, t0 = 3, time.perf_counter()
-    for _ in range(n):
-        rend.render(cam, T, np.zeros(3), rng, scale=1.0)
-    dt = (time.perf_counter() - t0) / n
-    return {"render_mpx_per_s": round(cam.width_px * cam.height_px / dt / 1e6, 2)}
+    out = {}
+    for name, c in (("ids", ids), ("basler", cam)):
+        T = T_base @ c.mount.T_base_from_optical()
+        render_image(tunnel, defects, c, T, 0.25, rng=rng, scene=scene)  # warm-up (JIT, scene)
+        n, t0, c0 = 2, time.perf_counter(), time.process_time()
+        for _ in range(n):
+            render_image(tunnel, defects, c, T, 1.0, rng=rng, scene=scene)
+        dt, dc = (time.perf_counter() - t0) / n, (time.process_time() - c0) / n
+        mpx = c.width_px * c.height_px / 1e6
+        out[f"render_{name}_mpx_per_s_wall"] = round(mpx / dt, 2)
+        out[f"render_{name}_mpx_per_s_cpu"] = round(mpx / dc, 2)
+    out["render_mpx_per_s"] = out["render_ids_mpx_per_s_wall"]
+    return out
 
 
 def bench_mcap() -> dict:
