@@ -11,20 +11,9 @@ import numpy as np
 import pytest
 
 
-def tiny_log(tmp_path_factory) -> Path:
-    """A 3 s simulated flight (right + front cameras at 5 Hz, 0.1 scale), shared with the Rerun tests."""
-    p = tmp_path_factory.getbasetemp() / "measure_rerun_tiny.mcap"
-    if not p.exists():
-        from tunnelreport.sim.run import simulate_to_log
-        from tunnelreport.sim.world import SimConfig
-
-        simulate_to_log(SimConfig(duration_s=3.0, image_scale=0.1, image_rate_hz=5.0, cameras=("right", "front")), p)
-    return p
-
-
 @pytest.fixture(scope="module")
-def flight(tmp_path_factory) -> Path:
-    return tiny_log(tmp_path_factory)
+def flight(tiny_camera_log) -> Path:
+    return tiny_camera_log
 
 
 def run(*args: str) -> subprocess.CompletedProcess:

@@ -14,19 +14,9 @@ import pytest
 rr = pytest.importorskip("rerun")
 
 
-def _tiny(tmp_path_factory) -> Path:
-    p = tmp_path_factory.getbasetemp() / "measure_rerun_tiny.mcap"
-    if not p.exists():
-        from tunnelreport.sim.run import simulate_to_log
-        from tunnelreport.sim.world import SimConfig
-
-        simulate_to_log(SimConfig(duration_s=3.0, image_scale=0.1, image_rate_hz=5.0, cameras=("right", "front")), p)
-    return p
-
-
 @pytest.fixture(scope="module")
-def flight(tmp_path_factory) -> Path:
-    return _tiny(tmp_path_factory)
+def flight(tiny_camera_log) -> Path:
+    return tiny_camera_log
 
 
 def _rows(path: Path) -> tuple[set[str], Counter, Counter, list]:
