@@ -30,6 +30,7 @@ def test_depth_points_lie_on_the_wall_within_the_noise_model(box_tunnel):
     # face the right wall (yaw -90 deg) from 2 m away: the wall plane is y = -3.5
     T = _pose([10.0, -1.5, 3.0], -math.pi / 2)
     pts = cam.capture(box_tunnel, T, np.random.default_rng(0))
+    pts = pts[pts[:, 2] < spec.max_range_m + 1.0]  # returns only (no-return pixels sit at the far clip)
     assert len(pts) > 0.5 * 160 * 120
     Tm = T @ cam.T_base_from_optical
     pw = pts.astype(float) @ Tm[:3, :3].T + Tm[:3, 3]
@@ -47,7 +48,10 @@ def test_depth_respects_max_range(box_tunnel):
     cam = DepthCamera(DepthSpec(), 64, 48)
     T = _pose([5.0, 0.0, 3.0], 0.0)  # looking down a 40 m tunnel: far points dropped
     pts = cam.capture(box_tunnel, T, np.random.default_rng(1))
-    assert np.all(pts[:, 2] <= 6.0 + 0.1)
+    z = pts[:, 2]
+    far = np.isclose(z, DepthSpec().far_clip_m)
+    assert far.any()  # the open tunnel ahead: published at the far clip, so the map clears free space
+    assert np.all(z[~far] <= 6.0 + 0.1)
 
 
 def test_rangefinder_over_flat_floor(box_tunnel):

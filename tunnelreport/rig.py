@@ -99,6 +99,7 @@ class DepthSpec:
     # Structured-light depth noise sigma_z = a * z^2 (Khoshelham & Elberink 2012 for the Kinect-class
     # sensors, a ~ 1.4e-3..2.85e-3 /m); Astra is of the same class. Use 2.0e-3 /m.
     noise_a_per_m: float = 2.0e-3
+    far_clip_m: float = 10.0  # no-return pixels are published at this depth (> max_range: free space only)
     mount: Mount = field(default_factory=lambda: Mount((0.15, 0.0, 0.05), (0.0, 0.0, 0.0)))
 
     def K(self) -> np.ndarray:

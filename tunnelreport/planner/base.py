@@ -78,4 +78,4 @@ def make_planner(name: str, **kw: Any) -> Planner:
 
 
 def _load_builtin() -> None:
-    from tunnelreport.planner import inspection, sysid, wall_following  # noqa: F401
+    from tunnelreport.planner import inspection, oracle, reconstruction, sysid, wall_following  # noqa: F401

@@ -224,7 +224,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                 other.append(M.TFMessage((M.Transform(t_ns, "map", "odom", np.array([0.0, 0.0, z_off]),
                                                       np.array([0.0, 0.0, 0.0, 1.0])),), static=False))
             pts_odom = pts_opt.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
-            pending_pts.append(pts_odom)
+            # the planner sees returns only; far-clip points (no return) just clear the map
+            pending_pts.append(pts_odom[pts_opt[:, 2] <= rig.depth.max_range_m])
             stats["depth_s"].append(time.perf_counter() - tic)
             if vmap is not None:
                 tic = time.perf_counter()

@@ -55,11 +55,15 @@ class DepthCamera:
         nth = 1 if len(dirs) <= 20000 else 0
         z = tunnel.cast_distance(origin, dirs, nthreads=nth) * self.rays_optical[:, 2]  # depth along the optical axis
         ok = np.isfinite(z) & (z >= self.spec.min_range_m) & (z <= self.spec.max_range_m)
-        z = z[ok]
-        z_noisy = z + rng.standard_normal(z.size) * self.spec.noise_a_per_m * z * z
-        rays = self.rays_optical[ok]
-        pts = rays / rays[:, 2:3] * z_noisy[:, None]
-        return pts.astype(np.float32)
+        far = ~ok & ~(z < self.spec.min_range_m)  # no return within range (open tunnel ahead, out of range)
+        zr = z[ok]
+        z_noisy = zr + rng.standard_normal(zr.size) * self.spec.noise_a_per_m * zr * zr
+        pts = self.rays_optical[ok] / self.rays_optical[ok, 2:3] * z_noisy[:, None]
+        # No return: a point at the far clip along the pixel's ray (what a Gazebo depth camera publishes),
+        # beyond max_range, so the map clears free space up to max_range along it (Voxblox allow_clear);
+        # without these the open tunnel ahead is never observed free and tree planners cannot enter it.
+        pts_far = self.rays_optical[far] / self.rays_optical[far, 2:3] * self.spec.far_clip_m
+        return np.vstack([pts, pts_far]).astype(np.float32)
 
 
 class Rangefinder:
