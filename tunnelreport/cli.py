@@ -26,7 +26,7 @@ app = typer.Typer(
 
 # One module per command group; each defines register(app).
 COMMAND_MODULES = ("gsd", "simulate", "sysid", "info", "detect", "evaluate", "demo", "reconstruct", "measure",
-                   "replay", "view", "mosaic")
+                   "replay", "view", "mosaic", "report")
 
 for _name in COMMAND_MODULES:
     importlib.import_module(f"tunnelreport.commands.{_name}").register(app)
