@@ -33,8 +33,10 @@ def bench_sim(duration: float) -> dict:
         summary = simulate_to_log(cfg, out)
         wall = time.perf_counter() - t0
         size = out.stat().st_size
-    return {"real_time_factor": round(duration / wall, 2), "sim_wall_s": round(wall, 2),
-            "sim_log_mb": round(size / 1e6, 2), "sim_log_mb_per_1750s": round(size / 1e6 * 1750 / duration, 1),
+    flown = float(summary["duration_s"])  # a collision ends the flight early: rate on what was flown
+    return {"real_time_factor": round(flown / wall, 2), "sim_flown_s": flown, "sim_collisions": summary["collisions"],
+            "sim_wall_s": round(wall, 2),
+            "sim_log_mb": round(size / 1e6, 2), "sim_log_mb_per_1750s": round(size / 1e6 * 1750 / max(flown, 1e-9), 1),
             "sim_timing": summary["timing"], "sim_messages": sum(summary["topics"].values())}
 
 

@@ -4,9 +4,10 @@ The planner keeps a short buffer of recent depth points (odom frame), fits the w
 side of the direction of travel as a line in the horizontal plane from the points near the vehicle
 (so it follows the tunnel's curvature), and flies a carrot ``lookahead_m`` ahead along that line at
 ``distance_to_wall_m`` from it and ``height_m`` above the take-off floor, facing along the wall so
-the side cameras look at it. After ``extent_m`` of progress along the tunnel (a geofence set by the
-operator, e.g. the surveyed section length) it turns round and follows the opposite wall back, so
-the wall on its chosen side changes.
+the side cameras look at it. The operator's geofence is the section [0, extent_m] along the tunnel
+from take-off (e.g. the surveyed section length): at its far end it turns round and follows the
+opposite wall back, and turns again ``return_margin_m`` before the take-off point (so carrot and
+momentum never carry it out of the section through an open portal).
 
 Table 4 (paper): distance to wall 1.12 / 1.87 / 2.62 m and height 5.0 / 4.5 / 4.5 m for
 d_sensed = 1.5 / 2.5 / 3.5 m.
@@ -42,7 +43,8 @@ class WallFollowingParams:
     side: Literal["right", "left"] = "right"
     cruise_speed_m_s: float = 1.0
     lookahead_m: float = 2.0
-    extent_m: float = 150.0  # progress along the tunnel before turning round
+    extent_m: float = 150.0  # length of the section to inspect, from take-off along the tunnel
+    return_margin_m: float = 3.0  # turn this far before take-off on the way back
     buffer_s: float = 3.0
     fit_window_m: float = 6.0
     band_m: float = 1.5  # height band around the flight height used for the wall fit
@@ -58,7 +60,8 @@ class WallFollowing:
         self.travel_yaw = axis_yaw  # current direction of travel along the tunnel
         self.side = 1.0 if self.p.side == "left" else -1.0  # +1: wall on the left (+y of travel)
         self.phase = "climb"
-        self.progress_m = 0.0
+        self.progress_m = 0.0  # signed position along the section: 0 at take-off, extent_m at the far end
+        self.direction = 1.0  # +1 away from take-off, -1 back towards it
         self.turns = 0
         self._buf: deque[tuple[int, np.ndarray]] = deque()
         self._last_pos: np.ndarray | None = None
@@ -108,7 +111,7 @@ class WallFollowing:
         p = inp.position
         self._add_points(inp.stamp_ns, inp.depth_points_odom)
         if self._last_pos is not None and self.phase == "follow":
-            self.progress_m += float((p[:2] - self._last_pos[:2]) @ np.array(
+            self.progress_m += self.direction * float((p[:2] - self._last_pos[:2]) @ np.array(
                 [math.cos(self.travel_yaw), math.sin(self.travel_yaw)]))
         self._last_pos = p.copy()
         if self._anchor is None:
@@ -130,10 +133,12 @@ class WallFollowing:
                 face = self.travel_yaw + self.side * math.pi / 2
                 return Setpoint(np.array([self._anchor[0], self._anchor[1], h]), yaw=face,
                                 info={"phase": self.phase})
-        if self.progress_m >= self.p.extent_m:
+        at_end = (self.direction > 0 and self.progress_m >= self.p.extent_m) or (
+            self.direction < 0 and self.progress_m <= self.p.return_margin_m)
+        if at_end:
             self.travel_yaw = math.atan2(-t[1], -t[0])
             self.side = self.side  # same side of travel = the opposite wall
-            self.progress_m = 0.0
+            self.direction = -self.direction
             self.turns += 1
             self._buf.clear()
             self._wall = None
