@@ -32,15 +32,22 @@ import numpy as np
 class InletParams:
     """threshold_k : cooling below the local background that counts as an anomaly, K.
     background_frac : closing disc diameter as a fraction of the image width (wider than a patch).
-    wet_darkening : relative darkening of a wet pixel (the simulator darkens by the wetness, 0.2-0.5).
+    wet_darkening : relative darkening of a wet pixel against the local median (the simulator darkens
+        by the wetness, 0.3-0.5; dry texture varies by ~0.1).
     min_area_px : smallest component kept, in visual pixels.
+    min_area_m2 : smallest patch kept on the lining (stains and spalls of a few cm are not inlets; the
+        simulated inlets have semi-axes of 0.1-0.5 m, i.e. >= 0.03 m^2).
+    max_elongation : ratio of the principal axes above which a component is a line (cable, joint,
+        bench edge), not a patch.
     grow_px : how far the thermal anomaly may grow into adjacent wet pixels.
     """
 
     threshold_k: float = 0.5
     background_frac: float = 0.5
-    wet_darkening: float = 0.12
+    wet_darkening: float = 0.2
     min_area_px: int = 12
+    min_area_m2: float = 0.02
+    max_elongation: float = 4.0
     grow_px: int = 3
     smooth_sigma_px: float = 1.0
 
@@ -67,13 +74,68 @@ def _disc(d: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
 
 
+def local_background(img: np.ndarray, disc_px: int) -> np.ndarray:
+    """Grey-level closing of ``img`` (float32) with a disc of ``disc_px``: its bright envelope, with dark
+    spots smaller than the disc filled. Done on a copy shrunk so the disc is ~21 px (a 500 px disc at
+    full size costs seconds; the background is smooth, so nothing is lost), then enlarged back."""
+    H, W = img.shape
+    f = min(1.0, 21.0 / max(disc_px, 1))
+    if f < 1.0:
+        small = cv2.resize(img, (max(1, round(W * f)), max(1, round(H * f))), interpolation=cv2.INTER_AREA)
+    else:
+        small = img
+    bg = cv2.morphologyEx(small, cv2.MORPH_CLOSE, _disc(round(disc_px * f)), borderType=cv2.BORDER_REFLECT)
+    bg = cv2.GaussianBlur(bg, (0, 0), 1.0)
+    if f < 1.0:
+        bg = cv2.resize(bg, (W, H), interpolation=cv2.INTER_LINEAR)
+    return np.maximum(bg, img)
+
+
+def local_median(img: np.ndarray, window_px: int) -> np.ndarray:
+    """Median of ``img`` over a ``window_px`` square (on a copy shrunk so the window is 31 px): the
+    typical grey level of the lining around each pixel, robust to patches smaller than half the window
+    (a closing would give the bright envelope of the texture instead, ~12 % above the typical level)."""
+    H, W = img.shape
+    f = min(1.0, 31.0 / max(window_px, 1))
+    small = cv2.resize(img, (max(1, round(W * f)), max(1, round(H * f))), interpolation=cv2.INTER_AREA)
+    k = max(3, round(window_px * f) | 1)
+    med = cv2.medianBlur(np.clip(small, 0, 255).astype(np.uint8), min(k, 255)).astype(np.float32)
+    return cv2.resize(med, (W, H), interpolation=cv2.INTER_LINEAR)
+
+
+def illumination_fit(img: np.ndarray, degree: int = 3, iterations: int = 3, reject: float = 0.12) -> np.ndarray:
+    """Smooth illumination of a grey image: a polynomial of ``degree`` in (x, y) fitted to log intensity
+    on a 64-px-wide copy, refitted ``iterations`` times without the pixels more than ``reject`` (log)
+    below the fit (dark patches, cracks). The drone's own light falls off smoothly towards the image
+    edges; a median window replicates the border and leaves those edges looking dark."""
+    H, W = img.shape
+    f = 64.0 / W
+    small = cv2.resize(img, (64, max(2, round(H * f))), interpolation=cv2.INTER_AREA).astype(float)
+    h, w = small.shape
+    yy, xx = np.mgrid[:h, :w]
+    x, y = (xx.ravel() / (w - 1)) * 2 - 1, (yy.ravel() / max(h - 1, 1)) * 2 - 1
+    A = np.column_stack([x ** i * y ** j for i in range(degree + 1) for j in range(degree + 1 - i)])
+    z = np.log(np.maximum(small.ravel(), 1.0))
+    keep = np.ones(len(z), bool)
+    for _ in range(iterations):
+        coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
+        keep = z >= A @ coef - reject
+    Y, X = np.mgrid[:H, :W]
+    Xf, Yf = (X / (W - 1)) * 2 - 1, (Y / max(H - 1, 1)) * 2 - 1
+    k, fit = 0, np.zeros((H, W))
+    for i in range(degree + 1):
+        for j in range(degree + 1 - i):
+            fit += coef[k] * Xf ** i * Yf ** j
+            k += 1
+    return np.exp(fit).astype(np.float32)
+
+
 def thermal_anomaly(thermal_ck: np.ndarray, p: InletParams = InletParams()) -> tuple[np.ndarray, np.ndarray]:
     """Temperature minus local background, K (H, W) float32, and the anomaly mask (delta <= -threshold)."""
     T = np.asarray(thermal_ck, np.float32) / 100.0
     if p.smooth_sigma_px > 0:
         T = cv2.GaussianBlur(T, (0, 0), p.smooth_sigma_px)
-    k = _disc(round(p.background_frac * T.shape[1]))
-    bg = cv2.morphologyEx(T, cv2.MORPH_CLOSE, k, borderType=cv2.BORDER_REFLECT)
+    bg = local_background(T, round(p.background_frac * T.shape[1]))
     delta = T - bg
     return delta, delta <= -p.threshold_k
 
@@ -82,8 +144,7 @@ def wet_mask(visual: np.ndarray, p: InletParams = InletParams()) -> tuple[np.nda
     """Relative darkening (H, W) float32 and wet mask of a visual image (grey or RGB uint8)."""
     g = visual if visual.ndim == 2 else cv2.cvtColor(visual, cv2.COLOR_RGB2GRAY)
     g = cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.5)
-    bg = cv2.morphologyEx(g, cv2.MORPH_CLOSE, _disc(round(p.background_frac * g.shape[1])),
-                          borderType=cv2.BORDER_REFLECT)
+    bg = illumination_fit(g)
     dark = (bg - g) / np.maximum(bg, 1.0)
     m = (dark >= p.wet_darkening).astype(np.uint8)
     m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _disc(5))  # thin dark lines (cracks, joints) are not wet patches
@@ -133,9 +194,12 @@ def detect_inlets(visual: np.ndarray, gsd_mm: np.ndarray | float, delta_k_in_vis
     wet &= on
     if delta_k_in_visual is not None:
         d = np.asarray(delta_k_in_visual, np.float32)
-        cold = np.isfinite(d) & (d <= -p.threshold_k) & on
+        seen = np.isfinite(d)
+        cold = seen & (d <= -p.threshold_k) & on
         grown = cv2.dilate(cold.astype(np.uint8), _disc(2 * p.grow_px + 1)).astype(bool)
-        fused = cold | (wet & grown)
+        # where the (narrower) thermal camera sees, a wet patch must be cold; outside its view the
+        # visual evidence stands alone (reported as not thermally confirmed)
+        fused = cold | (wet & grown) | (wet & ~seen)
     else:
         d = None
         fused = wet
@@ -145,16 +209,24 @@ def detect_inlets(visual: np.ndarray, gsd_mm: np.ndarray | float, delta_k_in_vis
         if stats[i, cv2.CC_STAT_AREA] < p.min_area_px:
             continue
         m = lab == i
+        ys_, xs_ = np.nonzero(m)
+        ev = np.linalg.eigvalsh(np.cov(np.vstack([xs_, ys_]).astype(float)) + 0.25 * np.eye(2))
+        if math.sqrt(ev[1] / ev[0]) > p.max_elongation:
+            continue
         gi = g[m]
         area = float(np.nansum(gi ** 2) * 1e-6)
+        if area < p.min_area_m2:
+            continue
         dt = None
+        confirmed = False
         if d is not None:
             vals = d[m]
             vals = vals[np.isfinite(vals)]
             dt = float(np.percentile(vals, 5)) if len(vals) else None
+            confirmed = bool(cold[m].any())
         x, y, w, h = (int(v) for v in stats[i, :4])
         out.append(Inlet(mask=m, bbox_px=(x, y, x + w, y + h), area_m2=area, delta_t_k=dt,
-                         thermal_confirmed=d is not None, centroid_px=(float(cents[i, 0]), float(cents[i, 1]))))
+                         thermal_confirmed=confirmed, centroid_px=(float(cents[i, 0]), float(cents[i, 1]))))
     out.sort(key=lambda x: -x.area_m2)
     return out
 

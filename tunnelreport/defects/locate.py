@@ -37,6 +37,7 @@ class LiningHits:
     ring_m: np.ndarray
     gsd_mm: np.ndarray
     incidence_deg: np.ndarray
+    region: np.ndarray | None = None  # (N,) geometry.tunnel.Region codes (-1 no hit), None if the surface has none
 
     @property
     def hit(self) -> np.ndarray:
@@ -61,8 +62,10 @@ def cast_pixels(surface: Any, camera: Any, T_map_from_optical: np.ndarray, uv_px
     gsd = np.where(hit, 1000.0 * t / (f * cos_a) / np.sqrt(cos_i), np.nan)
     s = np.where(hit, np.asarray(h.s, float), np.nan)
     u = np.where(hit, np.asarray(h.u, float), np.nan)
+    reg = getattr(h, "region", None)
     return LiningHits(point_map=pts, t_m=np.where(hit, t, np.inf), chainage_m=s, ring_m=u, gsd_mm=gsd,
-                      incidence_deg=np.degrees(np.arccos(cos_i)))
+                      incidence_deg=np.degrees(np.arccos(cos_i)),
+                      region=None if reg is None else np.asarray(reg, np.int64))
 
 
 def pixel_grid(width: int, height: int, step_px: int) -> tuple[np.ndarray, np.ndarray]:
@@ -83,6 +86,7 @@ class ImageGeometry:
     chainage_m: np.ndarray
     ring_m: np.ndarray
     point_map: np.ndarray
+    region: np.ndarray | None = None  # (H, W) Region codes (nearest grid ray), None if unknown
 
     def at(self, x: np.ndarray, y: np.ndarray) -> dict[str, np.ndarray]:
         xi = np.clip(np.round(x).astype(int), 0, self.gsd_mm.shape[1] - 1)
@@ -113,8 +117,12 @@ def image_geometry(surface: Any, camera: Any, T_map_from_optical: np.ndarray, st
         return cv2.remap(g, MX, MY, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(float)
 
     pts = np.stack([up(hits.point_map[:, k]) for k in range(3)], axis=-1)
+    region = None
+    if hits.region is not None:
+        g = hits.region.reshape(len(ys), len(xs)).astype(np.float32)
+        region = cv2.remap(g, MX, MY, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE).astype(np.int64)
     return ImageGeometry(gsd_mm=up(hits.gsd_mm), chainage_m=up(hits.chainage_m), ring_m=up(hits.ring_m),
-                         point_map=pts)
+                         point_map=pts, region=region)
 
 
 # ---------------------------------------------------------------------------------------------- merging

@@ -146,8 +146,14 @@ def _inlets_in(img: np.ndarray, cam_name: str, stamp: int, geom: Any, thermal: t
         th_img, th_cam, T_th = thermal
         delta, _ = thermal_anomaly(th_img, opt.inlets)
         delta_v = warp_to_image(delta, th_cam, T_th, fc.cameras[cam_name], geom.point_map)
+    g = geom.gsd_mm
+    if geom.region is not None:
+        from tunnelreport.geometry.tunnel import Region
+
+        # inlets are sought on the lining (wall, ceiling), not on the floor or the catenary
+        g = np.where(np.isin(geom.region, [int(Region.WALL), int(Region.CEILING)]), g, np.nan)
     out = []
-    for inl in detect_inlets(img, geom.gsd_mm, delta_v, opt.inlets):
+    for inl in detect_inlets(img, g, delta_v, opt.inlets):
         ys, xs = np.nonzero(inl.mask)
         try:
             ext, s, u, P, gm = _su_extent(geom, xs.astype(float), ys.astype(float))
