@@ -54,7 +54,7 @@ def simulate(
     drift: Annotated[bool, typer.Option("--drift/--no-drift", help="Odometry drift (T265-like) on/off.")]
     = True,
     z_correction: Annotated[str, typer.Option(help="Online z correction: off, or range (downward rangefinder over "
-                                              "flat floor; map -> odom on /tf).")] = "off",
+                                              "flat floor; map -> odom on /tf).")] = "range",
     initial_turn: Annotated[bool, typer.Option("--initial-turn", help="Tree planners: turn 360 deg after take-off "
                                                "so the depth camera maps both walls early.")] = False,
     goal_distance: Annotated[float, typer.Option(help="goal-return missions: the goal's distance ahead (m).")]

@@ -45,6 +45,9 @@ class WallFollowingParams:
     lookahead_m: float = 2.0
     extent_m: float = 150.0  # length of the section to inspect, from take-off along the tunnel
     return_margin_m: float = 3.0  # turn this far before take-off on the way back
+    # the geofence lives in the drifting odometry frame: both ends shrink by this much per metre flown
+    # (twice the default odometry drift of ~0.5 % of the distance travelled)
+    drift_margin_per_m: float = 0.01
     buffer_s: float = 3.0
     fit_window_m: float = 6.0
     band_m: float = 1.5  # height band around the flight height used for the wall fit
@@ -62,6 +65,7 @@ class WallFollowing:
         self.phase = "climb"
         self.progress_m = 0.0  # signed position along the section: 0 at take-off, extent_m at the far end
         self.direction = 1.0  # +1 away from take-off, -1 back towards it
+        self.odometer_m = 0.0
         self.turns = 0
         self._buf: deque[tuple[int, np.ndarray]] = deque()
         self._last_pos: np.ndarray | None = None
@@ -111,6 +115,7 @@ class WallFollowing:
         p = inp.position
         self._add_points(inp.stamp_ns, inp.depth_points_odom)
         if self._last_pos is not None and self.phase == "follow":
+            self.odometer_m += float(np.linalg.norm(p - self._last_pos))
             self.progress_m += self.direction * float((p[:2] - self._last_pos[:2]) @ np.array(
                 [math.cos(self.travel_yaw), math.sin(self.travel_yaw)]))
         self._last_pos = p.copy()
@@ -133,8 +138,9 @@ class WallFollowing:
                 face = self.travel_yaw + self.side * math.pi / 2
                 return Setpoint(np.array([self._anchor[0], self._anchor[1], h]), yaw=face,
                                 info={"phase": self.phase})
-        at_end = (self.direction > 0 and self.progress_m >= self.p.extent_m) or (
-            self.direction < 0 and self.progress_m <= self.p.return_margin_m)
+        slack = self.p.drift_margin_per_m * self.odometer_m
+        at_end = (self.direction > 0 and self.progress_m >= self.p.extent_m - slack) or (
+            self.direction < 0 and self.progress_m <= self.p.return_margin_m + slack)
         if at_end:
             self.travel_yaw = math.atan2(-t[1], -t[0])
             self.side = self.side  # same side of travel = the opposite wall

@@ -41,7 +41,7 @@ class SimConfig:
     start_lateral_m: float = 0.0
     start_height_m: float = 1.0
     goal_distance_m: float = 25.0
-    z_correction: str = "off"  # off | range | apriltag (localization/; apriltag needs the IR camera)
+    z_correction: str = "range"  # off | range (localization/): without it VIO z drift reaches metres in 1750 s
     initial_turn: bool = False  # a 360 deg turn after take-off so both walls are mapped early (paper's future work)
     body_radius_m: float = 0.45  # DJI Matrice 100: about 90 cm across
     limits: Limits = field(default_factory=Limits)
