@@ -40,6 +40,8 @@ class DetectOptions:
     inlet_camera, thermal_camera : the visual / thermal pair for water inlets (same side of the rig).
     geometry_step_px : ray grid step of the per-pixel GSD. merge_gap_m : see locate.merge_detections.
     crack_classes : (name, max width mm) ascending. min_crack_length_mm : shorter cracks are dropped.
+    max_crack_width_mm : wider "cracks" are dropped: lining cracks wider than ~10 mm are open joints,
+        edges or spalls (the widest class of the standards is > 2 mm; simulated cracks are 0.1-5 mm).
     max_images : stop after this many visual images (None: all). thumbnails : write crops.
     pair_tolerance_s : thermal and visual images closer than this are one trigger.
     """
@@ -53,6 +55,7 @@ class DetectOptions:
     merge_gap_m: float = 0.10
     crack_classes: tuple[tuple[str, float], ...] = CRACK_WIDTH_CLASSES
     min_crack_length_mm: float = 30.0
+    max_crack_width_mm: float = 10.0
     max_images: int | None = None
     thumbnails: bool = True
     pair_tolerance_s: float = 0.02
@@ -122,7 +125,7 @@ def _cracks_in(img: np.ndarray, cam: str, stamp: int, geom: Any, opt: DetectOpti
     g = np.where(fin, g, float(np.median(g[fin])))
     out = []
     for c in measure_cracks(res, g):
-        if c.length_mm < opt.min_crack_length_mm:
+        if c.length_mm < opt.min_crack_length_mm or c.max_width_mm > opt.max_crack_width_mm:
             continue
         pts = np.concatenate(list(c.branches_px) or [c.polyline_px])
         try:
@@ -318,8 +321,8 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
             geom = image_geometry(tunnel, fc.cameras[cam], T, opt.geometry_step_px)
             fin = np.isfinite(geom.chainage_m)
             if fin.any():
-                ss = geom.chainage_m[fin][::97]
-                uu = geom.ring_m[fin][::97]
+                ss = geom.chainage_m[fin][::7]
+                uu = geom.ring_m[fin][::7]
                 observed_cells.update(zip(np.floor(ss / cell).astype(int).tolist(),
                                           np.floor(uu / cell).astype(int).tolist(), strict=True))
             n_img[cam] = n_img.get(cam, 0) + 1
