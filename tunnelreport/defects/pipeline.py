@@ -206,8 +206,9 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
 
     A detected crack matches a ground-truth crack when its centre lies within ``crack_tol_m`` of the
     true polyline; a detected inlet matches when its centre is within the patch radii + ``inlet_tol_m``.
-    Recall counts only ground-truth defects whose centre lies on lining the images saw
-    (``observed(s, u)``), since an unseen defect cannot be found.
+    Recall counts only ground-truth defects whose centre (cracks: middle vertex; inlets: centre or any
+    point of the patch edge) lies on lining the images saw (``observed(s, u)``): an unseen defect
+    cannot be found.
     """
     def seg_dist(p: np.ndarray, pl: np.ndarray) -> float:
         a, b = pl[:-1], pl[1:]
@@ -241,7 +242,7 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
                     break
         tp += hit
     seen_c = [c for c in gt.cracks if observed(*c.polyline_su[len(c.polyline_su) // 2])]
-    seen_i = [w for w in gt.inlets if observed(*w.centre_su)]
+    seen_i = [w for w in gt.inlets if any(observed(*q) for q in [w.centre_su, *w.outline_su(16)])]
     n_gt = len(seen_c) + len(seen_i)
     rec_hits = sum(c.id in found_c for c in seen_c) + sum(w.id in found_i for w in seen_i)
     precision = tp / len(defects) if defects else (1.0 if n_gt == 0 else 0.0)
