@@ -20,7 +20,8 @@ def demo(
     image_rate: Annotated[float, typer.Option(help="Image rate (Hz).")] = 5.0,
     seed: Annotated[int, typer.Option(help="Seed.")] = 0,
 ) -> None:
-    """Simulate a short wall-following flight in rome-sim and summarise it (later: replay and report)."""
+    """Simulate a short wall-following flight in rome-sim, replay it (coverage, GSD, Figure 11 plots) and
+    write a Rerun recording for reviewing the coverage in 3D."""
     from tunnelreport.commands._common import progress
     from tunnelreport.planner.base import Limits
     from tunnelreport.sim.run import simulate_to_log
@@ -42,4 +43,19 @@ def demo(
     from tunnelreport.commands.info import info
 
     info(flight)
-    typer.echo(f"flight log: {flight}\nsummary: {out / 'flight.summary.json'}")
+    from tunnelreport.replay.engine import ReplayOptions, replay
+    from tunnelreport.replay.engine_outputs import write_outputs
+    from tunnelreport.report.rerun_bridge import write_recording
+
+    with progress() as bar:
+        task = bar.add_task("replaying", total=1.0)
+        result = replay(flight, ReplayOptions(), lambda t, d: bar.update(task, completed=min(1.0, t / d if d else 1)))
+    replay_dir = out / "replay"
+    write_outputs(result, replay_dir)  # coverage.parquet, summary.json, Figure 11 plots, developed view
+    rrd = out / "coverage.rrd"
+    write_recording(result, rrd, log=flight, image_stride=3)
+    s = result.summary
+    typer.echo(f"replay: {s['voxels_sensed']} of {s['voxels_observed']} observed surface voxels sensed within "
+               f"{s['d_sensed_m']} m ({s['sensed_pct']} %)")
+    typer.echo(f"flight log: {flight}\nsummary: {out / 'flight.summary.json'}\nreplay outputs: {replay_dir}\n"
+               f"Rerun recording: {rrd}  (open with: tunnelreport view {rrd})")
