@@ -101,3 +101,12 @@ def test_every_command_has_help():
                 continue
             meta = getattr(ann, "__metadata__", ())
             assert any(getattr(m, "help", None) for m in meta), f"{name}: option {pname} has no help"
+
+
+def test_demo_end_to_end(tmp_path):
+    r = run("demo", "-o", str(tmp_path / "demo"), "--duration", "3", "--image-scale", "0.05", "--image-rate", "3")
+    d = tmp_path / "demo"
+    for f in ("flight.mcap", "flight.summary.json", "replay/coverage.parquet", "replay/summary.json",
+              "coverage.rrd"):
+        assert (d / f).exists(), f
+    assert "Rerun recording:" in r.stdout and "flight log:" in r.stdout
