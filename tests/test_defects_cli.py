@@ -75,7 +75,19 @@ def test_bad_inputs_rejected_others_kept(tmp_path):
     assert not list(out.glob(".*part"))
 
 
-def test_flight_mode_not_implemented(tmp_path):
+def test_flight_mode_missing_log_exits_2(tmp_path):
     r = _main("detect", str(tmp_path / "flight.mcap"), "-o", str(tmp_path / "o"))
     assert r.returncode == 2
-    assert "detecting on a flight log is not implemented yet" in r.stderr
+    assert "flight log not found" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_flight_mode_on_a_tiny_flight(tiny_camera_log, tmp_path):
+    out = tmp_path / "det"
+    r = _main("detect", str(tiny_camera_log), "-o", str(out), "--json")
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout)
+    assert "defects" in s and isinstance(s["defects"], list)
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["defects"] == s["defects"]
+    for d in s["defects"]:
+        assert {"type", "chainage_m", "ring_m", "severity"} <= set(d)

@@ -1,4 +1,4 @@
-"""``tunnelreport detect``: crack masks for a folder of images (flight-log mode comes later)."""
+"""``tunnelreport detect``: cracks and water inlets on a flight log, or crack masks for a folder of images."""
 
 from __future__ import annotations
 
@@ -18,7 +18,9 @@ def register(app: typer.Typer) -> None:
 
 
 def detect(
-    flight: Annotated[Path | None, typer.Argument(help="Flight log (not implemented yet; use --images).")] = None,
+    flight: Annotated[Path | None, typer.Argument(help="Flight log: cracks and water inlets located on the lining "
+                                                  "(chainage, ring, size, severity) into OUT/summary.json.")]
+    = None,
     images: Annotated[
         Path | None, typer.Option("--images", help="Folder of images; one crack mask PNG is written per image.")
     ] = None,
@@ -31,15 +33,29 @@ def detect(
         DEFAULT_MAX_PIXELS),
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Detect cracks. With --images DIR: writes OUT/<image stem>.png (255 = crack) for every image in
+    """Detect cracks and water inlets on a flight log (FLIGHT), or cracks on a folder of images.
+
+    With FLIGHT: OUT/summary.json (counts per type and a defect list located by chainage and ring) and
+    OUT/crops/. With --images DIR: writes OUT/<image stem>.png (255 = crack) for every image in
     DIR and OUT/cracks.json (per image: cracks with length and width, in px and, with --gsd-mm, mm).
     Unreadable or oversized inputs are reported and skipped; the others are still written (exit 2)."""
     from tunnelreport.errors import BadInput
 
     if images is None:
-        if flight is not None:
-            raise BadInput("detecting on a flight log is not implemented yet (use --images DIR)")
-        raise BadInput("give --images DIR (a folder of images)")
+        if flight is None:
+            raise BadInput("give a flight log, or --images DIR (a folder of images)")
+        from tunnelreport.commands._common import emit_summary
+        from tunnelreport.defects.pipeline import DetectOptions, detect_flight
+
+        if not flight.exists():
+            raise BadInput(f"flight log not found: {flight}")
+        summary = detect_flight(flight, out, DetectOptions(method=method))
+        summary.pop("_defects", None)
+        emit_summary(summary, None, json_out)
+        if not json_out:
+            counts = summary.get("counts", {})
+            typer.echo(f"{flight}: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + f" -> {out}")
+        return
     if not images.is_dir():
         raise BadInput(f"--images: not a folder: {images}")
     from tunnelreport.defects.cracks import Method
