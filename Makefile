@@ -21,6 +21,7 @@ lint: setup
 	$(BIN)/ruff check tunnelreport tests benchmarks
 
 test: setup lint
+	@bash scripts/test_deps.sh
 	$(BIN)/python -m pytest -n 2 --durations=15
 
 demo: setup
