@@ -107,6 +107,6 @@ def test_demo_end_to_end(tmp_path):
     r = run("demo", "-o", str(tmp_path / "demo"), "--duration", "3", "--image-scale", "0.05", "--image-rate", "3")
     d = tmp_path / "demo"
     for f in ("flight.mcap", "flight.summary.json", "replay/coverage.parquet", "replay/summary.json",
-              "coverage.rrd"):
+              "coverage.rrd", "report/report.html", "register.sqlite"):
         assert (d / f).exists(), f
-    assert "Rerun recording:" in r.stdout and "flight log:" in r.stdout
+    assert "Rerun recording:" in r.stdout and "flight log:" in r.stdout and "inspection report:" in r.stdout

@@ -20,8 +20,8 @@ def demo(
     image_rate: Annotated[float, typer.Option(help="Image rate (Hz).")] = 5.0,
     seed: Annotated[int, typer.Option(help="Seed.")] = 0,
 ) -> None:
-    """Simulate a short wall-following flight in rome-sim, replay it (coverage, GSD, Figure 11 plots) and
-    write a Rerun recording for reviewing the coverage in 3D."""
+    """Simulate a short wall-following flight in rome-sim, replay it (coverage, GSD, Figure 11 plots), run
+    detection into the HTML inspection report and the defect register, and write a Rerun recording."""
     from tunnelreport.commands._common import progress
     from tunnelreport.planner.base import Limits
     from tunnelreport.sim.run import simulate_to_log
@@ -57,5 +57,9 @@ def demo(
     s = result.summary
     typer.echo(f"replay: {s['voxels_sensed']} of {s['voxels_observed']} observed surface voxels sensed within "
                f"{s['d_sensed_m']} m ({s['sensed_pct']} %)")
+    from tunnelreport.commands.report import report_flight
+
+    rep = report_flight(flight, out / "report", db=str(out / "register.sqlite"))
     typer.echo(f"flight log: {flight}\nsummary: {out / 'flight.summary.json'}\nreplay outputs: {replay_dir}\n"
+               f"inspection report: {rep['report']}\n"
                f"Rerun recording: {rrd}  (open with: tunnelreport view {rrd})")
