@@ -34,9 +34,9 @@ def simulate_with_world(cfg: SimConfig, out):
 # The default VIO output jitter stays on: the onboard stack maps with exactly the attitude it logs, so
 # the replay must rebuild its map bit for bit. A strong z bias (3 cm per m flown) so that the same log
 # shows the z correction.
-# Online z correction off: with it on, the replay's offline correction does not yet reproduce the
-# simulator's offsets tick for tick (an open item of issue 4).
-EXACT = SimConfig(duration_s=8.0, images=False, drift=OdometryDrift(z_bias_sigma_m_per_m=0.03), z_correction="off")
+# The simulator's defaults, online range z correction included: the replay (z correction "auto" = as
+# recorded in the log) must rebuild its map bit for bit.
+EXACT = SimConfig(duration_s=8.0, images=False, drift=OdometryDrift(z_bias_sigma_m_per_m=0.03))
 
 
 @pytest.fixture(scope="module")
@@ -64,7 +64,11 @@ def test_replay_reproduces_the_onboard_map_and_coverage(sim_log):
     # the poses the replay used at the triggers are the simulator's estimates
     i = np.searchsorted(r.poses.stamp_ns, res.trigger_stamps[-1])
     if i < len(r.poses.stamp_ns) and r.poses.stamp_ns[i] == res.trigger_stamps[-1]:
-        np.testing.assert_allclose(r.poses.raw_position[i], res.trigger_T_est[-1][:3, 3], atol=1e-12)
+        raw = res.trigger_T_est[-1][:3, 3] - (0.0, 0.0, res.trigger_z_offset[-1])
+        np.testing.assert_allclose(r.poses.raw_position[i], raw, atol=1e-12)
+        # the reported pose table samples the z offset as odometry arrives (not at the exact stamp): the map,
+        # checked above, is exact; the table's corrected z is within a millimetre
+        np.testing.assert_allclose(r.poses.corrected_position[i], res.trigger_T_est[-1][:3, 3], atol=1e-3)
     # chainage of the seen voxels lies along the flown section
     s = cov["chainage_m"][seen]
     assert np.isfinite(s).all() and s.min() > 0 and s.max() < world.tunnel.length

@@ -20,6 +20,13 @@ import numpy as np
 CAMERA_NAMES = ("front", "left", "up", "right", "thermal")
 
 
+def f32_decimal(x: float) -> float:
+    """A float32 message field as the readers return it: the shortest decimal that rounds to the
+    float32 (0.035, not 0.03500000014901161). The simulator uses it for what it logs as float32, so
+    replaying the log computes with exactly the values the onboard stack used."""
+    return float(repr(np.float32(x)).removeprefix("np.float32(").removesuffix(")"))
+
+
 @dataclass(frozen=True, slots=True)
 class Odometry:
     stamp_ns: int

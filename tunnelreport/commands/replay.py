@@ -24,8 +24,9 @@ def replay_cmd(
     = None,
     poses: Annotated[Path | None, typer.Option(help="Corrected poses (TUM: t x y z qx qy qz qw) replacing "
                                                "/odometry.")] = None,
-    z_correction: Annotated[str, typer.Option(help="Drift correction of z: off, range (downward rangefinder, "
-                                              "flat floor) or apriltag (floor tags).")] = "off",
+    z_correction: Annotated[str, typer.Option(help="Drift correction of z: auto (what the simulator ran, as "
+                                              "recorded in the log; else off), off, range (downward rangefinder, "
+                                              "flat floor) or apriltag (floor tags).")] = "auto",
     allow_partial: Annotated[bool, typer.Option("--allow-partial", help="A damaged log is not an error "
                                                 "(outputs cover what was readable).")] = False,
     no_shadow: Annotated[bool, typer.Option("--no-shadow", help="Skip the planner / MPC shadow re-runs.")]

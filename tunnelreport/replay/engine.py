@@ -80,7 +80,7 @@ class ReplayOptions:
     tunnel: str | None = None
     topics_map: dict[str, str] | None = None
     poses_file: str | None = None
-    z_correction: Literal["off", "range", "apriltag"] = "off"
+    z_correction: Literal["auto", "off", "range", "apriltag"] = "auto"  # auto: as the log's simulator ran, else off
     allow_partial: bool = False
     triggers: Literal["auto", "logged", "rig"] = "auto"
     voxel_size_m: float | None = None
@@ -95,7 +95,7 @@ class ReplayOptions:
     reorder_window_s: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.z_correction not in Z_MODES:
+        if self.z_correction not in (*Z_MODES, "auto"):
             raise BadInput(f"--z-correction must be one of {', '.join(Z_MODES)}, got {self.z_correction!r}")
         if self.triggers not in ("auto", "logged", "rig"):
             raise BadInput(f"triggers must be auto, logged or rig, got {self.triggers!r}")
@@ -517,6 +517,9 @@ def replay(log_path: str | Path, options: ReplayOptions | None = None,
             log.require_topics([C.ODOMETRY])
         has_depth = C.DEPTH_POINTS in topics
         ctx = _context(log, opt, warnings)
+        if opt.z_correction == "auto":  # the onboard correction the simulator ran (recorded config), else off
+            rec = ctx.cfg.get("z_correction", "off")
+            opt = dataclasses.replace(opt, z_correction=rec if rec in Z_MODES else "off")
         if not has_depth and ctx.tunnel is None:
             raise LogError(f"{log_path}: no {C.DEPTH_POINTS} and no tunnel model: give --tunnel for coverage "
                            f"on the model; present: {', '.join(sorted(topics)) or 'none'}")
@@ -726,9 +729,11 @@ class _Engine:
             elif cam in self.cam_index:
                 self.image_stamps.setdefault(msg.stamp_ns, set()).add(cam)
         elif isinstance(msg, M.Range):
-            self.push(msg.stamp_ns, 2, "range", msg)
+            # z-correction inputs go first at equal stamps: the onboard stack applies a reading taken at t to
+            # what it captures at t (the simulator does; replay must, to rebuild its map exactly)
+            self.push(msg.stamp_ns, -2, "range", msg)
         elif isinstance(msg, M.AprilTagDetection):
-            self.push(msg.stamp_ns, 2, "tag", msg)
+            self.push(msg.stamp_ns, -2, "tag", msg)
         elif self.shadow is not None:
             if isinstance(msg, M.PlannerGoal):
                 self.push(msg.stamp_ns, 3, "goal", msg)
@@ -1269,6 +1274,13 @@ class _Shadow:
             self._reset_mpc(msg)
         self._mpc_step(msg)
 
+    def _onboard_p(self, msg: M.Odometry) -> np.ndarray:
+        """The position the onboard MPC used: the logged odometry plus the z correction at its stamp."""
+        eng = self.eng
+        if eng.zc is None:
+            return np.asarray(msg.position, float)
+        return np.asarray(msg.position, float) + (0.0, 0.0, eng._offset_at(msg.stamp_ns))
+
     def _reset_mpc(self, msg: M.Odometry) -> None:
         if self.mpc_error is not None:
             return
@@ -1290,7 +1302,7 @@ class _Shadow:
 
             R = _quat_to_R(msg.quat_xyzw)
             rpy = matrix_to_rpy(R)
-            st = self._vehicle.hover_state(msg.position, float(rpy[2]))
+            st = self._vehicle.hover_state(self._onboard_p(msg), float(rpy[2]))
             st[3:6] = R @ msg.linear_velocity
             st[6], st[7] = rpy[0], rpy[1]
             self.mpc.reset(st)
@@ -1316,13 +1328,14 @@ class _Shadow:
         v_w = R @ msg.linear_velocity
         r = self.ref
         try:
-            u = np.asarray(self.mpc.step(msg.position, v_w, float(rpy[0]), float(rpy[1]), float(rpy[2]), r.position,
+            p_on = self._onboard_p(msg)
+            u = np.asarray(self.mpc.step(p_on, v_w, float(rpy[0]), float(rpy[1]), float(rpy[2]), r.position,
                                          r.velocity, float(r.yaw_rad)), float)
         except Exception as e:  # noqa: BLE001
             self.mpc_error = f"{type(e).__name__}: {e}"
             return
         self._warm += 1
-        err = msg.position - r.position
+        err = self._onboard_p(msg) - r.position
         # the first 0.5 s of a window settle the observer and the warm start
         if self._warm > int(0.5 * _NS / self.mpc_period):
             self.mpc_rows.append((msg.stamp_ns, u, None, err))

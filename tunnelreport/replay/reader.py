@@ -169,7 +169,7 @@ def _conv_range(o: Any, topic: str) -> list[m.Message]:
 @functools.lru_cache(maxsize=1 << 12)
 def _f32(x: Any) -> float:
     """The shortest decimal that rounds to this float32 (0.035, not 0.03500000014901161)."""
-    return float(repr(np.float32(x)).removeprefix("np.float32(").removesuffix(")"))
+    return m.f32_decimal(x)
 
 
 def _conv_command(o: Any, topic: str) -> list[m.Message]:

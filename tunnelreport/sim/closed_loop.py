@@ -23,7 +23,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from tunnelreport import messages as M
-from tunnelreport.geometry.se3 import R_LINK_FROM_OPTICAL, rpy_to_quat_xyzw
+from tunnelreport.geometry.se3 import R_LINK_FROM_OPTICAL, quat_xyzw_to_matrix, rpy_to_quat_xyzw
 from tunnelreport.sim.sensors import DepthCamera, DriftingOdometry, Rangefinder
 from tunnelreport.sim.world import SimConfig
 
@@ -276,6 +276,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         buf["ea"].append(ea)
         # ---- rangefinder at its rate; online z correction from it ----
         sel = np.flatnonzero((k * n_sub + np.arange(n_sub) + 1) % range_every == 0)
+        z_hist = [(t_ns, z_off)]  # (stamp, offset after the ranges up to it): captures use the offset at their stamp
         if len(sel):
             Tr = np.zeros((len(sel), 4, 4))
             Tr[:, :3, :3] = _R_batch(sub_states[sel, 6], sub_states[sel, 7], sub_states[sel, 8])
@@ -287,8 +288,11 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             if zc is not None:
                 for i_s, r_i in zip(sel, rr, strict=True):
                     # the logged Range is float32: correct with exactly what the log carries
-                    zc.update_range(float(np.float32(r_i)), _T_from(ep[i_s], _R_batch(*ea[i_s])),
+                    # the pose as the log carries it (quaternion), so replay computes the same offsets
+                    R_log = quat_xyzw_to_matrix(rpy_to_quat_xyzw(*ea[i_s]))
+                    zc.update_range(M.f32_decimal(r_i), _T_from(ep[i_s], R_log),
                                     rig.rangefinder.min_range_m, rig.rangefinder.max_range_m)
+                    z_hist.append((int(stamps[i_s]), zc.offset_m))
                 z_off = zc.offset_m
         seg = np.linalg.norm(np.diff(np.vstack([true_log[k], sub_states[:, :3]]), axis=0), axis=1).sum()
         path_len += float(seg)
@@ -306,8 +310,9 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                 st_j, ep_j, ea_j = sub_states[j], ep[j], ea[j]
             R_j = _R_batch(st_j[6], st_j[7], st_j[8])
             T_true_j = _T_from(st_j[:3], R_j)
-            T_est_j = _T_from(ep_j + (0.0, 0.0, z_off), _R_batch(*ea_j))
-            trig_log.append((ts_i, T_true_j, T_est_j, z_off))
+            z_j = next(z for t_z, z in reversed(z_hist) if t_z <= ts_i) if ts_i >= z_hist[0][0] else z_hist[0][1]
+            T_est_j = _T_from(ep_j + (0.0, 0.0, z_j), _R_batch(*ea_j))
+            trig_log.append((ts_i, T_true_j, T_est_j, z_j))
             if vmap is not None and world.inspection_gain is not None:
                 tic = time.perf_counter()
                 sensed_series.append((ts_i, world.inspection_gain.mark(vmap, T_est_j)))
