@@ -24,30 +24,12 @@ def gsd(
     import math
 
     from tunnelreport.errors import BadInput
-    from tunnelreport.gsd.equation import gsd_mm, gsd_oblique_mm, smallest_defect_mm
+    from tunnelreport.gsd.equation import table1_rows
     from tunnelreport.rig import load_rig
 
     if not 0.0 <= incidence < 90.0:
         raise BadInput(f"--incidence must be in [0, 90) degrees, got {incidence}")
-    r = load_rig(rig)
-    rows = []
-    for c in r.cameras:
-        g = float(gsd_mm(distance, c.sensor_width_mm, c.width_px, c.focal_length_mm))
-        go = float(gsd_oblique_mm(distance, math.radians(incidence), c.sensor_width_mm, c.width_px,
-                                  c.focal_length_mm))
-        rows.append(
-            {
-                "name": c.name,
-                "model": c.model,
-                "resolution_px": [c.width_px, c.height_px],
-                "fov_deg": [round(c.hfov_deg, 2), round(c.vfov_deg, 2)],
-                "focal_length_mm": c.focal_length_mm,
-                "distance_m": distance,
-                "gsd_mm": round(g, 4),
-                "gsd_oblique_mm": round(go, 4),
-                "smallest_defect_mm": round(float(smallest_defect_mm(go)), 4),
-            }
-        )
+    rows = table1_rows(load_rig(rig), distance, math.radians(incidence))
     if json_out:
         from tunnelreport.commands._common import emit_summary
 

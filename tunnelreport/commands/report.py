@@ -102,17 +102,10 @@ def report_flight(flight: str | Path, out: str | Path, db: str | None = "registe
 
 def gsd_table(rig: Any, distance_m: float) -> list[dict[str, Any]]:
     """The rows of ``tunnelreport gsd --json`` for a rig at ``distance_m`` (fronto-parallel)."""
-    from tunnelreport.gsd.equation import gsd_mm, smallest_defect_mm
+    from tunnelreport.gsd.equation import table1_rows
     from tunnelreport.rig import load_rig
 
-    r = rig or load_rig("paper")
-    rows = []
-    for c in r.cameras:
-        g = float(gsd_mm(distance_m, c.sensor_width_mm, c.width_px, c.focal_length_mm))
-        rows.append({"name": c.name, "model": c.model, "resolution_px": [c.width_px, c.height_px],
-                     "focal_length_mm": c.focal_length_mm, "distance_m": distance_m, "gsd_mm": round(g, 4),
-                     "smallest_defect_mm": round(float(smallest_defect_mm(g)), 4)})
-    return rows
+    return table1_rows(rig or load_rig("paper"), distance_m)
 
 
 def _short(x: Any) -> str:

@@ -26,3 +26,27 @@ def gsd_oblique_mm(distance_m, incidence_rad, sensor_width_mm: float, width_px: 
 
 def smallest_defect_mm(gsd):
     return SMALLEST_DEFECT_PX * np.asarray(gsd)
+
+
+def table1_rows(rig, distance_m: float, incidence_rad: float = 0.0) -> list[dict]:
+    """The paper's Table 1 for a rig at ``distance_m``: per camera, GSD (Equation 1, and along the slope
+    at ``incidence_rad``) and the smallest detectable defect (2 px of the oblique GSD)."""
+    import math
+
+    rows = []
+    for c in rig.cameras:
+        g = float(gsd_mm(distance_m, c.sensor_width_mm, c.width_px, c.focal_length_mm))
+        go = float(gsd_oblique_mm(distance_m, incidence_rad, c.sensor_width_mm, c.width_px, c.focal_length_mm))
+        rows.append({
+            "name": c.name,
+            "model": c.model,
+            "resolution_px": [c.width_px, c.height_px],
+            "fov_deg": [round(c.hfov_deg, 2), round(c.vfov_deg, 2)],
+            "focal_length_mm": c.focal_length_mm,
+            "distance_m": distance_m,
+            "incidence_deg": round(math.degrees(incidence_rad), 3),
+            "gsd_mm": round(g, 4),
+            "gsd_oblique_mm": round(go, 4),
+            "smallest_defect_mm": round(float(smallest_defect_mm(go)), 4),
+        })
+    return rows
