@@ -121,16 +121,6 @@ def static_transforms(rig, cfg: SimConfig) -> M.TFMessage:
     return M.TFMessage(tuple(tfs), static=True, topic="/tf_static")
 
 
-def camera_infos(rig, cfg: SimConfig, stamp_ns: int) -> list[M.CameraInfo]:
-    out = []
-    for name in cfg.cameras:
-        cam = rig.camera(name)
-        w, h = cam.scaled_size(cfg.image_scale)
-        out.append(M.CameraInfo(stamp_ns, name, w, h, cam.K(cfg.image_scale), frame_id=f"{name}_optical_frame",
-                                topic=f"/cameras/{name}/camera_info"))
-    return out
-
-
 def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                progress: Callable[[float], None] | None = None) -> FlightResult:
     """Fly ``cfg`` in ``world`` (tunnel, rig, defects, planner factory, mpc factory); see module doc.
@@ -203,7 +193,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                              "render_s": 0.0}
     other: list[Any] = [static_transforms(rig, cfg)]  # camera_info goes out with every image
 
-    buf: dict[str, list] = {k: [] for k in ("ts", "tp", "ep", "ey", "ea", "cs", "cm", "rs", "rr")}
+    buf: dict[str, list] = {k: [] for k in ("ts", "tp", "ep", "ea", "cs", "cm", "rs", "rr")}
     crashed = False
     pending_pts: list[np.ndarray] = []
     done_at: int | None = None
@@ -212,11 +202,10 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     for k in range(n_ticks):
         t_ns = int(round(k * dt * 1e9))
         # ---- onboard perception and planning (estimated pose only) ----
-        R_true = _R_batch(state[6], state[7], state[8])
         dyaw = odo.yaw_error
         if k % depth_every == 0:
             tic = time.perf_counter()
-            T_true = _T_from(state[:3], R_true)
+            T_true = _T_from(state[:3], _R_batch(state[6], state[7], state[8]))
             pts_opt = depth_cam.capture(tunnel, T_true, rng_depth)
             other.append(M.PointCloud(t_ns, pts_opt, frame_id="depth_optical_frame"))
             T_est = _T_from(est_p + (0.0, 0.0, z_off), _R_batch(*est_att)) @ depth_cam.T_base_from_optical
@@ -272,7 +261,6 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         buf["ts"].append(stamps)
         buf["tp"].append(sub_states)
         buf["ep"].append(ep)
-        buf["ey"].append(ey)
         buf["ea"].append(ea)
         # ---- rangefinder at its rate; online z correction from it ----
         sel = np.flatnonzero((k * n_sub + np.arange(n_sub) + 1) % range_every == 0)

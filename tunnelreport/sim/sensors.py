@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tunnelreport.geometry.se3 import rot_z
 from tunnelreport.rig import DepthSpec, RangefinderSpec
 
 # ----------------------------------------------------------------------------------------------
@@ -157,12 +156,3 @@ class DriftingOdometry:
                                                self.z_rate, self.p.position_rw_m_per_sqrt_m,
                                                self.p.yaw_rw_rad_per_sqrt_m, est, dyaws))
         return est, np.asarray(yaw_true, float) + dyaws
-
-    def estimate_rotation(self, R_map_from_base: np.ndarray, dyaw: np.ndarray) -> np.ndarray:
-        """Estimated orientation(s): the true attitude with the accumulated yaw error applied."""
-        if np.ndim(dyaw) == 0:
-            return rot_z(float(dyaw)) @ R_map_from_base
-        c, s = np.cos(dyaw), np.sin(dyaw)
-        Rz = np.zeros((len(dyaw), 3, 3))
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
-        return Rz @ R_map_from_base
