@@ -128,3 +128,99 @@ def test_reconstruction_value_is_gain_over_time_from_the_root():
     # MA3P GlobalNormalizedGain: sum G / sum T along the branch
     assert v.tolist() == [0.0, 10.0, 40.0 / 3.0, 12.0]
     assert pl._next_best() == 1  # node 2 (13.3) is best; its root child is 1
+
+
+def _bare_planner(**kw):
+    import dataclasses
+
+    pl = InspectionPlanner(load_rig(), dataclasses.replace(InspectionParams(), **kw))
+    pl._free = lambda vmap, a, b: True  # tree logic only: free space everywhere
+    return pl
+
+
+def _consistent(tr: Tree) -> bool:
+    """A tree rooted at 0: every node reaches the root, and cost = parent's cost + segment length."""
+    for i in range(1, tr.n):
+        seen, k = set(), i
+        while k != 0:
+            if k in seen or k < 0:
+                return False
+            seen.add(k)
+            k = int(tr.parent[k])
+        par = int(tr.parent[i])
+        seg = float(np.linalg.norm(tr.pos[i] - tr.pos[par]))
+        if abs(tr.seg_len[i] - seg) > 1e-9 or abs(tr.cost_to_come[i] - tr.cost_to_come[par] - seg) > 1e-9:
+            return False
+    return True
+
+
+def test_rewire_from_root_cuts_the_branch_that_retraces_the_route():
+    pl = _bare_planner(rewire_radius_m=4.0)
+    tr = pl.tree
+    # after re-rootings the node 1 m from the root hangs at the end of the route flown: 0 -> A -> B -> C
+    for p, par in [((0, 0, 2), -1), ((3, 0, 2), 0), ((3, 3, 2), 1), ((0, 1, 2), 2)]:
+        q = np.array(p, float)
+        seg = 0.0 if par < 0 else float(np.linalg.norm(q - tr.pos[par]))
+        tr.add(q, 0.0, par, 5.0, seg, 0)
+    assert tr.cost_to_come[3] == pytest.approx(6.0 + math.sqrt(13.0))
+    changed = pl._rewire_from_root(None, max_checks=100)
+    assert changed >= 2
+    assert tr.parent[3] == 0 and tr.cost_to_come[3] == pytest.approx(1.0)
+    assert tr.parent[2] == 3 and tr.cost_to_come[2] == pytest.approx(1.0 + math.sqrt(13.0))  # root: 4.24 m > radius
+    assert _consistent(tr)
+
+
+def test_rewire_from_root_keeps_a_tree_and_never_raises_a_cost():
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        pl = _bare_planner(rewire_radius_m=3.0)
+        tr = pl.tree
+        tr.add(np.array([0.0, 0.0, 2.0]), 0.0, -1, 0.0, 0.0, 0)
+        for _ in range(60):  # a random tree: each node hangs on a random earlier node
+            par = int(rng.integers(tr.n))
+            q = tr.pos[par] + rng.normal(0, 1.5, 3)
+            tr.add(q, 0.0, par, 1.0, float(np.linalg.norm(q - tr.pos[par])), 0)
+        before = tr.cost_to_come[: tr.n].copy()
+        pl._rewire_from_root(None, max_checks=10_000)
+        assert _consistent(tr)
+        assert np.all(tr.cost_to_come[: tr.n] <= before + 1e-9)
+        # no node within the radius of another offers a cheaper way in than its parent (one full pass)
+        pos, c = tr.pos[: tr.n], tr.cost_to_come[: tr.n]
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+        assert np.all((d > 3.0) | (c[:, None] + d >= c[None] - 1e-6) | (np.arange(tr.n)[None] == 0))
+
+
+class _TableGain:
+    """Gain by end point: a dict from position tuple to gain; counts calls."""
+
+    def __init__(self, table):
+        self.table, self.calls = table, 0
+
+    def trajectory(self, vmap, a, b, yaw, n_points=2):
+        self.calls += 1
+        return self.table.get(tuple(np.round(b, 3)), 0.0)
+
+
+def test_lazy_reevaluation_drops_a_stale_branch():
+    pl = _bare_planner()
+    tr = pl.tree
+    tr.add(np.array([0.0, 0.0, 2.0]), 0.0, -1, 0.0, 0.0, 0)
+    tr.add(np.array([2.0, 0.0, 2.0]), 0.0, 0, 100.0, 2.0, 0)  # promised 100 long ago; sensed since: 0
+    tr.add(np.array([-2.0, 0.0, 2.0]), 0.0, 0, 30.0, 2.0, 0)  # still 30
+    pl.gain = _TableGain({(2.0, 0.0, 2.0): 0.0, (-2.0, 0.0, 2.0): 30.0})
+    pl.iteration = 5
+    assert pl._next_best() == 1  # cached gains only: the stale branch wins
+    assert pl._next_best(vmap=object()) == 2  # re-evaluated: node 1 is worth nothing now
+    assert tr.gain[1] == 0.0 and tr.gain_iter[1] == 5 and tr.gain_iter[2] == 5
+    calls = pl.gain.calls
+    assert pl._next_best(vmap=object()) == 2 and pl.gain.calls == calls  # fresh gains are not re-evaluated
+
+
+def test_geofence_rejects_samples_behind_take_off_and_beyond_the_section():
+    pl = InspectionPlanner(load_rig(), InspectionParams(fence_behind_takeoff_m=1.0), extent_m=20.0)
+    pl._robot = np.array([5.0, 0.0, 2.0])
+    pl._s_est = 3.0  # the vehicle has flown 3 m along the axis (+x) from take-off
+    assert pl._in_fence(np.array([2.5, 0.0, 2.0]))  # 0.5 m ahead of take-off
+    assert pl._in_fence(np.array([1.1, 3.0, 5.0]))  # 0.9 m behind: inside the 1 m margin
+    assert not pl._in_fence(np.array([0.5, 0.0, 2.0]))  # 1.5 m behind take-off
+    assert pl._in_fence(np.array([21.9, 0.0, 2.0])) and not pl._in_fence(np.array([22.5, 0.0, 2.0]))

@@ -59,6 +59,29 @@ def make_bundle(cameras: tuple[CameraSpec, ...], rays_x: int = 16, rays_y: int =
                      np.concatenate(idx), tuple(c.name for c in cameras))
 
 
+# Marking rays per voxel footprint: spacing on a facing surface at d_sensed of voxel / 1.5, so that every
+# voxel of a camera's footprint is hit (the camera senses every pixel; a sparser grid leaves gaps whose
+# voxels stay "unsensed" and keep a visited viewpoint's gain positive, and tree planners then revisit).
+COVERAGE_OVERSAMPLE = 1.5
+
+
+def coverage_rays(cameras: tuple[CameraSpec, ...], d_sensed: float, voxel_size_m: float,
+                  rays_x: int = 0, rays_y: int = 0) -> tuple[int, int]:
+    """Rays per camera (x, y) for marking captures: ``rays_x``/``rays_y`` if given (> 0), else dense enough
+    that neighbouring rays land at most ``voxel / COVERAGE_OVERSAMPLE`` apart on a wall facing the camera
+    at ``d_sensed`` (the farthest distance that counts), for the widest camera of ``cameras``."""
+    if rays_x > 0 and rays_y > 0:
+        return int(rays_x), int(rays_y)
+    nx = ny = 4
+    for cam in cameras:
+        K = cam.K(1.0)
+        span_x = d_sensed * cam.width_px / K[0, 0]  # footprint width at d_sensed (m)
+        span_y = d_sensed * cam.height_px / K[1, 1]
+        nx = max(nx, math.ceil(COVERAGE_OVERSAMPLE * span_x / voxel_size_m))
+        ny = max(ny, math.ceil(COVERAGE_OVERSAMPLE * span_y / voxel_size_m))
+    return nx, ny
+
+
 class InspectionGain:
     """Eq. 4-6 on a VoxelMap: ``viewpoint(p, yaw)`` and ``trajectory(a, b, yaw, n_points)``."""
 

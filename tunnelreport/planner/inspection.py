@@ -65,11 +65,16 @@ class InspectionParams:
     clearing_radius_m: float = 1.5
     takeoff_height_m: float = 2.5
     min_node_spacing_m: float = 0.5
+    lazy_rounds: int = 8  # re-evaluations of the best branch before committing (see _next_best)
+    root_rewire_checks: int = 300  # collision checks per rewire-from-root pass (see _rewire_from_root)
     # goal-return missions: value per metre of progress towards the mission goal. A viewpoint near the
     # wall gains up to ~200 voxels per camera (16 x 12 rays), so 25 per metre (100 per 4 m segment)
     # makes progress matter without drowning the inspection gain.
     p_goal: float = 25.0
     mission_behind_m: float = 1.0  # goal-return: samples at most this far behind the vehicle
+    # geofence along the tunnel (the operator's survey section, as the wall follower's): no node more than
+    # this far behind the take-off point (the take-off is near the portal; beyond it is open air)
+    fence_behind_takeoff_m: float = 1.0
     seed: int = 0
 
 
@@ -213,10 +218,11 @@ class InspectionPlanner:
     """RRT*-inspired receding-horizon inspection planner (see module docstring)."""
 
     name = "ours"
+    yaw_follows_motion = True  # a node's yaw is set by its edge's direction (_yaw_for)
 
     def __init__(self, rig, params: InspectionParams | None = None, limits: Limits | None = None,
                  axis_yaw: float = 0.0, gain=None, mission: str = "explore", goal_distance_m: float = 25.0,
-                 initial_turn: bool = False):
+                 initial_turn: bool = False, extent_m: float = math.inf):
         from tunnelreport.planner.gain import InspectionGain, make_bundle
 
         self.p = params or InspectionParams()
@@ -243,6 +249,10 @@ class InspectionPlanner:
         self._turned = 0.0 if initial_turn else 2 * math.pi
         self.backtracks = 0
         self.explore_sign = 1.0
+        self.extent_m = float(extent_m)  # geofence: the survey section's length ahead of take-off (m)
+        self._s_est = 0.0  # distance flown along the tunnel axis from take-off (m), for the geofence
+        self._p_prev: np.ndarray | None = None
+        self._fence_sign = 1.0
 
     # -- helpers ------------------------------------------------------------------------------
     def _free(self, vmap, a: np.ndarray, b: np.ndarray) -> bool:
@@ -269,6 +279,14 @@ class InspectionPlanner:
                         return True
                     start = a + max(0.0, t_exit) * d
         return is_free_segment(vmap, start, b, 0.0, UnknownPolicy.CENTRELINE)
+
+    def _in_fence(self, x: np.ndarray) -> bool:
+        """Inside the survey section: from ``fence_behind_takeoff_m`` behind take-off to ``extent_m`` ahead,
+        measured along the tunnel axis from the vehicle's own along-axis distance flown."""
+        if self._robot is None:
+            return True
+        s = self._s_est + float((x - self._robot) @ self.axis) * self._fence_sign
+        return -self.p.fence_behind_takeoff_m <= s <= self.extent_m
 
     def _yaw_for(self, a: np.ndarray, b: np.ndarray) -> float:
         """Face along the tunnel axis in the direction of motion (so the depth camera looks ahead)."""
@@ -303,6 +321,8 @@ class InspectionPlanner:
         if tr.n >= p.max_nodes:
             return
         x, b = self.sampler.sample(self.rng)
+        if not self._in_fence(x):
+            return
         pos = tr.pos[: tr.n]
         d = np.linalg.norm(pos - x, axis=1)
         j = int(np.argmin(d))
@@ -349,9 +369,7 @@ class InspectionPlanner:
             return
         oldest = np.argsort(tr.gain_iter[1: tr.n])[: self.p.refresh_per_plan] + 1
         for i in oldest:
-            par = tr.parent[i]
-            tr.gain[i] = self.gain.trajectory(vmap, tr.pos[par], tr.pos[i], tr.yaw[i], self.p.n_traj_points)
-            tr.gain_iter[i] = self.iteration
+            self._evaluate(vmap, int(i))
 
     def branch_values(self) -> np.ndarray:
         """Accumulated value (sum of G - C, Eq. 3 and 7) from the root to each node."""
@@ -365,18 +383,101 @@ class InspectionPlanner:
             acc[i] = acc[tr.parent[i]] + own[i]
         return acc
 
-    def _next_best(self) -> int:
-        """The root child on the path to the best node, or -1 if no branch has positive value."""
+    def _next_best(self, vmap=None) -> int:
+        """The root child on the path to the best node, or -1 if no branch has positive value.
+
+        Lazy re-evaluation: gains are cached and go stale as the map fills in (the vehicle has usually
+        sensed, on its way, much of what an old node promised). Before committing, every node on the
+        best branch whose gain predates this iteration is re-evaluated, the branch values recomputed,
+        and the selection repeated until the best branch is fresh (at most ``lazy_rounds`` rounds).
+        Without this the vehicle chases gains it has already collected and oscillates in place.
+        """
         tr = self.tree
         if tr.n <= 1:
             return -1
-        acc = self.branch_values()
-        best = int(np.argmax(acc[1:]) + 1)
-        if acc[best] <= 0:
-            return -1
+        for _ in range(self.p.lazy_rounds if vmap is not None else 1):
+            acc = self.branch_values()
+            best = int(np.argmax(acc[1:]) + 1)
+            if acc[best] <= 0:
+                return -1
+            path = []
+            k = best
+            while k > 0:
+                path.append(k)
+                k = int(tr.parent[k])
+            stale = [i for i in path if tr.gain_iter[i] < self.iteration]
+            if vmap is None or not stale:
+                break
+            for i in stale:
+                self._evaluate(vmap, i)
+        else:
+            acc = self.branch_values()
+            best = int(np.argmax(acc[1:]) + 1)
+            if acc[best] <= 0:
+                return -1
         while tr.parent[best] != 0:
             best = int(tr.parent[best])
         return best
+
+    def _rewire_from_root(self, vmap, max_checks: int) -> int:
+        """RRT* rewiring propagated from the root over the whole tree (RT-RRT*'s "rewire from root",
+        Naderi et al. 2015). A receding-horizon tree keeps the vehicle's history as branches: after each
+        re-rooting the old root hangs below the new one, so a node beside the vehicle can sit at the end
+        of a branch that retraces the whole route flown. Expansion rewires only a new sample's
+        neighbours and never repairs that; without this pass the vehicle follows such branches and
+        cycles between old nodes. Breadth-first from the root, each node offers itself as parent to
+        its neighbours within ``rewire_radius_m`` whose cost-to-come it lowers (largest gain first,
+        collision-checked, at most ``max_checks`` checks). A rewired node's yaw may flip, so its gain
+        is marked stale for the lazy re-evaluation. Returns the number of edges changed."""
+        from collections import deque
+
+        tr, n = self.tree, self.tree.n
+        if n <= 2:
+            return 0
+        children: list[list[int]] = [[] for _ in range(n)]
+        for i in range(1, n):
+            children[int(tr.parent[i])].append(i)
+        pos, cost = tr.pos[:n], tr.cost_to_come[:n]
+        R = self.p.rewire_radius_m
+        queue, checks, changed = deque([0]), 0, 0
+        while queue and checks < max_checks:
+            x = queue.popleft()
+            d = np.linalg.norm(pos - pos[x], axis=1)
+            better = cost[x] + d
+            cand = np.flatnonzero((d <= R) & (better < cost - 1e-6))
+            cand = cand[cand != 0]
+            for c in cand[np.argsort(better[cand] - cost[cand])]:
+                if checks >= max_checks:
+                    break
+                checks += 1
+                c = int(c)
+                if not self._free(vmap, pos[x], pos[c]):
+                    continue
+                # no cycle: every descendant of c costs >= cost[c] > cost[x]
+                children[int(tr.parent[c])].remove(c)
+                children[x].append(c)
+                delta = better[c] - cost[c]
+                stack = [c]
+                while stack:
+                    k = stack.pop()
+                    cost[k] += delta
+                    stack.extend(children[k])
+                tr.parent[c], tr.seg_len[c] = x, float(d[c])
+                tr.goal_progress[c] = self._progress(pos[x], pos[c])
+                if self.yaw_follows_motion:
+                    yaw = self._yaw_for(pos[x], pos[c])
+                    if yaw != tr.yaw[c]:
+                        tr.yaw[c] = yaw
+                        tr.gain_iter[c] = -1
+                changed += 1
+            queue.extend(children[x])
+        return changed
+
+    def _evaluate(self, vmap, i: int) -> None:
+        tr = self.tree
+        par = tr.parent[i]
+        tr.gain[i] = self.gain.trajectory(vmap, tr.pos[par], tr.pos[i], tr.yaw[i], self.p.n_traj_points)
+        tr.gain_iter[i] = self.iteration
 
     def _reroot(self, new_root: int) -> None:
         """Make ``new_root`` the root; the old root becomes its child (the edge is reversed)."""
@@ -444,6 +545,9 @@ class InspectionPlanner:
             if self.mission == "goal-return":
                 self.mission_goal = p + self.axis * self.goal_distance_m
                 self.sampler.behind_m = self.p.mission_behind_m
+        if self._p_prev is not None:
+            self._s_est += float((p - self._p_prev) @ self.axis) * self._fence_sign
+        self._p_prev = p.copy()
         self._robot = p
         if self.phase == "takeoff":  # climb vertically clear of the floor before planning
             h = min(self.p.takeoff_height_m, self.limits.max_height_m)
@@ -464,12 +568,14 @@ class InspectionPlanner:
                 self.returning = True
                 self.mission_goal = self.takeoff.copy()
                 self.axis = -self.axis
+                self._fence_sign = -self._fence_sign  # keep s_est measured from take-off
                 self._recompute_progress()  # progress is measured towards the new goal now
             else:
                 self.done = True
         root = tr.pos[0]
         if np.linalg.norm(p - root) < self.p.goal_reached_m or self.iteration == 1:
-            nb = self._next_best()
+            self._rewire_from_root(vmap, self.p.root_rewire_checks)
+            nb = self._next_best(vmap)
             if nb > 0:
                 self._reroot(nb)
                 self._prune(p)
@@ -504,4 +610,5 @@ def _make(d_sensed: float = 2.5, limits: Limits | None = None, rig=None, axis_ya
 
     params = dataclasses.replace(InspectionParams(), d_sensed=d_sensed, seed=seed)
     return InspectionPlanner(rig or load_rig(), params, limits, axis_yaw, mission=mission,
-                             goal_distance_m=goal_distance_m, initial_turn=initial_turn)
+                             goal_distance_m=goal_distance_m, initial_turn=initial_turn,
+                             extent_m=kw.get("extent_m", math.inf))

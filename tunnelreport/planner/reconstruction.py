@@ -466,13 +466,14 @@ class ReconstructionPlanner(InspectionPlanner):
     """The shared RRT* harness with the reconstruction gain, normalised value and semilocal sampling."""
 
     name = "reconstruction"
+    yaw_follows_motion = False  # a node's yaw is its best gain window's centre
 
     def __init__(self, rig, params: InspectionParams | None = None, limits: Limits | None = None,
                  axis_yaw: float = 0.0, recon: ReconstructionParams | None = None, extent_m: float = 150.0,
                  behind_m: float = 1.5, **kw):
         self.recon = recon or ReconstructionParams()
         self.extent_m, self.behind_m = float(extent_m), float(behind_m)
-        super().__init__(rig, params, limits, axis_yaw, gain=ReconstructionGain(self.recon))
+        super().__init__(rig, params, limits, axis_yaw, gain=ReconstructionGain(self.recon), extent_m=extent_m)
         self.sampler = SemilocalSampler(self.p, self.recon, self.tree)
 
     def plan(self, inp):
@@ -488,6 +489,12 @@ class ReconstructionPlanner(InspectionPlanner):
         if self.tree.n > n0:  # the node's yaw is the centre of its best gain window
             self.tree.yaw[self.tree.n - 1] = self.gain.last_yaw
 
+    def _evaluate(self, vmap, i: int) -> None:
+        tr = self.tree
+        tr.gain[i] = self.gain.trajectory(vmap, tr.pos[tr.parent[i]], tr.pos[i], tr.yaw[i])
+        tr.yaw[i] = self.gain.last_yaw
+        tr.gain_iter[i] = self.iteration
+
     def _refresh(self, vmap) -> None:
         tr = self.tree
         if tr.n <= 1 or self._robot is None:
@@ -495,10 +502,7 @@ class ReconstructionPlanner(InspectionPlanner):
         idx = np.arange(1, tr.n)
         near = idx[np.linalg.norm(tr.pos[1: tr.n] - self._robot, axis=1) <= self.recon.update_range_m]
         for i in near[np.argsort(tr.gain_iter[near])][: self.p.refresh_per_plan]:
-            par = tr.parent[i]
-            tr.gain[i] = self.gain.trajectory(vmap, tr.pos[par], tr.pos[i], tr.yaw[i])
-            tr.yaw[i] = self.gain.last_yaw
-            tr.gain_iter[i] = self.iteration
+            self._evaluate(vmap, int(i))
 
     def branch_values(self) -> np.ndarray:
         """MA3P ``GlobalNormalizedGain``: accumulated gain over accumulated flight time from the root."""

@@ -438,9 +438,12 @@ def _context(log, opt: ReplayOptions, warnings: list[str]) -> _Ctx:
     simulated = md.get("source") == "simulation"
     d_sensed = opt.d_sensed_m or float(cfg.get("d_sensed_m", md.get("d_sensed_m", 2.5)))
     voxel = opt.voxel_size_m or float(cfg.get("voxel_size_m", 0.2))
-    rays_x = opt.coverage_rays_x or int(cfg.get("coverage_rays_x", 20))
-    rays_y = opt.coverage_rays_y or int(cfg.get("coverage_rays_y", 15))
     rig = load_rig(opt.rig)
+    from tunnelreport.planner.gain import coverage_rays
+
+    rays_x, rays_y = coverage_rays(rig.visual, d_sensed, voxel,
+                                   opt.coverage_rays_x or int(cfg.get("coverage_rays_x", 0)),
+                                   opt.coverage_rays_y or int(cfg.get("coverage_rays_y", 0)))
     tunnel = None
     if opt.tunnel:
         from tunnelreport.geometry.tunnel import Tunnel

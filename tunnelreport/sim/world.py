@@ -47,8 +47,10 @@ class SimConfig:
     limits: Limits = field(default_factory=Limits)
     drift: OdometryDrift = field(default_factory=OdometryDrift)
     voxel_size_m: float = 0.2  # Table 3
-    coverage_rays_x: int = 20  # inspection rays per camera used to mark what was sensed
-    coverage_rays_y: int = 15
+    # inspection rays per camera used to mark what was sensed; 0 = dense enough for every voxel of the footprint
+    # at d_sensed (planner.gain.coverage_rays: 34 x 26 at 2.5 m)
+    coverage_rays_x: int = 0
+    coverage_rays_y: int = 0
     window_s: float = 1.0  # messages are produced and written in time-ordered windows of this length
 
 
@@ -97,14 +99,14 @@ def build_world(cfg: SimConfig, rig_name: str = "paper") -> World:
                            rig=rig, mission=cfg.mission, goal_distance_m=cfg.goal_distance_m, seed=cfg.seed,
                            tunnel=tunnel, initial_turn=cfg.initial_turn)
     from tunnelreport.mapping.voxel_map import MapParams, VoxelMap
-    from tunnelreport.planner.gain import InspectionGain, make_bundle
+    from tunnelreport.planner.gain import InspectionGain, coverage_rays, make_bundle
 
     onboard_map = VoxelMap(MapParams(voxel_size_m=cfg.voxel_size_m))
-    # what the inspection cameras actually sensed, marked on the onboard map at every trigger
-    # Tree planners evaluate gains with their own ray bundle: marking captures with the same rays makes a
-    # visited viewpoint's gain drop to ~0 (with other rays the gaps between them keep it positive, and the
-    # planner oscillates between nodes it has already inspected).
-    bundle = getattr(planner, "bundle", None) or make_bundle(rig.visual, cfg.coverage_rays_x, cfg.coverage_rays_y)
+    # what the inspection cameras actually sensed, marked on the onboard map at every trigger, with rays dense
+    # enough to hit every voxel of each footprint (planner.gain.coverage_rays); the replay resolves the same
+    # count from the logged config
+    nx, ny = coverage_rays(rig.visual, cfg.d_sensed_m, cfg.voxel_size_m, cfg.coverage_rays_x, cfg.coverage_rays_y)
+    bundle = make_bundle(rig.visual, nx, ny)
     gain = InspectionGain(bundle, cfg.d_sensed_m)
     from tunnelreport.sim.defects import place_defects
 
