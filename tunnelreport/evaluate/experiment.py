@@ -209,19 +209,22 @@ def collect(out_dir: Path, specs: list[RunSpec] | None = None) -> list[dict[str,
 
 
 def add_oracle_ratio(recs: list[dict[str, Any]]) -> None:
-    """``oracle_ratio`` = voxels_sensed / mean oracle voxels_sensed of the same scenario and duration."""
-    ref: dict[tuple[float, float, str], list[int]] = {}
-    for r in recs:
-        if r["method"] == "oracle":
-            ref.setdefault((r["d_sensed"], r["duration_s"], r["tunnel"]), []).append(r["voxels_sensed"])
-    for r in recs:
-        o = ref.get((r["d_sensed"], r["duration_s"], r["tunnel"]))
-        m = sum(o) / len(o) if o else 0
-        r["oracle_ratio"] = round(r["voxels_sensed"] / m, 4) if m > 0 else None
+    """``oracle_ratio`` = voxels_sensed / mean oracle voxels_sensed of the same scenario and duration;
+    ``oracle_ratio_true`` the same with ``voxels_sensed_true`` (the true-surface count, docs/metrics.md)."""
+    for key, out in (("voxels_sensed", "oracle_ratio"), ("voxels_sensed_true", "oracle_ratio_true")):
+        ref: dict[tuple[float, float, str], list[int]] = {}
+        for r in recs:
+            if r["method"] == "oracle" and r.get(key) is not None:
+                ref.setdefault((r["d_sensed"], r["duration_s"], r["tunnel"]), []).append(r[key])
+        for r in recs:
+            o = ref.get((r["d_sensed"], r["duration_s"], r["tunnel"]))
+            m = sum(o) / len(o) if o else 0
+            r[out] = round(r[key] / m, 4) if m > 0 and r.get(key) is not None else None
 
 
 SCALAR_COLUMNS = ("method", "d_sensed", "seed", "duration_s", "tunnel", "flown_s", "voxels_sensed",
-                  "exploration_pct", "exploration_observed_pct", "path_length_m", "oracle_ratio", "collisions",
+                  "voxels_sensed_true", "oracle_ratio_true", "exploration_pct", "exploration_observed_pct",
+                  "path_length_m", "oracle_ratio", "collisions",
                   "wall_sensed_pct_2_5", "wall_sensed_pct_3_0", "planner_iteration_ms_median",
                   "gain_eval_us_median", "wall_s", "real_time_factor")
 
@@ -258,6 +261,10 @@ def table5(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
             vs = [r["voxels_sensed"] for r in recs if r["method"] == m and r["d_sensed"] == d]
             orr = [r["oracle_ratio"] for r in recs if r["method"] == m and r["d_sensed"] == d
                    and r.get("oracle_ratio") is not None]
+            vt = [r["voxels_sensed_true"] for r in recs if r["method"] == m and r["d_sensed"] == d
+                  and r.get("voxels_sensed_true") is not None]
+            ort = [r["oracle_ratio_true"] for r in recs if r["method"] == m and r["d_sensed"] == d
+                   and r.get("oracle_ratio_true") is not None]
             pl = [r["path_length_m"] for r in recs if r["method"] == m and r["d_sensed"] == d]
             if not xs:
                 continue
@@ -270,5 +277,7 @@ def table5(recs: list[dict[str, Any]]) -> list[dict[str, Any]]:
                          "voxels_sensed_mean": round(float(np.mean(vs)), 1),
                          "path_length_m_mean": round(float(np.mean(pl)), 1),
                          "path_length_m_std": round(float(np.std(pl, ddof=1)), 1) if len(pl) > 1 else None,
-                         "oracle_ratio_mean": round(float(np.mean(orr)), 3) if orr else None})
+                         "oracle_ratio_mean": round(float(np.mean(orr)), 3) if orr else None,
+                         "voxels_sensed_true_mean": round(float(np.mean(vt)), 1) if vt else None,
+                         "oracle_ratio_true_mean": round(float(np.mean(ort)), 3) if ort else None})
     return rows

@@ -25,9 +25,10 @@ def _write_frame(df, path: Path) -> None:
 
 def format_table5(rows: list[dict[str, Any]]) -> str:
     """Table 5 as text, one line per method and scenario: exploration % seen from <= d_sensed (mean +- std),
-    observed from <= 6 m (docs/metrics.md), the paper's figure, voxels sensed, path length, oracle ratio."""
+    observed from <= 6 m (docs/metrics.md), the paper's figure, voxels sensed (onboard map) and on the true
+    surface, each with its oracle ratio, path length."""
     head = (f"{'method':<16}{'scen.':<10}{'expl. <= d_sensed %':>21}{'observed %':>12}{'paper %':>14}"
-            f"{'voxels sensed':>15}{'path m':>9}{'oracle':>8}")
+            f"{'voxels sensed':>15}{'oracle':>8}{'true voxels':>13}{'oracle':>8}{'path m':>9}")
     lines = [head, "-" * len(head)]
 
     def pm(m, s):
@@ -39,8 +40,9 @@ def format_table5(rows: list[dict[str, Any]]) -> str:
         obs = r.get("exploration_observed_pct_mean")
         lines.append(f"{r['method']:<16}{scen:<10}{pm(r['exploration_pct_mean'], r['exploration_pct_std']):>21}"
                      f"{pm(obs, None):>12}{pm(r['paper_pct'], r['paper_std']):>14}"
-                     f"{r['voxels_sensed_mean']:>15.0f}{r['path_length_m_mean']:>9.1f}"
-                     f"{pm(r['oracle_ratio_mean'], None):>8}")
+                     f"{r['voxels_sensed_mean']:>15.0f}{pm(r['oracle_ratio_mean'], None):>8}"
+                     f"{pm(r.get('voxels_sensed_true_mean'), None):>13}{pm(r.get('oracle_ratio_true_mean'), None):>8}"
+                     f"{r['path_length_m_mean']:>9.1f}")
     return "\n".join(lines)
 
 
@@ -117,7 +119,8 @@ def write_outputs(out_dir: Path, recs: list[dict[str, Any]], protocol: dict[str,
     summary = {
         "protocol": protocol or {},
         "runs": [{k: r.get(k) for k in ("method", "d_sensed", "seed", "duration_s", "voxels_sensed",
-                                         "exploration_pct", "exploration_observed_pct", "path_length_m",
+                                         "voxels_sensed_true", "oracle_ratio_true", "exploration_pct",
+                                         "exploration_observed_pct", "path_length_m",
                                          "oracle_ratio", "collisions", "flown_s", "wall_s",
                                          "real_time_factor")} for r in recs],
         "table5": t5,

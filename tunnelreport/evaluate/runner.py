@@ -107,6 +107,7 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
         "duration_s": float(spec.duration_s), "tunnel": spec.tunnel,
         "flown_s": round(result.duration_s, 3),
         "voxels_sensed": int(metrics.get("voxels_sensed", 0)),
+        "voxels_sensed_true": int(metrics.get("voxels_sensed_true", 0)),
         "voxels_sensed_series_total": int(cum[-1]) if cum else 0,
         "exploration_pct": float(metrics["exploration_pct"]),
         "exploration_observed_pct": observed,

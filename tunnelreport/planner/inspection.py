@@ -65,6 +65,7 @@ class InspectionParams:
     clearing_radius_m: float = 1.5
     takeoff_height_m: float = 2.5
     min_node_spacing_m: float = 0.5
+    walls_every: int = 5  # wall detection every this many planner calls (2 Hz at 10 Hz; it costs ~1.4 ms)
     lazy_rounds: int = 8  # re-evaluations of the best branch before committing (see _next_best)
     root_rewire_checks: int = 300  # collision checks per rewire-from-root pass (see _rewire_from_root)
     # goal-return missions: value per metre of progress towards the mission goal. A viewpoint near the
@@ -314,6 +315,13 @@ class InspectionPlanner:
         z_hi = min(self.limits.max_height_m, self.p.rough_height_m)
         self.sampler.set_volume(p, self.axis, lo, hi, self.p.min_height_m, z_hi)
 
+    def _move_volume(self, p: np.ndarray) -> None:
+        """Between wall checks: re-centre the sampling volume on the vehicle, walls where they were."""
+        sp = self.sampler
+        shift = float((p - sp.centre) @ np.array([-self.axis[1], self.axis[0], 0.0]))
+        lo, hi = getattr(sp, "lateral_lo_m", 0.0) - shift, getattr(sp, "lateral_hi_m", 0.0) - shift
+        sp.set_volume(p, self.axis, lo, max(hi, lo + 0.2), sp.z_lo_m, sp.z_hi_m)
+
     # -- tree operations ----------------------------------------------------------------------
     def _expand(self, vmap) -> None:
         t0 = time.perf_counter()
@@ -558,7 +566,10 @@ class InspectionPlanner:
         if tr.n == 0:
             tr.add(p, inp.yaw, -1, 0.0, 0.0, 0)
         self.iteration += 1
-        self._update_volume(vmap, p)
+        if self.walls is None or self.iteration % self.p.walls_every == 1 or self.p.walls_every <= 1:
+            self._update_volume(vmap, p)
+        else:  # between wall checks the volume follows the vehicle
+            self._move_volume(p)
         for _ in range(self.p.samples_per_plan):
             self._expand(vmap)
         self._refresh(vmap)

@@ -60,6 +60,8 @@ def flight_metrics(cfg: SimConfig, world, result) -> dict[str, Any]:
 
     - ``voxels_sensed``: occupied, non-floor voxels of the onboard map first hit by an inspection-camera
       ray from <= d_sensed (the paper's count, on the map built from drifting odometry);
+    - ``voxels_sensed_true``: the same on the true surface: lining cells (voxel-sized, developed) seen from
+      <= d_sensed with the true poses;
     - ``exploration_pct``: lining area (walls + ceiling) seen from <= d_sensed on the true surface, in %
       of half the lining area of the tunnel (the paper's "complete inspection = half the tunnel"),
       capped at 100;
@@ -88,6 +90,9 @@ def flight_metrics(cfg: SimConfig, world, result) -> dict[str, Any]:
         "tunnelreport.geometry.tunnel", fromlist=["Region"]).Region.FLOOR)
     sensed = float((cov.cell_area_m2() * (cov.mask("lining") & (cov.min_dist_m <= cfg.d_sensed_m))).sum())
     out["exploration_pct"] = round(min(100.0, 100.0 * sensed / (0.5 * lining_area)), 3)
+    # the same count as voxels_sensed on the true surface (voxel-sized cells of walls + ceiling, true poses):
+    # free of the duplicate voxel layers that odometry drift adds to the onboard map on every re-pass
+    out["voxels_sensed_true"] = int((cov.mask("lining") & (cov.min_dist_m <= cfg.d_sensed_m)).sum())
     s_true, _, _ = tunnel.local_coordinates(result.true_positions)
     s_mid = 0.5 * (cov.s_edges[:-1] + cov.s_edges[1:])
     section = (s_mid >= max(0.0, s_true.min() - 1.0)) & (s_mid <= min(tunnel.length, s_true.max() + 1.0))
