@@ -12,7 +12,7 @@ from tunnelreport.rig import load_rig
 
 
 def test_eq8_accumulates_and_normalises():
-    p = InspectionParams(n_bins=5, P_thr=500.0, p_update=1.0)
+    p = InspectionParams(n_bins=5, P_thr=500.0, p_update=1.0, uniform_mix=0.0)
     s = GuidedSampler(p)
     assert np.allclose(s.probabilities(), 0.2)  # uniform before any gain
     for b, g in [(1, 10.0), (3, 30.0), (1, 20.0), (0, 0.0)]:
@@ -27,6 +27,15 @@ def test_eq8_accumulates_and_normalises():
     assert abs((bins == 1).mean() - 0.5) < 0.05
 
 
+def test_uniform_share_keeps_every_bin_alive():
+    s = GuidedSampler(InspectionParams(n_bins=4, uniform_mix=0.2))
+    s.update(1, 40.0)  # Eq. 8 alone would give bin 1 all the probability
+    assert np.allclose(s.probabilities(), [0.05, 0.85, 0.05, 0.05])
+    rng = np.random.default_rng(1)
+    bins = np.array([s.sample(rng)[1] for _ in range(4000)])
+    assert abs((bins == 1).mean() - 0.85) < 0.03 and set(np.unique(bins)) == {0, 1, 2, 3}
+
+
 def test_eq8_p_update_weights_the_gain():
     s = GuidedSampler(InspectionParams(n_bins=4, p_update=0.5))
     s.update(2, 10.0)
@@ -34,7 +43,7 @@ def test_eq8_p_update_weights_the_gain():
 
 
 def test_reset_to_uniform_when_a_bin_passes_P_thr():
-    s = GuidedSampler(InspectionParams(n_bins=4, P_thr=500.0))
+    s = GuidedSampler(InspectionParams(n_bins=4, P_thr=500.0, uniform_mix=0.0))
     s.update(0, 499.0)
     assert s.guided and s.resets == 0 and s.probabilities()[0] == 1.0
     s.update(0, 2.0)  # 501 > P_thr
@@ -224,3 +233,20 @@ def test_geofence_rejects_samples_behind_take_off_and_beyond_the_section():
     assert pl._in_fence(np.array([1.1, 3.0, 5.0]))  # 0.9 m behind: inside the 1 m margin
     assert not pl._in_fence(np.array([0.5, 0.0, 2.0]))  # 1.5 m behind take-off
     assert pl._in_fence(np.array([21.9, 0.0, 2.0])) and not pl._in_fence(np.array([22.5, 0.0, 2.0]))
+
+
+def test_visited_nodes_and_crumbs_carry_no_gain():
+    pl = _bare_planner(min_gain=8.0)
+    tr = pl.tree
+    tr.add(np.array([0.0, 0.0, 2.0]), 0.0, -1, 0.0, 0.0, 0)
+    tr.add(np.array([2.0, 0.0, 2.0]), 0.0, 0, 50.0, 2.0, 0)
+    tr.add(np.array([0.0, 2.0, 2.0]), 0.0, 0, 50.0, 2.0, 0)
+    tr.add(np.array([0.0, -2.0, 2.0]), 0.0, 0, 50.0, 2.0, 0)
+    pl.gain = _TableGain({(2.0, 0.0, 2.0): 40.0, (0.0, 2.0, 2.0): 7.0, (0.0, -2.0, 2.0): 8.0})
+    tr.visited[1] = True  # the vehicle stood there: what is left are voxels its real pose keeps missing
+    pl.iteration = 3
+    for i in (1, 2, 3):
+        pl._evaluate(object(), i)
+    assert tr.gain[1:4].tolist() == [0.0, 0.0, 8.0]  # visited; below min_gain; at the threshold
+    pl._reroot(3)  # visited survives the re-indexing
+    assert tr.visited[[i for i in range(tr.n) if tuple(tr.pos[i]) == (2.0, 0.0, 2.0)][0]]

@@ -46,6 +46,7 @@ class InspectionParams:
     p_update: float = 1.0
     P_thr: float = 500.0
     n_bins: int = 50  # I
+    uniform_mix: float = 0.25  # share of uniform lateral sampling mixed into Eq. 8 (GuidedSampler.probabilities)
     max_sample_dist_m: float = 4.0
     min_sample_dist_m: float = 1.0
     rewire_radius_m: float = 4.0
@@ -66,6 +67,9 @@ class InspectionParams:
     takeoff_height_m: float = 2.5
     min_node_spacing_m: float = 0.5
     walls_every: int = 5  # wall detection every this many planner calls (2 Hz at 10 Hz; it costs ~1.4 ms)
+    # gains below this many voxels count as none (8 voxels = 0.32 m^2 of lining; a full view near a wall is
+    # 100-200): crumbs just beyond d_sensed otherwise keep the vehicle shuttling between two nodes
+    min_gain: float = 8.0
     lazy_rounds: int = 8  # re-evaluations of the best branch before committing (see _next_best)
     root_rewire_checks: int = 300  # collision checks per rewire-from-root pass (see _rewire_from_root)
     # goal-return missions: value per metre of progress towards the mission goal. A viewpoint near the
@@ -112,11 +116,17 @@ class GuidedSampler:
         self.z_lo_m, self.z_hi_m = float(z_lo), float(max(z_hi, z_lo + 0.1))
 
     def probabilities(self) -> np.ndarray:
+        """Eq. 8's normalised weights, mixed with ``uniform_mix`` of the uniform distribution. Eq. 8 alone is
+        degenerate: the first bin that yields any gain takes all the probability until it passes P_thr,
+        and at small d_sensed (gains of a few voxels) that takes minutes, during which the sampler never
+        looks elsewhere; the uniform share keeps every bin alive (an epsilon-greedy floor)."""
         w = self.weights
         total = w.sum()
+        n = len(w)
         if not self.guided or total <= 0:
-            return np.full(len(w), 1.0 / len(w))
-        return w / total
+            return np.full(n, 1.0 / n)
+        eps = self.params.uniform_mix
+        return (1.0 - eps) * w / total + eps / n
 
     def sample(self, rng: np.random.Generator) -> tuple[np.ndarray, int]:
         p = self.params
@@ -155,6 +165,7 @@ class Tree:
         self.cost_to_come = np.zeros(capacity)
         self.gain_iter = np.zeros(capacity, dtype=np.int64)
         self.goal_progress = np.zeros(capacity)
+        self.visited = np.zeros(capacity, dtype=bool)  # the vehicle has stood here (see _evaluate)
         self.n = 0
 
     def add(self, p, yaw, parent, gain, seg_len, it, progress=0.0) -> int:
@@ -166,6 +177,7 @@ class Tree:
         self.cost_to_come[i] = (self.cost_to_come[parent] + seg_len) if parent >= 0 else 0.0
         self.gain_iter[i] = it
         self.goal_progress[i] = progress
+        self.visited[i] = False
         self.n += 1
         return i
 
@@ -183,7 +195,8 @@ class Tree:
         idx = np.flatnonzero(alive)
         remap = np.full(n, -1, dtype=np.int64)
         remap[idx] = np.arange(len(idx))
-        for a in (self.pos, self.yaw, self.gain, self.seg_len, self.cost_to_come, self.gain_iter, self.goal_progress):
+        for a in (self.pos, self.yaw, self.gain, self.seg_len, self.cost_to_come, self.gain_iter, self.goal_progress,
+                  self.visited):
             a[: len(idx)] = a[idx]
         par = self.parent[idx]
         self.parent[: len(idx)] = np.where(par >= 0, remap[np.clip(par, 0, n - 1)], -1)
@@ -356,8 +369,9 @@ class InspectionPlanner:
         tg = time.perf_counter()
         g = self.gain.trajectory(vmap, pos[parent], x, yaw, p.n_traj_points)
         self.gain_times.append((time.perf_counter() - tg) / max(1, p.n_traj_points))
-        i = tr.add(x, yaw, parent, g, float(dn[parent]), self.iteration, self._progress(pos[parent], x))
+        g = g if g >= p.min_gain else 0.0
         self.sampler.update(b, g)
+        i = tr.add(x, yaw, parent, g, float(dn[parent]), self.iteration, self._progress(pos[parent], x))
         # rewire: neighbours whose cost-to-come drops through the new node
         for c in cand[:8]:
             c = int(c)
@@ -482,10 +496,21 @@ class InspectionPlanner:
         return changed
 
     def _evaluate(self, vmap, i: int) -> None:
+        """Fresh gain of node ``i`` (Eq. 4-6), with two guards against chasing crumbs: a node the vehicle
+        has stood on keeps no gain (what is left there are voxels just beyond d_sensed from the planned
+        point that the real pose, within ``goal_reached_m`` of it, keeps missing), and a gain below
+        ``min_gain`` voxels counts as none (NBVP's zero-gain threshold)."""
         tr = self.tree
-        par = tr.parent[i]
-        tr.gain[i] = self.gain.trajectory(vmap, tr.pos[par], tr.pos[i], tr.yaw[i], self.p.n_traj_points)
         tr.gain_iter[i] = self.iteration
+        if tr.visited[i]:
+            tr.gain[i] = 0.0
+            return
+        g = self._raw_gain(vmap, i)
+        tr.gain[i] = g if g >= self.p.min_gain else 0.0
+
+    def _raw_gain(self, vmap, i: int) -> float:
+        tr = self.tree
+        return self.gain.trajectory(vmap, tr.pos[tr.parent[i]], tr.pos[i], tr.yaw[i], self.p.n_traj_points)
 
     def _reroot(self, new_root: int) -> None:
         """Make ``new_root`` the root; the old root becomes its child (the edge is reversed)."""
@@ -501,7 +526,7 @@ class InspectionPlanner:
         order[0], order[new_root] = new_root, 0
         remap = np.empty(tr.n, dtype=np.int64)
         remap[order] = np.arange(tr.n)
-        for a in (tr.pos, tr.yaw, tr.gain, tr.seg_len, tr.gain_iter, tr.goal_progress):
+        for a in (tr.pos, tr.yaw, tr.gain, tr.seg_len, tr.gain_iter, tr.goal_progress, tr.visited):
             a[: tr.n] = a[order]
         par = tr.parent[order]
         tr.parent[: tr.n] = np.where(par >= 0, remap[np.clip(par, 0, tr.n - 1)], -1)
@@ -585,6 +610,7 @@ class InspectionPlanner:
                 self.done = True
         root = tr.pos[0]
         if np.linalg.norm(p - root) < self.p.goal_reached_m or self.iteration == 1:
+            tr.visited[0] = True
             self._rewire_from_root(vmap, self.p.root_rewire_checks)
             nb = self._next_best(vmap)
             if nb > 0:
