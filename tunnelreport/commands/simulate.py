@@ -46,10 +46,15 @@ def simulate(
     = "front,left,up,right,thermal",
     depth_resolution: Annotated[str, typer.Option(help="Depth camera resolution WxH (64x48 matches the "
                                                   "0.2 m map at 6 m).")] = "64x48",
-    max_speed: Annotated[float, typer.Option(help="Maximum speed (m/s), Table 3: 2.0.", min=0.05)] = 2.0,
-    max_height: Annotated[float, typer.Option(help="Maximum flight height above the floor (m).")] = 100.0,
-    safety_distance: Annotated[float, typer.Option(help="Collision radius / safety distance to obstacles (m); "
-                                                   "Table 3: 1.0, the real test: 1.5.", min=0.3)] = 1.0,
+    max_speed: Annotated[float | None, typer.Option(help="Maximum speed (m/s). Default: the tunnel's [limits] "
+                                                    "(italy-real: 0.5, the real test), else Table 3: 2.0.",
+                                                    min=0.05)] = None,
+    max_height: Annotated[float | None, typer.Option(help="Maximum flight height above the floor (m). Default: "
+                                                     "the tunnel's [limits] (italy-real: 5.0, under the "
+                                                     "catenary), else none.")] = None,
+    safety_distance: Annotated[float | None, typer.Option(help="Collision radius / safety distance to obstacles "
+                                                          "(m). Default: the tunnel's [limits] (italy-real: "
+                                                          "1.5), else Table 3: 1.0.", min=0.3)] = None,
     mpc_rate: Annotated[float, typer.Option(help="MPC rate (Hz), 50-100.", min=10, max=200)] = 50.0,
     drift: Annotated[bool, typer.Option("--drift/--no-drift", help="Odometry drift (T265-like) on/off.")]
     = True,
@@ -84,6 +89,12 @@ def simulate(
     if z_correction not in ("off", "range"):
         raise BadInput(f"--z-correction for simulate must be off or range, got '{z_correction}' (AprilTag "
                        "correction runs offline: replay --z-correction apriltag on a log with /apriltags)")
+    from tunnelreport.geometry.tunnel import load_tunnel_spec
+
+    site = load_tunnel_spec(tunnel).limits
+    max_speed = max_speed if max_speed is not None else (site.max_speed_m_s or 2.0)
+    max_height = max_height if max_height is not None else (site.max_height_m or 100.0)
+    safety_distance = safety_distance if safety_distance is not None else (site.safety_distance_m or 1.0)
     dw, dh = _parse_wxh(depth_resolution)
     cams = tuple(c.strip() for c in cameras.split(",") if c.strip())
     cfg = SimConfig(tunnel=tunnel, planner=planner, mission=mission, d_sensed_m=d_sensed,  # type: ignore[arg-type]

@@ -113,6 +113,18 @@ class MeshSpec:
 
 
 @dataclass(frozen=True)
+class SiteLimitsSpec:
+    """The site's flight limits for missions flown in this tunnel (unset: the planner's Table 3 defaults).
+
+    The paper's real test (section 4): 0.5 m/s, 5 m under a catenary at about 6 m, 1.5 m from obstacles.
+    """
+
+    max_speed_m_s: float | None = None
+    max_height_m: float | None = None
+    safety_distance_m: float | None = None
+
+
+@dataclass(frozen=True)
 class TunnelSpec:
     name: str
     centreline: tuple[SegmentSpec, ...]
@@ -122,6 +134,7 @@ class TunnelSpec:
     catenary: CatenarySpec | None = None
     apriltags: AprilTagSpec | None = None
     mesh: MeshSpec = field(default_factory=MeshSpec)
+    limits: SiteLimitsSpec = field(default_factory=SiteLimitsSpec)
     grade_pct: float = 0.0
     seed: int = 0
     description: str = ""
@@ -147,6 +160,10 @@ class TunnelSpec:
             raise ConfigError(f"{where}: [bench] width_m must be in (0, profile width)")
         if self.mesh.ds_m <= 0 or self.mesh.du_m <= 0:
             raise ConfigError(f"{where}: [mesh] ds_m and du_m must be positive")
+        for k in ("max_speed_m_s", "max_height_m", "safety_distance_m"):
+            v = getattr(self.limits, k)
+            if v is not None and not v > 0:
+                raise ConfigError(f"{where}: [limits] {k} must be positive, got {v}")
         return self
 
 

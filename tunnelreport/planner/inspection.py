@@ -80,6 +80,7 @@ class InspectionParams:
     # geofence along the tunnel (the operator's survey section, as the wall follower's): no node more than
     # this far behind the take-off point (the take-off is near the portal; beyond it is open air)
     fence_behind_takeoff_m: float = 1.0
+    goal_fence_margin_m: float = 1.0  # goal-return: the geofence ends this far beyond the goal
     seed: int = 0
 
 
@@ -577,6 +578,8 @@ class InspectionPlanner:
             self.takeoff = p.copy()
             if self.mission == "goal-return":
                 self.mission_goal = p + self.axis * self.goal_distance_m
+                # the mission's section ends at the goal: gain beyond it would pull the vehicle past it
+                self.extent_m = min(self.extent_m, self.goal_distance_m + self.p.goal_fence_margin_m)
                 self.sampler.behind_m = self.p.mission_behind_m
         if self._p_prev is not None:
             self._s_est += float((p - self._p_prev) @ self.axis) * self._fence_sign
