@@ -76,10 +76,10 @@ def main() -> None:
         simulate(flight, args.seed)
     else:
         flight = args.log
-    from tunnelreport.commands.measure import (
+    from tunnelreport.gsd.flight import (
         PAPER_D_SENSED_M,
-        _camera_pose,
         build_surface,
+        camera_pose,
         choose_image,
         load_flight,
         load_tunnel,
@@ -96,7 +96,7 @@ def main() -> None:
         sources["zcorr"] = dataclasses.replace(fc, est=zposes)
     pin = fc.cameras["right"]
     rows, stats, chosen = [], {}, {}
-    cams_T_true, _ = _camera_pose(fc, "right", fc.stamps["right"], "gt")
+    cams_T_true, _ = camera_pose(fc, "right", fc.stamps["right"], "gt")
     for name in ("1", "2"):
         ends, ref = reference_element(fc, name, tunnel)
         cam, stamp, d_true = choose_image(fc, ends, tunnel)
@@ -119,7 +119,7 @@ def main() -> None:
             surf = build_surface(f, flight, mid, 12.0)
             errs_g, errs_3 = [], []
             for st, uv in band:
-                T, ok = _camera_pose(f, "right", np.array([st]), "est")
+                T, ok = camera_pose(f, "right", np.array([st]), "est")
                 if not ok[0]:
                     continue
                 m = measure_element(uv, pin, T[0], surf, reference_m=ref, camera_name="right", stamp_ns=st)

@@ -24,7 +24,7 @@ def run(*args: str) -> subprocess.CompletedProcess:
 def test_measure_json_on_the_model_matches_geometry(flight):
     """A horizontal segment through the image centre of the right camera, early in the flight (drift ~mm):
     on the tunnel model both methods agree with the geometry of a vertical wall seen square on."""
-    from tunnelreport.commands.measure import load_flight
+    from tunnelreport.gsd.flight import load_flight
 
     fc = load_flight(flight)
     pin = fc.cameras["right"]
@@ -54,7 +54,7 @@ def test_measure_poses_file_and_seconds_stamp(flight, tmp_path):
     """--poses (TUM) replaces the logged odometry: with the ground truth written as TUM, the camera pose is
     the true one, so the far-end 3D point lands on the true wall (y = -3.5 m) and the axis distance matches
     a cast on the model from the true pose."""
-    from tunnelreport.commands.measure import _camera_pose, load_flight, load_tunnel
+    from tunnelreport.gsd.flight import camera_pose, load_flight, load_tunnel
     from tunnelreport.gsd.measure import ModelSurface
 
     fc = load_flight(flight)
@@ -73,7 +73,7 @@ def test_measure_poses_file_and_seconds_stamp(flight, tmp_path):
     row = json.loads(r.stdout)
     assert row["stamp_ns"] == st and row["surface"] == "model"
     np.testing.assert_allclose([e[1] for e in row["ends_map"]], [-3.5, -3.5], atol=2e-3)
-    T, ok = _camera_pose(fc, "right", np.array([st]), "gt")
+    T, ok = camera_pose(fc, "right", np.array([st]), "gt")
     d = ModelSurface(load_tunnel(fc, None)).cast(T[0][:3, 3][None], T[0][:3, 2][None]).t[0]
     assert row["d_sensed_m"] == pytest.approx(d, abs=2e-4)
     assert row["length_3d_m"] >= row["length_gsd_m"] * 0.99  # the end rays are oblique, the axis is not

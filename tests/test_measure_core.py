@@ -160,8 +160,8 @@ def test_bad_input(basler):
 
 
 def test_interp_poses_matches_grid_and_slerp():
-    from tunnelreport.commands.measure import interp_poses
     from tunnelreport.geometry.se3 import yaw_to_quat_xyzw
+    from tunnelreport.gsd.flight import interp_poses
 
     t = np.array([0, 10, 20], np.int64)
     p = np.array([[0.0, 0, 0], [1, 0, 0], [2, 2, 0]])

@@ -276,9 +276,9 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
     gives an empty defect list and ``images_present: false`` (a coverage-only report follows).
     Returned ``_defects`` (not written): the merged :class:`locate.Defect` objects, for the report.
     """
-    from tunnelreport.commands.measure import _camera_pose, load_flight, load_tunnel
     from tunnelreport.defects.locate import image_geometry, merge_detections
     from tunnelreport.errors import LogError
+    from tunnelreport.gsd.flight import camera_pose, load_flight, load_tunnel
     from tunnelreport.replay.reader import decode_image, open_log
 
     opt = options or DetectOptions()
@@ -310,7 +310,7 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
         tol = int(opt.pair_tolerance_s * _NS)
 
         def pose(cam: str, stamp: int) -> np.ndarray | None:
-            T, ok = _camera_pose(fc, cam, np.array([stamp], np.int64))
+            T, ok = camera_pose(fc, cam, np.array([stamp], np.int64))
             return T[0] if ok[0] else None
 
         def run_visual(cam: str, stamp: int, img: np.ndarray, thermal_img: np.ndarray | None) -> None:

@@ -128,7 +128,7 @@ def _scene_from_result(res: Any, log: Path | None) -> Scene:
 
 
 def _add_log_poses(scene: Scene, log: Path) -> None:
-    from tunnelreport.commands.measure import _camera_pose, load_flight
+    from tunnelreport.gsd.flight import camera_pose, load_flight
 
     fc = load_flight(log)
     scene.pose_t, scene.pose_p, scene.pose_q = fc.est
@@ -137,7 +137,7 @@ def _add_log_poses(scene: Scene, log: Path) -> None:
     for cam, st in fc.stamps.items():
         if cam not in fc.T_base_from_optical:
             continue
-        T, ok = _camera_pose(fc, cam, st, "est")
+        T, ok = camera_pose(fc, cam, st, "est")
         scene.captures.extend((cam, int(s_), T[i]) for i, s_ in enumerate(st) if ok[i])
 
 
@@ -169,7 +169,7 @@ def _add_log_images(scene: Scene, log: Path, wanted: set[tuple[str, int]] | None
 def _scene_from_log(log: Path, image_stride: int = 1, rays: tuple[int, int] = (20, 15),
                     d_sensed_m: float | None = None) -> Scene:
     """Decode a flight log: poses, clouds -> voxel map, inspection rays at every image, images."""
-    from tunnelreport.commands.measure import interp_poses, load_flight
+    from tunnelreport.gsd.flight import interp_poses, load_flight
     from tunnelreport.gsd.measure import PinholeCamera
     from tunnelreport.mapping.voxel_map import MapParams, VoxelMap, integrate_cloud, mark_inspected, to_arrays
     from tunnelreport.replay import contract as C
@@ -191,7 +191,7 @@ def _scene_from_log(log: Path, image_stride: int = 1, rays: tuple[int, int] = (2
                   cameras={n: (np.asarray(c.K, float), c.width_px, c.height_px) for n, c in fc.cameras.items()})
 
     def pose(stamp: int, T_bo: np.ndarray) -> np.ndarray | None:
-        from tunnelreport.commands.measure import _T_batch
+        from tunnelreport.gsd.flight import T_batch
 
         if not len(t):
             return None
@@ -199,7 +199,7 @@ def _scene_from_log(log: Path, image_stride: int = 1, rays: tuple[int, int] = (2
         # period in simulated logs) takes the nearest pose
         st = int(np.clip(stamp, t[0], t[-1])) if min(abs(stamp - t[0]), abs(stamp - t[-1])) <= _EDGE_NS else stamp
         P, Q, ok = interp_poses(np.array([st]), t, p, q)
-        return (_T_batch(P, Q)[0] @ T_bo) if ok[0] else None
+        return (T_batch(P, Q)[0] @ T_bo) if ok[0] else None
 
     T_bd = fc.T_base_from_optical["depth"]
     sensed_total = 0
