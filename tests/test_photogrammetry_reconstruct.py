@@ -14,6 +14,7 @@ from tunnelreport.photogrammetry.colmap import FeatureOptions, MapperOptions, Ma
 from tunnelreport.photogrammetry.frames import FrameOptions
 from tunnelreport.photogrammetry.pipeline import ReconstructOptions, read_ply, read_tum, reconstruct
 from tunnelreport.photogrammetry.synthetic import Mark, SyntheticFlight, write_flight
+from tunnelreport.rig import Mount
 
 FLIGHT = SyntheticFlight(duration_s=3.5, trigger_hz=2.0, scale=0.2, marks=(Mark(4.0, 13.0, 0.06),))
 OPTS = ReconstructOptions(frames=FrameOptions(min_spacing_m=0.0),
@@ -31,7 +32,9 @@ def synthetic_log(tmp_path_factory, name: str = "flight", **kw) -> Path:
 
 @pytest.fixture(scope="module")
 def log(tmp_path_factory) -> Path:
-    return synthetic_log(tmp_path_factory)
+    # a depth camera looking at the imaged (left) wall: the short flight never flies past what a forward one maps
+    return synthetic_log(tmp_path_factory, "flight_depth", depth_hz=4.0,
+                         depth_mount=Mount((0.0, 0.1, 0.0), (0.0, 0.0, 90.0)))
 
 
 @pytest.fixture(scope="module")
@@ -147,3 +150,23 @@ def test_mosaic_cli_on_a_reconstruction(poses_run, tmp_path):
     assert r.exit_code == 0, r.output
     geo = json.loads(tmp_path.joinpath("georeference.json").read_text())
     assert geo["gsd_mm"] == 20.0 and geo["layers"]["visual"]["tiles"]
+
+
+def test_depth_scale_makes_a_mis_scaled_model_metric(poses_run):
+    """A model 5 % too large (what an odometry-scaled fit can hand over): the depth camera's ranges from the
+    logged (drifting) poses give back the factor, whatever the odometry's own scale error (3 % here)."""
+    import numpy as np
+
+    pc = pytest.importorskip("pycolmap")
+    from tunnelreport.photogrammetry.frames import FrameSet
+    from tunnelreport.photogrammetry.pipeline import depth_scale
+
+    out, _ = poses_run
+    rec = pc.Reconstruction(str(out / "sparse"))
+    fs = FrameSet.load(out / "frames.json")
+    c = np.array([5.0, 1.0, 2.0])
+    rec.transform(pc.Sim3d(1.05, pc.Rotation3d(np.eye(3)), (-0.05 * c).reshape(3, 1)))
+    s, info = depth_scale(rec, fs)
+    assert s is not None, info
+    assert s == pytest.approx(1 / 1.05, rel=0.005)
+    assert info["inliers"] >= 100

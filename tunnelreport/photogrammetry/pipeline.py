@@ -57,6 +57,8 @@ class AlignOptions:
     with_scale: bool = False
     # 5 %: well above a T265-class odometry scale error (sim/sensors.py: sigma 0.4 %; real T265 ~1-2 %)
     max_scale_error: float = 0.05
+    # when the rig cannot fix the scale: take it from the depth camera (pipeline.depth_scale), not the odometry
+    depth_scale: bool = True
 
 
 @dataclass(frozen=True)
@@ -226,9 +228,95 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
         keys, T_src, sim = fit_alignment(rec, fs, a, False)
     rec.transform(pc.Sim3d(sim.scale, pc.Rotation3d(np.ascontiguousarray(sim.R)), sim.t.reshape(3, 1)))
     corrected = sim.apply_pose(T_src)
+    if info["scale_source"] == "odometry" and a.depth_scale:
+        # the odometry's scale error and the weighted fit's short early baseline both leak into the model's
+        # scale: take it from the depth camera instead, about the drift-weighted centroid, then re-fit rigidly
+        s_depth, dinfo = depth_scale(rec, fs)
+        info["depth_scale"] = dinfo
+        if s_depth is not None:
+            w = A.drift_weights(corrected, a.sigma0_m, a.rw_m_per_sqrt_m)
+            c = (w / w.sum()) @ corrected[:, :3, 3]
+            S = A.Sim3(s_depth, np.eye(3), (1.0 - s_depth) * c)
+            rec.transform(pc.Sim3d(S.scale, pc.Rotation3d(np.eye(3)), S.t.reshape(3, 1)))
+            keys, T_src2, rigid = fit_alignment(rec, fs, a, False)
+            rec.transform(pc.Sim3d(1.0, pc.Rotation3d(np.ascontiguousarray(rigid.R)), rigid.t.reshape(3, 1)))
+            corrected = rigid.apply_pose(T_src2)
+            sim = A.Sim3(rigid.scale * S.scale * sim.scale, rigid.R @ sim.R,
+                         rigid.R @ (S.scale * sim.t + S.t) + rigid.t)
+            info["scale_source"] = "depth"
+            dinfo["ratio"] = round(s_depth, 6)
     info.update({"applied_scale": round(sim.scale, 6), "rotation_deg": round(sim.rotation_deg, 4),
                  "translation_m": [round(float(v), 4) for v in sim.t]})
     return rec, {k: corrected[i] for i, k in enumerate(keys)}, sim, info
+
+
+def depth_scale(rec: Any, fs: FrameSet, per_image: int = 40, min_rays: int = 50, seed: int = 0
+                ) -> tuple[float | None, dict[str, Any]]:
+    """Metric scale of an aligned model from the depth camera, independent of the odometry's scale.
+
+    For a sample of each registered image's observations, the pixel's ray is cast from the *logged* camera
+    pose into the surface mapped from the logged depth clouds (``gsd.flight.build_surface``: voxel ray cast,
+    then a plane fit of the raw depth points), and that metric range is compared with the model's own
+    range to the point along its ray. The logged pose and the depth map drift together, so the pair is
+    locally consistent however far the odometry has drifted; only its range is used. Returns (the median
+    ratio metric / model, or None with the reason), info with the ray count and the ratio's spread.
+    """
+    from tunnelreport.errors import LogError
+    from tunnelreport.gsd.flight import build_surface, load_flight
+
+    try:
+        fc = load_flight(Path(fs.log))
+    except (OSError, LogError) as e:
+        return None, {"reason": f"log not readable: {e}"}
+    if not fc.has_depth:
+        return None, {"reason": "no depth topic"}
+    t = fc.est[0]
+    if len(t) < 2:
+        return None, {"reason": "no odometry"}
+    mid = int((int(t[0]) + int(t[-1])) // 2)
+    try:
+        surf = build_surface(fc, Path(fs.log), mid, (int(t[-1]) - int(t[0])) / 2e9 + 1.0)
+    except LogError as e:
+        return None, {"reason": str(e)}
+    by_name = {f.images[c]: (f, c) for f in fs.frames for c in f.images}
+    rng = np.random.default_rng(seed)
+    pts = rec.points3D
+    O, D, L = [], [], []
+    for iid in rec.reg_image_ids():
+        im = rec.image(iid)
+        if im.name not in by_name:
+            continue
+        frame, cam = by_name[im.name]
+        obs = im.get_observation_points2D()
+        if not obs:
+            continue
+        pick = rng.choice(len(obs), size=min(per_image, len(obs)), replace=False)
+        xy = np.array([obs[k].xy for k in pick], float)
+        X = np.array([pts[obs[k].point3D_id].xyz for k in pick], float)
+        T_cw = matrix(im.cam_from_world())
+        C = -T_cw[:3, :3].T @ T_cw[:3, 3]
+        rays_cam = np.asarray(im.camera.cam_from_img(xy), float)
+        rays_cam = np.column_stack([rays_cam, np.ones(len(rays_cam))])
+        T_log = fs.T_world_from_camera(frame, cam)
+        d = rays_cam @ T_log[:3, :3].T
+        O.append(np.broadcast_to(T_log[:3, 3], d.shape))
+        D.append(d / np.linalg.norm(d, axis=1, keepdims=True))
+        L.append(np.linalg.norm(X - C, axis=1))
+    if not O:
+        return None, {"reason": "no observations"}
+    hits = surf.cast(np.vstack(O), np.vstack(D))
+    model = np.concatenate(L)
+    ok = np.isfinite(hits.t) & (model > 1e-6)
+    r = hits.t[ok] / model[ok]
+    if len(r) >= min_rays:  # robust: drop rays that hit another surface than the point (MAD, 3 sigma)
+        med = float(np.median(r))
+        mad = 1.4826 * float(np.median(np.abs(r - med)))
+        r = r[np.abs(r - med) <= 3.0 * max(mad, 1e-4)]
+    info = {"rays": int(ok.sum()), "inliers": int(len(r))}
+    if len(r) < min_rays:
+        return None, {**info, "reason": f"only {len(r)} depth rays agree (need {min_rays})"}
+    info["ratio_iqr"] = [round(float(np.percentile(r, 25)), 5), round(float(np.percentile(r, 75)), 5)]
+    return float(np.median(r)), info
 
 
 # ----------------------------------------------------------------------------------------------

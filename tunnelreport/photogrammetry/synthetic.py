@@ -161,8 +161,13 @@ class SyntheticFlight:
 
 def write_flight(path: str | Path, flight: SyntheticFlight, cameras: tuple[CameraSpec, ...] | None = None,
                  spec: TunnelSpec | None = None, corrupt: frozenset[tuple[int, str]] = frozenset(),
-                 no_camera_info: frozenset[str] = frozenset(), odometry_from_s: float = 0.0) -> dict:
+                 no_camera_info: frozenset[str] = frozenset(), odometry_from_s: float = 0.0,
+                 depth_hz: float = 0.0, depth_mount: Mount | None = None) -> dict:
     """Render ``flight`` and write it as an MCAP flight log. Returns {"tunnel": Tunnel, "T_true": ...}.
+
+    depth_hz : > 0 also writes ``/depth/points`` at this rate: the paper rig's depth camera (FOV, range) cast
+        on the tunnel from the true pose, a 32 x 24 grid, exact ranges; mounted at ``depth_mount`` (default:
+        the rig's, looking ahead), written to /tf_static as ``depth_optical_frame``.
 
     corrupt : (trigger index, camera) pairs whose image bytes are replaced by garbage.
     no_camera_info : cameras written without camera_info.
@@ -190,6 +195,13 @@ def write_flight(path: str | Path, flight: SyntheticFlight, cameras: tuple[Camer
         tfs.append(M.Transform(0, "base_link", f"{c.name}_link", np.array(c.mount.xyz_m),
                                matrix_to_quat_xyzw(c.mount.R_base_from_link())))
         tfs.append(M.Transform(0, f"{c.name}_link", f"{c.name}_optical_frame", np.zeros(3), q_opt))
+    if depth_hz > 0:
+        from tunnelreport.rig import load_rig
+
+        dm = depth_mount or load_rig().depth.mount
+        tfs.append(M.Transform(0, "base_link", "depth_link", np.array(dm.xyz_m),
+                               matrix_to_quat_xyzw(dm.R_base_from_link())))
+        tfs.append(M.Transform(0, "depth_link", "depth_optical_frame", np.zeros(3), q_opt))
     with FlightLogWriter(Path(path), {"source": "synthetic"}) as w:
         w.add_attachment("tunnel_spec.json", json.dumps(to_dict(spec)).encode(), "application/json")
         w.write(M.TFMessage(tuple(tfs), static=True, topic="/tf_static"), log_time_ns=0)
@@ -204,6 +216,8 @@ def write_flight(path: str | Path, flight: SyntheticFlight, cameras: tuple[Camer
                                    matrix_to_quat_xyzw(T_est_dense[keep, :3, :3]), zeros, zeros, "odom", "base_link")
             w.write_odometry_batch("/ground_truth/odometry", st, T_true_dense[keep, :3, 3],
                                    matrix_to_quat_xyzw(T_true_dense[keep, :3, :3]), zeros, zeros, "map", "base_link")
+        if depth_hz > 0:
+            _write_depth(w, flight, tunnel, depth_hz, base_ns, dm)
         for k, t in enumerate(t_trig):
             stamp = base_ns + int(round(t * ns))
             for c in cams:
@@ -220,3 +234,25 @@ def write_flight(path: str | Path, flight: SyntheticFlight, cameras: tuple[Camer
                                          frame_id=f"{c.name}_optical_frame",
                                          topic=f"/cameras/{c.name}/camera_info"), log_time_ns=stamp)
     return {"tunnel": tunnel, "T_true": T_trig, "t_trig": t_trig}
+
+
+def _write_depth(w, flight: SyntheticFlight, tunnel: Tunnel, rate_hz: float, base_ns: int, mount: Mount) -> None:
+    from tunnelreport import messages as M
+    from tunnelreport.rig import load_rig
+
+    dep = load_rig().depth
+    nx, ny = 32, 24
+    fx = (nx / 2) / math.tan(math.radians(dep.hfov_deg) / 2)
+    fy = (ny / 2) / math.tan(math.radians(dep.vfov_deg) / 2)
+    u, v = np.meshgrid(np.arange(nx) + 0.5 - nx / 2, np.arange(ny) + 0.5 - ny / 2)
+    rays = np.column_stack([u.ravel() / fx, v.ravel() / fy, np.ones(u.size)])
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    T_bo = mount.T_base_from_optical()
+    t_d = np.arange(0.0, flight.duration_s + 1e-9, 1.0 / rate_hz)
+    for t, T in zip(t_d, flight.true_pose(t_d, tunnel), strict=True):
+        T_wo = T @ T_bo
+        hits = tunnel.cast(np.broadcast_to(T_wo[:3, 3], rays.shape), rays @ T_wo[:3, :3].T)
+        ok = hits.hit & (hits.t <= dep.max_range_m)
+        pts = (rays[ok] * hits.t[ok, None]).astype(np.float32)
+        stamp = base_ns + int(round(t * 1e9))
+        w.write(M.PointCloud(stamp, pts), log_time_ns=stamp)
