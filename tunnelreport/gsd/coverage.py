@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tunnelreport.arrays import unique_sorted
 from tunnelreport.geometry.tunnel import Region, Tunnel
 from tunnelreport.gsd.equation import gsd_mm
 from tunnelreport.rig import CameraSpec
@@ -126,7 +127,7 @@ def observe(cov: SurfaceCoverage, tunnel: Tunnel, cameras: tuple[CameraSpec, ...
             i_s, i_u, t, cosi, c_k = i_s[inside], i_u[inside], t[inside], cosi[inside], cap[sl][ok][inside]
             flat = i_s * n_u + i_u
             # views: distinct (cell, capture) pairs
-            pair = np.unique(flat.astype(np.int64) * (K + 1) + c_k)
+            pair = unique_sorted(flat.astype(np.int64) * (K + 1) + c_k)
             np.add.at(cov.n_views.reshape(-1), pair // (K + 1), 1)
             # minimum distance per cell in this batch, then merge
             order = np.lexsort((t, flat))

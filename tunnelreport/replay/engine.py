@@ -45,6 +45,7 @@ from typing import Any, Literal
 import numpy as np
 
 from tunnelreport import messages as M
+from tunnelreport.arrays import union_sorted, unique_sorted
 from tunnelreport.errors import BadInput, LogError
 from tunnelreport.replay import contract as C
 
@@ -342,9 +343,9 @@ class _VoxelCoverage:
         img = np.concatenate([b[5] for b in self._buf])  # rows for the best-image columns
         view = np.concatenate([b[6] for b in self._buf])  # rows for the best-view columns (one per voxel)
         self._buf, self._n = [], 0
-        new = np.setdiff1d(np.unique(k), self.keys, assume_unique=True)
+        new = np.setdiff1d(unique_sorted(k), self.keys, assume_unique=True)
         if len(new):
-            allk = np.union1d(self.keys, new)
+            allk = union_sorted(self.keys, new)
             idx_old = np.searchsorted(allk, self.keys)
             n = len(allk)
 
