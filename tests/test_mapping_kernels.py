@@ -241,3 +241,36 @@ def test_bundle_points_tf_matches_reference(seed, n):
     p_w = np.stack([R[a, 0] * p_s[:, 0] + R[a, 1] * p_s[:, 1] + R[a, 2] * p_s[:, 2] + t[a] for a in range(3)], -1)
     re_, rh, rc = ref.bundle_ref(p_w, t, 3.0, 5.0)
     assert np.array_equal(e, re_) and np.array_equal(h, rh) and np.array_equal(c, rc)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(-7.0, 7.0))
+def test_yaw_rays_match_reference(seed, yaw):
+    rng = np.random.default_rng(seed)
+    ob, db = rng.normal(0, 0.3, (50, 3)), rng.normal(0, 1, (50, 3))
+    p = rng.normal(0, 20, 3)
+    O, D = np.empty_like(ob), np.empty_like(db)
+    K.yaw_rays(ob, db, p[0], p[1], p[2], yaw, O, D)
+    Or, Dr = ref.yaw_rays(ob, db, p, yaw)
+    assert np.allclose(O, Or, atol=1e-12) and np.allclose(D, Dr, atol=1e-12)
+
+
+def test_yawed_gain_equals_mark_inspected_count(seed=3):
+    from tunnelreport.mapping.voxel_map import YawedGain
+
+    rng = np.random.default_rng(seed)
+    vm = M.VoxelMap(M.MapParams(voxel_size_m=0.2))
+    # a wall at x = 2 m seen from the origin
+    yz = rng.uniform(-2, 2, (4000, 2))
+    M.integrate_cloud(vm, np.column_stack([np.full(4000, 2.0), yz]), np.zeros(3), 6.0)
+    ob = np.zeros((300, 3))
+    db = rng.normal(0, 1, (300, 3))
+    db[:, 0] = np.abs(db[:, 0]) + 1.0
+    cam = np.repeat(np.arange(3), 100)
+    g = YawedGain(ob, db, cam, 2.7, 2.5)
+    for yaw in (0.0, 0.3, -0.4, 3.0):
+        c, s = math.cos(yaw), math.sin(yaw)
+        R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+        want = M.mark_inspected(vm, ob @ R.T, db @ R.T, 2.7, 2.5, cam, count_only=True)
+        assert g(vm, np.zeros(3), yaw) == want
+    assert g(vm, np.zeros(3), 0.0) > 50  # the wall is there

@@ -1293,3 +1293,23 @@ def gather_surface(hkeys, hvals, blk, flags, lo, hi):
                             cls[m] = (f & CLASS_MASK) >> CLASS_SHIFT
                             m += 1
     return ijk[:m].copy(), nrm[:m].copy(), cls[:m].copy()
+
+
+@njit(cache=True)
+def yaw_rays(origins_base, dirs_base, px, py, pz, yaw, O, D):
+    """Rays of a rig in the map for base_link at (px, py, pz) with ``yaw`` and level attitude: O = Rz o + p,
+    D = Rz d, written into O and D ((R, 3) each; the planner's gain calls this thousands of times per
+    second, and the numpy version costs more than the ray walk it feeds)."""
+    c = math.cos(yaw)
+    s = math.sin(yaw)
+    for r in range(dirs_base.shape[0]):
+        ox = origins_base[r, 0]
+        oy = origins_base[r, 1]
+        O[r, 0] = c * ox - s * oy + px
+        O[r, 1] = s * ox + c * oy + py
+        O[r, 2] = origins_base[r, 2] + pz
+        dx = dirs_base[r, 0]
+        dy = dirs_base[r, 1]
+        D[r, 0] = c * dx - s * dy
+        D[r, 1] = s * dx + c * dy
+        D[r, 2] = dirs_base[r, 2]

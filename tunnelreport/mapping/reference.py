@@ -277,3 +277,11 @@ class ReferenceMap:
             "n_views": np.array([v.nviews for v in vv], dtype=np.uint8),
             "surface_class": np.array([self.surface_class(k) for k in keys], dtype=np.uint8),
         }
+
+
+def yaw_rays(origins_base: np.ndarray, dirs_base: np.ndarray, p: np.ndarray, yaw: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Twin of ``kernels.yaw_rays``: a yaw rotation matrix applied to the base-frame rays, then p added."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return origins_base @ R.T + p, dirs_base @ R.T

@@ -454,6 +454,36 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
                                 vmap.inv_voxel, sk, su))
 
 
+class YawedGain:
+    """``mark_inspected(..., count_only=True)`` for one rig's rays at many (position, yaw) viewpoints: the
+    planner's hot path. Inputs are validated once here; each call rotates the rays in a kernel into
+    preallocated buffers and runs the ray walk (no per-call checks or allocations)."""
+
+    def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray,
+                 max_dist: float, d_sensed: float):
+        O, D = _rays(origins_base, dirs_base, "YawedGain")
+        self.origins_base = np.ascontiguousarray(np.broadcast_to(O, D.shape), dtype=np.float64)
+        self.dirs_base = D
+        c = np.asarray(camera_idx, dtype=np.int64).reshape(-1)
+        if c.shape[0] not in (1, D.shape[0]) or np.any(c < 0) or np.any(c > 254):
+            raise BadInput("YawedGain: camera_idx must be one int or one per ray, each in [0, 254]")
+        self.camera_idx = np.ascontiguousarray(c)
+        self.max_dist = _positive(max_dist, "YawedGain: max_dist")
+        self.d_sensed = _positive(d_sensed, "YawedGain: d_sensed")
+        self._O = np.empty_like(self.origins_base)
+        self._D = np.empty_like(D)
+
+    def __call__(self, vmap: VoxelMap, p: np.ndarray, yaw: float) -> int:
+        """Voxels the rays would newly sense from base_link at ``p`` (3,) with ``yaw`` (rad), level."""
+        K.yaw_rays(self.origins_base, self.dirs_base, float(p[0]), float(p[1]), float(p[2]), float(yaw),
+                   self._O, self._D)
+        vmap.refresh_classes()
+        sk, su = vmap._scratch(self._D.shape[0])
+        return int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam,
+                                    vmap.nviews, self._O, self._D, self.camera_idx, self.max_dist, self.d_sensed,
+                                    True, vmap.voxel_size_m, vmap.inv_voxel, sk, su))
+
+
 # --- walls ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class WallParams:

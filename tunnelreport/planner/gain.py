@@ -90,15 +90,19 @@ class InspectionGain:
         self.d_sensed = d_sensed
         self.p_sensed = p_sensed
         self.evaluations = 0
+        self._fast: dict[float, object] = {}  # voxel size -> mapping.YawedGain
 
     def viewpoint(self, vmap, p: np.ndarray, yaw: float) -> float:
-        from tunnelreport.mapping.voxel_map import mark_inspected
+        """Eq. 5-6 at base_link ``p`` with ``yaw`` (level): rays to d_sensed + one voxel, count only."""
+        from tunnelreport.mapping.voxel_map import YawedGain
 
-        o, d = self.bundle.world(p, yaw)
+        fast = self._fast.get(vmap.voxel_size_m)
+        if fast is None:
+            fast = self._fast[vmap.voxel_size_m] = YawedGain(
+                self.bundle.origins_base, self.bundle.dirs_base, self.bundle.camera_idx,
+                self.d_sensed + vmap.voxel_size_m, self.d_sensed)
         self.evaluations += 1
-        n = mark_inspected(vmap, o, d, self.d_sensed + vmap.voxel_size_m, self.d_sensed, self.bundle.camera_idx,
-                           count_only=True)
-        return self.p_sensed * float(n)
+        return self.p_sensed * float(fast(vmap, p, yaw))
 
     def trajectory(self, vmap, a: np.ndarray, b: np.ndarray, yaw: float, n_points: int = 2) -> float:
         """Sum of viewpoint gains at ``n_points`` equally spaced points after ``a`` up to ``b`` (Eq. 4)."""
