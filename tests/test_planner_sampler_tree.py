@@ -250,3 +250,18 @@ def test_visited_nodes_and_crumbs_carry_no_gain():
     assert tr.gain[1:4].tolist() == [0.0, 0.0, 8.0]  # visited; below min_gain; at the threshold
     pl._reroot(3)  # visited survives the re-indexing
     assert tr.visited[[i for i in range(tr.n) if tuple(tr.pos[i]) == (2.0, 0.0, 2.0)][0]]
+
+
+def test_planner_preset_loads_and_names_a_bad_key(tmp_path):
+    from tunnelreport.errors import ConfigError
+    from tunnelreport.planner.inspection import load_inspection_params
+
+    assert load_inspection_params("ours") == InspectionParams()  # the preset is the documented default
+    bad = tmp_path / "p.toml"
+    bad.write_text("[inspection]\nP_thr = 300.0\nsamples_per_plan = 8\nmax_sampel_dist_m = 3.0\n")
+    with pytest.raises(ConfigError, match="max_sampel_dist_m"):
+        load_inspection_params(str(bad))
+    good = tmp_path / "g.toml"
+    good.write_text("[inspection]\nP_thr = 300.0\nsamples_per_plan = 8\n")
+    p = load_inspection_params(str(good))
+    assert p.P_thr == 300.0 and p.samples_per_plan == 8 and p.n_bins == 50

@@ -60,6 +60,9 @@ def simulate(
     = True,
     z_correction: Annotated[str, typer.Option(help="Online z correction: off, or range (downward rangefinder over "
                                               "flat floor; map -> odom on /tf).")] = "range",
+    planner_config: Annotated[str, typer.Option(help="Tree planner parameters: a planner preset name (ours) or a "
+                                                "TOML file with an [inspection] table (see presets/planner/ours.toml)."
+                                                )] = "ours",
     initial_turn: Annotated[bool, typer.Option("--initial-turn", help="Tree planners: turn 360 deg after take-off "
                                                "so the depth camera maps both walls early.")] = False,
     goal_distance: Annotated[float, typer.Option(help="goal-return missions: the goal's distance ahead (m).")]
@@ -95,6 +98,9 @@ def simulate(
     max_speed = max_speed if max_speed is not None else (site.max_speed_m_s or 2.0)
     max_height = max_height if max_height is not None else (site.max_height_m or 100.0)
     safety_distance = safety_distance if safety_distance is not None else (site.safety_distance_m or 1.0)
+    from tunnelreport.planner.inspection import load_inspection_params
+
+    load_inspection_params(planner_config)  # a bad file or key fails here, before the flight
     dw, dh = _parse_wxh(depth_resolution)
     cams = tuple(c.strip() for c in cameras.split(",") if c.strip())
     cfg = SimConfig(tunnel=tunnel, planner=planner, mission=mission, d_sensed_m=d_sensed,  # type: ignore[arg-type]
@@ -104,7 +110,7 @@ def simulate(
                     limits=Limits(v_max_m_s=max_speed, max_height_m=max_height, collision_radius_m=safety_distance,
                                   safety_distance_m=safety_distance),
                     drift=dataclasses.replace(OdometryDrift(), enabled=drift), initial_turn=initial_turn,
-                    goal_distance_m=goal_distance, z_correction=z_correction)
+                    goal_distance_m=goal_distance, z_correction=z_correction, planner_preset=planner_config)
     from tunnelreport.sim.run import simulate_to_log
 
     with progress() as bar:

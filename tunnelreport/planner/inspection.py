@@ -84,6 +84,15 @@ class InspectionParams:
     seed: int = 0
 
 
+def load_inspection_params(preset: str = "ours") -> InspectionParams:
+    """InspectionParams from a planner preset name (``presets/planner/<name>.toml``, table ``[inspection]``)
+    or a TOML path; unknown keys are an error naming them."""
+    from tunnelreport.config import load_dataclass, read_toml
+
+    data, where = read_toml(preset, "planner")
+    return load_dataclass(InspectionParams, data.get("inspection", data), where)
+
+
 class Sampler(Protocol):
     def sample(self, rng: np.random.Generator) -> tuple[np.ndarray, int]: ...
 
@@ -643,12 +652,12 @@ class InspectionPlanner:
 @register("ours")
 def _make(d_sensed: float = 2.5, limits: Limits | None = None, rig=None, axis_yaw: float = 0.0,
           mission: str = "explore", goal_distance_m: float = 25.0, seed: int = 0, initial_turn: bool = False,
-          **kw) -> InspectionPlanner:
+          planner_preset: str = "ours", **kw) -> InspectionPlanner:
     import dataclasses
 
     from tunnelreport.rig import load_rig
 
-    params = dataclasses.replace(InspectionParams(), d_sensed=d_sensed, seed=seed)
+    params = dataclasses.replace(load_inspection_params(planner_preset), d_sensed=d_sensed, seed=seed)
     return InspectionPlanner(rig or load_rig(), params, limits, axis_yaw, mission=mission,
                              goal_distance_m=goal_distance_m, initial_turn=initial_turn,
                              extent_m=kw.get("extent_m", math.inf))

@@ -42,6 +42,7 @@ class SimConfig:
     start_height_m: float = 1.0
     goal_distance_m: float = 25.0
     z_correction: str = "range"  # off | range (localization/): without it VIO z drift reaches metres in 1750 s
+    planner_preset: str = "ours"  # tree planner parameters: presets/planner/<name>.toml or a TOML path
     initial_turn: bool = False  # a 360 deg turn after take-off so both walls are mapped early (paper's future work)
     body_radius_m: float = 0.45  # DJI Matrice 100: about 90 cm across
     limits: Limits = field(default_factory=Limits)
@@ -97,7 +98,7 @@ def build_world(cfg: SimConfig, rig_name: str = "paper") -> World:
     extent = max(5.0, tunnel.length - cfg.start_s - 8.0)
     planner = make_planner(cfg.planner, d_sensed=cfg.d_sensed_m, limits=lim, extent_m=extent, axis_yaw=axis_yaw,
                            rig=rig, mission=cfg.mission, goal_distance_m=cfg.goal_distance_m, seed=cfg.seed,
-                           tunnel=tunnel, initial_turn=cfg.initial_turn)
+                           tunnel=tunnel, initial_turn=cfg.initial_turn, planner_preset=cfg.planner_preset)
     from tunnelreport.mapping.voxel_map import MapParams, VoxelMap
     from tunnelreport.planner.gain import InspectionGain, coverage_rays, make_bundle
 
