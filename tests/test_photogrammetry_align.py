@@ -114,3 +114,28 @@ def test_select_pairs_sequential_and_spatial():
     assert (0, 1) in s and (0, 2) in s and (0, 3) not in s  # sequential, overlap 2
     assert (0, 6) in s  # the other camera of the same frame (same centre and direction)
     assert all(i < j for i, j in s)
+
+
+def test_surface_registration_recovers_a_similarity_on_a_tunnel():
+    """Points on the lining of a curved tunnel, moved by a known small similarity: the ICP onto the design
+    surface brings them back (to the surface: sub-mm; the scale and rotation: the known ones)."""
+    import math
+
+    from tunnelreport.geometry.tunnel import SegmentSpec, Tunnel, TunnelSpec
+    from tunnelreport.photogrammetry.align import Sim3, register_to_surface
+
+    spec = TunnelSpec(name="t", centreline=(SegmentSpec("straight", 10.0), SegmentSpec("arc", 20.0, radius_m=30.0)))
+    tun = Tunnel(spec)
+    rng = np.random.default_rng(2)
+    s = rng.uniform(1.0, 29.0, 6000)
+    u = rng.uniform(0.0, tun.profile.perimeter, 6000)
+    P = tun.surface_point(s, u)
+    a = math.radians(0.6)
+    R = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    known = Sim3(1.02, R, np.array([0.05, -0.08, 0.04]))
+    S, info = register_to_surface(known.apply(P), tun.closest_points, iterations=40)
+    back = S.apply(known.apply(P))
+    # the mesh is piecewise linear (chords of ~1 mm sagitta here), so "on the surface" means a few mm
+    assert np.median(tun.clearance(back)) < 3e-3
+    assert S.scale * known.scale == pytest.approx(1.0, abs=3e-3)
+    assert info["median_residual_before_m"] > 0.03 > 10 * info["median_residual_after_m"]

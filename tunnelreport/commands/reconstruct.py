@@ -37,6 +37,14 @@ def reconstruct(
                                         "incremental.")] = "global",
     pose_source: Annotated[str, typer.Option(help="poses mode: odometry or ground_truth (simulated flights).")]
     = "odometry",
+    register: Annotated[str, typer.Option(help="sfm: what anchors the model after the trajectory alignment: "
+                                          "odometry (the logged trajectory only) or tunnel (also a similarity "
+                                          "ICP of the points onto the tunnel's design surface).")] = "odometry",
+    tunnel: Annotated[str | None, typer.Option(help="--register tunnel: tunnel preset or TOML (default: the "
+                                               "log's tunnel_spec.json).")] = None,
+    depth_scale: Annotated[bool, typer.Option("--depth-scale/--no-depth-scale", help="sfm, when the rig cannot fix "
+                                              "the scale: take it from the depth camera's ranges instead of the "
+                                              "odometry.")] = False,
     threads: Annotated[int, typer.Option(help="pycolmap threads.", min=1)] = 2,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
@@ -47,13 +55,19 @@ def reconstruct(
     from tunnelreport.errors import BadInput
     from tunnelreport.photogrammetry.colmap import FeatureOptions, MapperOptions, MatchOptions
     from tunnelreport.photogrammetry.frames import FrameOptions
-    from tunnelreport.photogrammetry.pipeline import ReconstructOptions
+    from tunnelreport.photogrammetry.pipeline import AlignOptions, ReconstructOptions
     from tunnelreport.photogrammetry.pipeline import reconstruct as run
 
     if mode not in ("poses", "sfm"):
         raise BadInput(f"--mode must be poses or sfm, got '{mode}'")
     if pose_source not in ("odometry", "ground_truth"):
         raise BadInput(f"--pose-source must be odometry or ground_truth, got '{pose_source}'")
+    if register not in ("odometry", "tunnel"):
+        raise BadInput(f"--register must be odometry or tunnel, got '{register}'")
+    if tunnel is not None:
+        from tunnelreport.geometry.tunnel import load_tunnel_spec
+
+        load_tunnel_spec(tunnel)  # a bad preset or file fails before any work
     cams = tuple(c.strip() for c in cameras.split(",") if c.strip()) or None
     opts = ReconstructOptions(
         mode=mode,  # type: ignore[arg-type]
@@ -65,6 +79,8 @@ def reconstruct(
                                      rig_verification=rig_verification, num_threads=threads),
         mapper=dataclasses.replace(MapperOptions(), mapper=mapper, num_threads=threads),
         pose_source=pose_source,  # type: ignore[arg-type]
+        alignment=dataclasses.replace(AlignOptions(), register=register, tunnel=tunnel,
+                                      depth_scale=depth_scale),  # type: ignore[arg-type]
     )
     stages = ("frames", "features", "matching", mode, "outputs")
     with progress() as bar:

@@ -626,6 +626,13 @@ class Tunnel:
         q = o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
         return self._scene.compute_distance(q).numpy().astype(np.float64)
 
+    def closest_points(self, points: np.ndarray) -> np.ndarray:
+        """The closest surface point (N, 3) of each of ``points`` (N, 3) (lining, catenary, tags)."""
+        import open3d as o3d
+
+        q = o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
+        return self._scene.compute_closest_points(q)["points"].numpy().astype(np.float64)
+
     def inside(self, points: np.ndarray) -> np.ndarray:
         """True where points lie inside the lining's cross-section (and between the portals)."""
         s, y, z = self.local_coordinates(points)

@@ -10,6 +10,7 @@ attitude (gravity keeps the logged roll and pitch good even when odometry drifts
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -199,3 +200,37 @@ def select_pairs(frame_index: np.ndarray, camera: np.ndarray, T_world_from_cam: 
     if not pairs:
         return np.zeros((0, 2), dtype=np.int64)
     return np.array(sorted(pairs), dtype=np.int64)
+
+
+def register_to_surface(points: np.ndarray, closest: Callable[[np.ndarray], np.ndarray], iterations: int = 30,
+                        trim: float = 3.0, min_residual_m: float = 0.02, max_points: int = 8000,
+                        seed: int = 0) -> tuple[Sim3, dict[str, float]]:
+    """Similarity ICP of a point cloud onto a reference surface (the tunnel's design model).
+
+    ``closest(P)`` returns the closest surface point of each row of P (N, 3). Each iteration matches every
+    (sub-sampled) point to its closest surface point, keeps the matches within ``trim`` x the median
+    residual (at least ``min_residual_m``), and composes the weighted Umeyama similarity. Along a straight
+    tunnel the axis direction is unobservable (closest points pull across it, never along it), so the
+    along-axis position stays where the trajectory alignment put it. Returns (transform, figures).
+    """
+    P0 = np.asarray(points, float).reshape(-1, 3)
+    if len(P0) > max_points:
+        P0 = P0[np.random.default_rng(seed).choice(len(P0), max_points, replace=False)]
+    X = P0.copy()
+    total = Sim3(1.0, np.eye(3), np.zeros(3))
+    r0 = None
+    for _ in range(max(1, iterations)):
+        Y = closest(X)
+        r = np.linalg.norm(X - Y, axis=1)
+        if r0 is None:
+            r0 = float(np.median(r))
+        keep = r <= max(trim * float(np.median(r)), min_residual_m)
+        if keep.sum() < 10:
+            break
+        S = umeyama(X[keep], Y[keep], None, True)
+        X = S.apply(X)
+        total = Sim3(S.scale * total.scale, S.R @ total.R, S.scale * S.R @ total.t + S.t)
+    r1 = float(np.median(np.linalg.norm(X - closest(X), axis=1)))
+    return total, {"median_residual_before_m": round(r0 or 0.0, 5), "median_residual_after_m": round(r1, 5),
+                   "scale": round(total.scale, 6), "rotation_deg": round(total.rotation_deg, 4),
+                   "translation_m": [round(float(v), 4) for v in total.t]}

@@ -57,8 +57,16 @@ class AlignOptions:
     with_scale: bool = False
     # 5 %: well above a T265-class odometry scale error (sim/sensors.py: sigma 0.4 %; real T265 ~1-2 %)
     max_scale_error: float = 0.05
-    # when the rig cannot fix the scale: take it from the depth camera (pipeline.depth_scale), not the odometry
-    depth_scale: bool = True
+    # when the rig cannot fix the scale: take it from the depth camera (pipeline.depth_scale), not the odometry.
+    # Off by default: on the 60 s benchmark flight the depth ranges from the logged poses were 1.3 % short of
+    # the truth (the wall beside a camera was mapped from ~5 m back, and the drift between the two poses is
+    # not zero-mean over one flight), worse than the odometry's scale; on a 10 s flight it halved the drift.
+    depth_scale: bool = False
+    # "tunnel": after the trajectory alignment, register the points onto the tunnel's design surface
+    # (similarity ICP, align.register_to_surface): scale and cross-section position from the as-built
+    # geometry instead of the drifting odometry. ``tunnel``: preset or TOML (default: the log's tunnel spec).
+    register: Literal["odometry", "tunnel"] = "odometry"
+    tunnel: str | None = None
 
 
 @dataclass(frozen=True)
@@ -245,6 +253,22 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
                          rigid.R @ (S.scale * sim.t + S.t) + rigid.t)
             info["scale_source"] = "depth"
             dinfo["ratio"] = round(s_depth, 6)
+    if a.register == "tunnel":
+        from tunnelreport.config import load_dataclass
+        from tunnelreport.geometry.tunnel import Tunnel, TunnelSpec, load_tunnel_spec
+
+        if a.tunnel:
+            spec = load_tunnel_spec(a.tunnel)
+        elif fs.tunnel_spec is not None:
+            spec = load_dataclass(TunnelSpec, fs.tunnel_spec, "tunnel_spec.json")
+        else:
+            raise BadInput(f"{fs.log}: --register tunnel needs a tunnel model (--tunnel PRESET|TOML); the log has none")
+        xyz, _, _ = pcm.points(rec)
+        S, rinfo = A.register_to_surface(xyz, Tunnel(spec).closest_points)
+        rec.transform(pc.Sim3d(S.scale, pc.Rotation3d(np.ascontiguousarray(S.R)), S.t.reshape(3, 1)))
+        corrected = S.apply_pose(corrected)
+        sim = A.Sim3(S.scale * sim.scale, S.R @ sim.R, S.scale * S.R @ sim.t + S.t)
+        info["surface_registration"] = rinfo
     info.update({"applied_scale": round(sim.scale, 6), "rotation_deg": round(sim.rotation_deg, 4),
                  "translation_m": [round(float(v), 4) for v in sim.t]})
     return rec, {k: corrected[i] for i, k in enumerate(keys)}, sim, info
