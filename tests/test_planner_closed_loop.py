@@ -82,3 +82,4 @@ def test_oracle_flies_its_path_without_collision(straight):
     # first pass: along the right wall at 0.75 * 1.5 m, 1 m above the floor
     assert np.all(np.abs((3.5 - np.abs(y)) - 1.125) < 0.35)
     assert sum(n for _, n in r.sensed_series) > 0
+

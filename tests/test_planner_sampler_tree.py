@@ -265,3 +265,23 @@ def test_planner_preset_loads_and_names_a_bad_key(tmp_path):
     good.write_text("[inspection]\nP_thr = 300.0\nsamples_per_plan = 8\n")
     p = load_inspection_params(str(good))
     assert p.P_thr == 300.0 and p.samples_per_plan == 8 and p.n_bins == 50
+
+
+def test_backtrack_turns_back_when_nothing_is_ahead():
+    """No branch with value and no node ahead (the far end of the section): rotate once, then turn back
+    along the tunnel and advance to the farthest node the other way, instead of hovering for ever."""
+    pl = _bare_planner()
+    tr = pl.tree
+    for p, par in [((10, 0, 2), -1), ((8, 0, 2), 0), ((6, 0, 2), 1), ((9, 1, 2), 0)]:
+        q = np.array(p, float)
+        tr.add(q, 0.0, par, 0.0, 0.0 if par < 0 else float(np.linalg.norm(q - tr.pos[par])), 0)
+    here = np.array([10.0, 0.0, 2.0])
+    pl._turned = 2 * math.pi  # the full turn without gain is done
+    assert pl._backtrack(here, 0.0) is None and pl.explore_sign == -1.0 and pl.turnbacks == 1
+    assert tuple(tr.pos[0]) == (10.0, 0.0, 2.0)  # nothing ahead: no re-rooting yet
+    steps = 0
+    while pl._backtrack(here, 0.0) is not None:  # a new turn in place
+        steps += 1
+    assert steps >= 10
+    # then it advances towards -x: the root becomes the first node of the branch to (6, 0, 2)
+    assert tuple(tr.pos[0]) == (8.0, 0.0, 2.0) and pl.turnbacks == 1

@@ -37,6 +37,9 @@ class PlannerInput:
     depth_points_odom: np.ndarray | None = None  # (N,3) newest depth cloud in odom, if any
     range_m: float = float("nan")  # newest downward range
     onboard_map: Any = None
+    # ground truth (simulation only; None on real flights): the oracle flies its offline path on it
+    true_position: np.ndarray | None = None
+    true_yaw: float | None = None
 
 
 @dataclass

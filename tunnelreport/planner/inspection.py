@@ -272,6 +272,7 @@ class InspectionPlanner:
         self.phase = "takeoff"
         self._turned = 0.0 if initial_turn else 2 * math.pi
         self.backtracks = 0
+        self.turnbacks = 0
         self.explore_sign = 1.0
         self.extent_m = float(extent_m)  # geofence: the survey section's length ahead of take-off (m)
         self._s_est = 0.0  # distance flown along the tunnel axis from take-off (m), for the geofence
@@ -569,6 +570,11 @@ class InspectionPlanner:
                 self._reroot(k)
                 self._turned = 0.0
                 return None
+        # nothing ahead (the end of the survey section, or a dead end): turn back along the tunnel; what the
+        # way out left unsensed (the other wall, other heights) is the gain on the way back
+        self.explore_sign = -self.explore_sign
+        self.turnbacks += 1
+        self._turned = 0.0
         return None
 
     def _prune(self, p: np.ndarray) -> None:
@@ -646,7 +652,7 @@ class InspectionPlanner:
         return {"planner_iteration_ms_median": float(np.median(it) * 1e3) if it.size else None,
                 "gain_eval_us_median": float(np.median(gt) * 1e6) if gt.size else None,
                 "sampler_resets": int(self.sampler.resets), "tree_nodes": int(self.tree.n),
-                "backtrack_steps": int(self.backtracks)}
+                "backtrack_steps": int(self.backtracks), "turnbacks": int(self.turnbacks)}
 
 
 @register("ours")

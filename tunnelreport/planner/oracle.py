@@ -13,9 +13,14 @@ facing the direction of travel, so the forward depth camera maps the lining befo
 it (only mapped voxels count as sensed, docs/metrics.md).
 
 It flies the path with a carrot ``lookahead_m`` ahead and a feed-forward velocity, slowing before
-corners. It uses the odometry estimate like every planner (the path is in the map frame, odom = map
-at take-off), so drift shows up as in the other methods. It is not a proof of optimality: it is the
-coverage a planner that knew the tunnel would reasonably fly, the denominator of ``oracle_ratio``.
+corners. It is an oracle in pose too: in simulation it tracks its progress on the true pose and hands
+the MPC (which runs on the odometry, like every planner's) the carrot moved into the odometry frame by
+the current drift. Without that it would fly its map-frame path blind: the odometry's heading random walk
+puts the estimate metres off after a few hundred metres (a collision with the wall at 414 m in rome-sim),
+and a ceiling that crashes is no ceiling. Its captures are still marked on the onboard map from the
+drifting estimate, as everyone's. On a real flight (no ground truth) it falls back to the estimate. It is
+not a proof of optimality: it is the coverage a planner that knew the tunnel would reasonably fly, the
+denominator of ``oracle_ratio``.
 """
 
 from __future__ import annotations
@@ -148,6 +153,7 @@ class OraclePlanner:
     """Flies :func:`coverage_path` (see module docstring)."""
 
     name = "oracle"
+    uses_ground_truth = True  # the closed loop passes the true pose (PlannerInput.true_position / true_yaw)
 
     def __init__(self, tunnel, d_sensed: float = 2.5, limits: Limits | None = None, extent_m: float = 150.0,
                  params: OracleParams | None = None):
@@ -189,6 +195,18 @@ class OraclePlanner:
         return P[i] + f * (P[i + 1] - P[i]), i
 
     def plan(self, inp: PlannerInput) -> Setpoint:
+        """Progress and carrot on the true pose when given, then moved into the odometry frame."""
+        sp = self._plan_map(inp if inp.true_position is None else PlannerInput(
+            inp.stamp_ns, np.asarray(inp.true_position, float), float(inp.true_yaw), inp.velocity))
+        if inp.true_position is None:
+            return sp
+        dpsi = float(inp.yaw) - float(inp.true_yaw)  # odom yaw error; odom_from_map ~ Rz(dpsi) about the vehicle
+        c, s = math.cos(dpsi), math.sin(dpsi)
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        pos = np.asarray(inp.position, float) + Rz @ (sp.position - np.asarray(inp.true_position, float))
+        return Setpoint(pos, Rz @ sp.velocity, float(sp.yaw) + dpsi, done=sp.done, info=sp.info)
+
+    def _plan_map(self, inp: PlannerInput) -> Setpoint:
         p = np.asarray(inp.position, float)
         if self.path is None:
             self._build(p, inp.yaw)

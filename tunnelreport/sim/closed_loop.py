@@ -227,8 +227,11 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
 
             pts = np.vstack(pending_pts) if pending_pts else None
             pending_pts = []
+            truth = getattr(world.planner, "uses_ground_truth", False)
             setpoint = world.planner.plan(PlannerInput(t_ns, est_p + (0.0, 0.0, z_off), est_yaw, est_v, pts,
-                                                       onboard_map=vmap))
+                                                       onboard_map=vmap,
+                                                       true_position=state[:3].copy() if truth else None,
+                                                       true_yaw=float(state[8]) if truth else None))
             stats["planner_s"].append(time.perf_counter() - tic)
             other.append(M.PlannerGoal(t_ns, setpoint.position.copy(), float(setpoint.yaw)))
             other.append(M.Reference(t_ns, setpoint.position.copy(), setpoint.velocity.copy(), float(setpoint.yaw)))
