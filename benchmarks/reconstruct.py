@@ -3,6 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/reconstruct.py FLIGHT.mcap [-o DIR] [--min-spacing 0.3] [--max-frames N]
+        [--register odometry|tunnel] [--depth-scale]
     .venv/bin/python benchmarks/reconstruct.py --synthetic [-o DIR]   # no simulator images needed
 
 Runs ``poses`` first (frame extraction, SIFT, matching, triangulation with the logged poses), then
@@ -38,11 +39,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-features", type=int, default=4096)
     ap.add_argument("--cameras", default="")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--register", default="odometry", choices=["odometry", "tunnel"],
+                    help="sfm anchoring: the logged trajectory, or also an ICP onto the tunnel's design surface")
+    ap.add_argument("--depth-scale", action="store_true", help="sfm: scale from the depth camera's ranges")
     args = ap.parse_args(argv)
 
     from tunnelreport.photogrammetry.colmap import FeatureOptions, MapperOptions, MatchOptions
     from tunnelreport.photogrammetry.frames import FrameOptions
-    from tunnelreport.photogrammetry.pipeline import ReconstructOptions, reconstruct
+    from tunnelreport.photogrammetry.pipeline import AlignOptions, ReconstructOptions, reconstruct
 
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -70,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
                                    max_frames=args.max_frames or None),
         features=dataclasses.replace(FeatureOptions(), max_num_features=args.max_features, num_threads=args.threads),
         matching=dataclasses.replace(MatchOptions(), num_threads=args.threads),
-        mapper=dataclasses.replace(MapperOptions(), num_threads=args.threads))
+        mapper=dataclasses.replace(MapperOptions(), num_threads=args.threads),
+        alignment=dataclasses.replace(AlignOptions(), register=args.register, depth_scale=args.depth_scale))
     d_poses, d_sfm = out / "poses", out / "sfm"
     for d in (d_poses, d_sfm):
         shutil.rmtree(d, ignore_errors=True)
