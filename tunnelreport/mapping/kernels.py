@@ -1109,7 +1109,8 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
         dx = dirs[r, 0]
         dy = dirs[r, 1]
         dz = dirs[r, 2]
-        if r == 0 or origins.shape[0] > 1:
+        # rays of one camera share its centre: look the origin's block up again only when it changes
+        if r == 0 or (origins.shape[0] > 1 and (origins[q, 0] != ox or origins[q, 1] != oy or origins[q, 2] != oz)):
             ox = origins[q, 0]
             oy = origins[q, 1]
             oz = origins[q, 2]
