@@ -236,7 +236,7 @@ def test_geofence_rejects_samples_behind_take_off_and_beyond_the_section():
 
 
 def test_visited_nodes_and_crumbs_carry_no_gain():
-    pl = _bare_planner(min_gain=8.0)
+    pl = _bare_planner(min_gain=8.0, min_gain_per_d2=0.0)
     tr = pl.tree
     tr.add(np.array([0.0, 0.0, 2.0]), 0.0, -1, 0.0, 0.0, 0)
     tr.add(np.array([2.0, 0.0, 2.0]), 0.0, 0, 50.0, 2.0, 0)
@@ -285,3 +285,16 @@ def test_backtrack_turns_back_when_nothing_is_ahead():
     assert steps >= 10
     # then it advances towards -x: the root becomes the first node of the branch to (6, 0, 2)
     assert tuple(tr.pos[0]) == (8.0, 0.0, 2.0) and pl.turnbacks == 1
+
+
+def test_gain_floor_grows_with_the_footprint():
+    p = InspectionParams(min_gain=8.0, min_gain_per_d2=3.5)
+    floors = [dataclasses_replace(p, d_sensed=d).gain_floor for d in (1.5, 2.5, 3.5)]
+    assert floors[0] == 8.0 and floors[1] == pytest.approx(21.875) and floors[2] == pytest.approx(42.875)
+    assert dataclasses_replace(p, min_gain_per_d2=0.0, d_sensed=3.5).gain_floor == 8.0
+
+
+def dataclasses_replace(p, **kw):
+    import dataclasses
+
+    return dataclasses.replace(p, **kw)

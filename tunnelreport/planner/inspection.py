@@ -70,6 +70,10 @@ class InspectionParams:
     # gains below this many voxels count as none (8 voxels = 0.32 m^2 of lining; a full view near a wall is
     # 100-200): crumbs just beyond d_sensed otherwise keep the vehicle shuttling between two nodes
     min_gain: float = 8.0
+    # ... and below min_gain_per_d2 x d_sensed^2 (a view's footprint grows with d^2: 8 / 22 / 43 voxels at
+    # 1.5 / 2.5 / 3.5 m; at 3.5 m a floor of 8 left the vehicle chasing crumbs near take-off for ~1000 s);
+    # 0 = min_gain alone
+    min_gain_per_d2: float = 3.5
     lazy_rounds: int = 8  # re-evaluations of the best branch before committing (see _next_best)
     root_rewire_checks: int = 300  # collision checks per rewire-from-root pass (see _rewire_from_root)
     # goal-return missions: value per metre of progress towards the mission goal. A viewpoint near the
@@ -82,6 +86,11 @@ class InspectionParams:
     fence_behind_takeoff_m: float = 1.0
     goal_fence_margin_m: float = 1.0  # goal-return: the geofence ends this far beyond the goal
     seed: int = 0
+
+    @property
+    def gain_floor(self) -> float:
+        """Gains below this count as none: max(min_gain, min_gain_per_d2 * d_sensed^2) voxels."""
+        return max(self.min_gain, self.min_gain_per_d2 * self.d_sensed ** 2)
 
 
 def load_inspection_params(preset: str = "ours") -> InspectionParams:
@@ -380,7 +389,7 @@ class InspectionPlanner:
         tg = time.perf_counter()
         g = self.gain.trajectory(vmap, pos[parent], x, yaw, p.n_traj_points)
         self.gain_times.append((time.perf_counter() - tg) / max(1, p.n_traj_points))
-        g = g if g >= p.min_gain else 0.0
+        g = g if g >= p.gain_floor else 0.0
         self.sampler.update(b, g)
         i = tr.add(x, yaw, parent, g, float(dn[parent]), self.iteration, self._progress(pos[parent], x))
         # rewire: neighbours whose cost-to-come drops through the new node
@@ -517,7 +526,7 @@ class InspectionPlanner:
             tr.gain[i] = 0.0
             return
         g = self._raw_gain(vmap, i)
-        tr.gain[i] = g if g >= self.p.min_gain else 0.0
+        tr.gain[i] = g if g >= self.p.gain_floor else 0.0
 
     def _raw_gain(self, vmap, i: int) -> float:
         tr = self.tree

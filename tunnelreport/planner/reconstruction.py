@@ -475,7 +475,8 @@ class ReconstructionPlanner(InspectionPlanner):
         self.extent_m, self.behind_m = float(extent_m), float(behind_m)
         super().__init__(rig, params, limits, axis_yaw, gain=ReconstructionGain(self.recon), extent_m=extent_m)
         self.sampler = SemilocalSampler(self.p, self.recon, self.tree)
-        self.p = dataclasses.replace(self.p, min_gain=0.0)  # the baseline keeps every impact-factor gain
+        # the baseline keeps every impact-factor gain
+        self.p = dataclasses.replace(self.p, min_gain=0.0, min_gain_per_d2=0.0)
 
     def plan(self, inp):
         first = self.takeoff is None
