@@ -26,12 +26,6 @@ class RayBundle:
     camera_idx: np.ndarray
     names: tuple[str, ...]
 
-    def world(self, p: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-        """Ray origins and directions in the map for base_link at ``p`` with ``yaw`` (level attitude)."""
-        c, s = math.cos(yaw), math.sin(yaw)
-        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        return self.origins_base @ R.T + p, self.dirs_base @ R.T
-
     def world_pose(self, T_map_from_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         R, t = T_map_from_base[:3, :3], T_map_from_base[:3, 3]
         return self.origins_base @ R.T + t, self.dirs_base @ R.T

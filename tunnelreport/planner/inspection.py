@@ -437,26 +437,24 @@ class InspectionPlanner:
         tr = self.tree
         if tr.n <= 1:
             return -1
-        for _ in range(self.p.lazy_rounds if vmap is not None else 1):
+        rounds = self.p.lazy_rounds if vmap is not None else 0
+        for r in range(rounds + 1):  # the last selection is taken as it is
             acc = self.branch_values()
             best = int(np.argmax(acc[1:]) + 1)
             if acc[best] <= 0:
                 return -1
+            if r == rounds:
+                break
             path = []
             k = best
             while k > 0:
                 path.append(k)
                 k = int(tr.parent[k])
             stale = [i for i in path if tr.gain_iter[i] < self.iteration]
-            if vmap is None or not stale:
+            if not stale:
                 break
             for i in stale:
                 self._evaluate(vmap, i)
-        else:
-            acc = self.branch_values()
-            best = int(np.argmax(acc[1:]) + 1)
-            if acc[best] <= 0:
-                return -1
         while tr.parent[best] != 0:
             best = int(tr.parent[best])
         return best
@@ -519,18 +517,14 @@ class InspectionPlanner:
         """Fresh gain of node ``i`` (Eq. 4-6), with two guards against chasing crumbs: a node the vehicle
         has stood on keeps no gain (what is left there are voxels just beyond d_sensed from the planned
         point that the real pose, within ``goal_reached_m`` of it, keeps missing), and a gain below
-        ``min_gain`` voxels counts as none (NBVP's zero-gain threshold)."""
+        ``InspectionParams.gain_floor`` voxels counts as none (NBVP's zero-gain threshold)."""
         tr = self.tree
         tr.gain_iter[i] = self.iteration
         if tr.visited[i]:
             tr.gain[i] = 0.0
             return
-        g = self._raw_gain(vmap, i)
+        g = self.gain.trajectory(vmap, tr.pos[tr.parent[i]], tr.pos[i], tr.yaw[i], self.p.n_traj_points)
         tr.gain[i] = g if g >= self.p.gain_floor else 0.0
-
-    def _raw_gain(self, vmap, i: int) -> float:
-        tr = self.tree
-        return self.gain.trajectory(vmap, tr.pos[tr.parent[i]], tr.pos[i], tr.yaw[i], self.p.n_traj_points)
 
     def _reroot(self, new_root: int) -> None:
         """Make ``new_root`` the root; the old root becomes its child (the edge is reversed)."""
@@ -667,7 +661,7 @@ class InspectionPlanner:
 @register("ours")
 def _make(d_sensed: float = 2.5, limits: Limits | None = None, rig=None, axis_yaw: float = 0.0,
           mission: str = "explore", goal_distance_m: float = 25.0, seed: int = 0, initial_turn: bool = False,
-          planner_preset: str = "ours", **kw) -> InspectionPlanner:
+          planner_preset: str = "ours", extent_m: float = math.inf, **kw) -> InspectionPlanner:
     import dataclasses
 
     from tunnelreport.rig import load_rig
@@ -675,4 +669,4 @@ def _make(d_sensed: float = 2.5, limits: Limits | None = None, rig=None, axis_ya
     params = dataclasses.replace(load_inspection_params(planner_preset), d_sensed=d_sensed, seed=seed)
     return InspectionPlanner(rig or load_rig(), params, limits, axis_yaw, mission=mission,
                              goal_distance_m=goal_distance_m, initial_turn=initial_turn,
-                             extent_m=kw.get("extent_m", math.inf))
+                             extent_m=extent_m)
