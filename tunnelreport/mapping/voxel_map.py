@@ -444,14 +444,19 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     O, D = _rays(origins, dirs, "mark_inspected")
     md = _positive(max_dist, "mark_inspected: max_dist")
     ds = _positive(d_sensed, "mark_inspected: d_sensed")
-    c = np.asarray(camera_idx, dtype=np.int64).reshape(-1)
-    if c.shape[0] not in (1, D.shape[0]) or np.any(c < 0) or np.any(c > 254):
-        raise BadInput("mark_inspected: camera_idx must be one int or one per ray, each in [0, 254]")
+    c = _camera_idx(camera_idx, D.shape[0], "mark_inspected")
     vmap.refresh_classes()
     sk, su = vmap._scratch(D.shape[0])
     return int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews, O, D,
-                                np.ascontiguousarray(c), md, ds, bool(count_only), vmap.voxel_size_m,
-                                vmap.inv_voxel, sk, su))
+                                c, md, ds, bool(count_only), vmap.voxel_size_m, vmap.inv_voxel, sk, su))
+
+
+def _camera_idx(camera_idx: int | np.ndarray, n_rays: int, what: str) -> np.ndarray:
+    """Camera of each ray as the kernel wants it: contiguous int64, one value or one per ray, in [0, 254]."""
+    c = np.ascontiguousarray(np.asarray(camera_idx, dtype=np.int64).reshape(-1))
+    if c.shape[0] not in (1, n_rays) or np.any(c < 0) or np.any(c > 254):
+        raise BadInput(f"{what}: camera_idx must be one int or one per ray, each in [0, 254]")
+    return c
 
 
 class YawedGain:
@@ -464,10 +469,7 @@ class YawedGain:
         O, D = _rays(origins_base, dirs_base, "YawedGain")
         self.origins_base = np.ascontiguousarray(np.broadcast_to(O, D.shape), dtype=np.float64)
         self.dirs_base = D
-        c = np.asarray(camera_idx, dtype=np.int64).reshape(-1)
-        if c.shape[0] not in (1, D.shape[0]) or np.any(c < 0) or np.any(c > 254):
-            raise BadInput("YawedGain: camera_idx must be one int or one per ray, each in [0, 254]")
-        self.camera_idx = np.ascontiguousarray(c)
+        self.camera_idx = _camera_idx(camera_idx, D.shape[0], "YawedGain")
         self.max_dist = _positive(max_dist, "YawedGain: max_dist")
         self.d_sensed = _positive(d_sensed, "YawedGain: d_sensed")
         self._O = np.empty_like(self.origins_base)
