@@ -139,3 +139,15 @@ def test_surface_registration_recovers_a_similarity_on_a_tunnel():
     assert np.median(tun.clearance(back)) < 3e-3
     assert S.scale * known.scale == pytest.approx(1.0, abs=3e-3)
     assert info["median_residual_before_m"] > 0.03 > 10 * info["median_residual_after_m"]
+
+
+def test_sim3_then_composes_in_order():
+    import math
+
+    from tunnelreport.photogrammetry.align import Sim3
+
+    a = math.radians(30)
+    Rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1.0]])
+    first, second = Sim3(2.0, Rz, np.array([1.0, 0.0, 0.0])), Sim3(0.5, Rz.T, np.array([0.0, 3.0, -1.0]))
+    x = np.random.default_rng(0).normal(size=(20, 3))
+    assert np.allclose(first.then(second).apply(x), second.apply(first.apply(x)))

@@ -35,6 +35,10 @@ class Sim3:
         T[..., :3, 3] = self.scale * np.einsum("ij,...j->...i", self.R, T[..., :3, 3]) + self.t
         return T
 
+    def then(self, after: Sim3) -> Sim3:
+        """The transform ``after(self(x))``."""
+        return Sim3(after.scale * self.scale, after.R @ self.R, after.scale * after.R @ self.t + after.t)
+
     def matrix(self) -> np.ndarray:
         M = np.eye(4)
         M[:3, :3] = self.scale * self.R
@@ -229,7 +233,7 @@ def register_to_surface(points: np.ndarray, closest: Callable[[np.ndarray], np.n
             break
         S = umeyama(X[keep], Y[keep], None, True)
         X = S.apply(X)
-        total = Sim3(S.scale * total.scale, S.R @ total.R, S.scale * S.R @ total.t + S.t)
+        total = total.then(S)
     r1 = float(np.median(np.linalg.norm(X - closest(X), axis=1)))
     return total, {"median_residual_before_m": round(r0 or 0.0, 5), "median_residual_after_m": round(r1, 5),
                    "scale": round(total.scale, 6), "rotation_deg": round(total.rotation_deg, 4),

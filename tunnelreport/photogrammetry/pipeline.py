@@ -216,7 +216,6 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
     """
     from tunnelreport.photogrammetry import colmap as pcm
 
-    pc = pcm.pycolmap_module()
     a = opts.alignment
     rec = pcm.map_sfm(db, image_dir, work / "sfm", opts.mapper)
     if rec is None or rec.num_reg_frames() < MIN_FRAMES:
@@ -234,7 +233,7 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
             info["scale_free_rig"] = round(sim.scale, 6)
     elif not a.with_scale:
         keys, T_src, sim = fit_alignment(rec, fs, a, False)
-    rec.transform(pc.Sim3d(sim.scale, pc.Rotation3d(np.ascontiguousarray(sim.R)), sim.t.reshape(3, 1)))
+    _transform(rec, sim)
     corrected = sim.apply_pose(T_src)
     if info["scale_source"] == "odometry" and a.depth_scale:
         # the odometry's scale error and the weighted fit's short early baseline both leak into the model's
@@ -245,12 +244,11 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
             w = A.drift_weights(corrected, a.sigma0_m, a.rw_m_per_sqrt_m)
             c = (w / w.sum()) @ corrected[:, :3, 3]
             S = A.Sim3(s_depth, np.eye(3), (1.0 - s_depth) * c)
-            rec.transform(pc.Sim3d(S.scale, pc.Rotation3d(np.eye(3)), S.t.reshape(3, 1)))
+            _transform(rec, S)
             keys, T_src2, rigid = fit_alignment(rec, fs, a, False)
-            rec.transform(pc.Sim3d(1.0, pc.Rotation3d(np.ascontiguousarray(rigid.R)), rigid.t.reshape(3, 1)))
+            _transform(rec, rigid)
             corrected = rigid.apply_pose(T_src2)
-            sim = A.Sim3(rigid.scale * S.scale * sim.scale, rigid.R @ sim.R,
-                         rigid.R @ (S.scale * sim.t + S.t) + rigid.t)
+            sim = sim.then(S).then(rigid)
             info["scale_source"] = "depth"
             dinfo["ratio"] = round(s_depth, 6)
     if a.register == "tunnel":
@@ -265,13 +263,21 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
             raise BadInput(f"{fs.log}: --register tunnel needs a tunnel model (--tunnel PRESET|TOML); the log has none")
         xyz, _, _ = pcm.points(rec)
         S, rinfo = A.register_to_surface(xyz, Tunnel(spec).closest_points)
-        rec.transform(pc.Sim3d(S.scale, pc.Rotation3d(np.ascontiguousarray(S.R)), S.t.reshape(3, 1)))
+        _transform(rec, S)
         corrected = S.apply_pose(corrected)
-        sim = A.Sim3(S.scale * sim.scale, S.R @ sim.R, S.scale * S.R @ sim.t + S.t)
+        sim = sim.then(S)
         info["surface_registration"] = rinfo
     info.update({"applied_scale": round(sim.scale, 6), "rotation_deg": round(sim.rotation_deg, 4),
                  "translation_m": [round(float(v), 4) for v in sim.t]})
     return rec, {k: corrected[i] for i, k in enumerate(keys)}, sim, info
+
+
+def _transform(rec: Any, S: A.Sim3) -> None:
+    """Apply ``S`` to a pycolmap model in place (points, frames, images)."""
+    from tunnelreport.photogrammetry import colmap as pcm
+
+    pc = pcm.pycolmap_module()
+    rec.transform(pc.Sim3d(S.scale, pc.Rotation3d(np.ascontiguousarray(S.R)), np.asarray(S.t, float).reshape(3, 1)))
 
 
 def depth_scale(rec: Any, fs: FrameSet, per_image: int = 40, min_rays: int = 50, seed: int = 0

@@ -238,15 +238,11 @@ def write_flight(path: str | Path, flight: SyntheticFlight, cameras: tuple[Camer
 
 def _write_depth(w, flight: SyntheticFlight, tunnel: Tunnel, rate_hz: float, base_ns: int, mount: Mount) -> None:
     from tunnelreport import messages as M
+    from tunnelreport.mapping.voxel_map import fov_ray_grid
     from tunnelreport.rig import load_rig
 
     dep = load_rig().depth
-    nx, ny = 32, 24
-    fx = (nx / 2) / math.tan(math.radians(dep.hfov_deg) / 2)
-    fy = (ny / 2) / math.tan(math.radians(dep.vfov_deg) / 2)
-    u, v = np.meshgrid(np.arange(nx) + 0.5 - nx / 2, np.arange(ny) + 0.5 - ny / 2)
-    rays = np.column_stack([u.ravel() / fx, v.ravel() / fy, np.ones(u.size)])
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    rays = fov_ray_grid(dep.hfov_deg, dep.vfov_deg, 32, 24)
     T_bo = mount.T_base_from_optical()
     t_d = np.arange(0.0, flight.duration_s + 1e-9, 1.0 / rate_hz)
     for t, T in zip(t_d, flight.true_pose(t_d, tunnel), strict=True):
