@@ -88,11 +88,12 @@ def flight_metrics(cfg: SimConfig, world, result) -> dict[str, Any]:
         observe(cov, tunnel, cams, result.trigger_T_true, rays_x=24, rays_y=18)
     lining_area = tunnel.surface_area(None) - tunnel.surface_area(__import__(
         "tunnelreport.geometry.tunnel", fromlist=["Region"]).Region.FLOOR)
-    sensed = float((cov.cell_area_m2() * (cov.mask("lining") & (cov.min_dist_m <= cfg.d_sensed_m))).sum())
+    lining_sensed = cov.mask("lining") & (cov.min_dist_m <= cfg.d_sensed_m)
+    sensed = float((cov.cell_area_m2() * lining_sensed).sum())
     out["exploration_pct"] = round(min(100.0, 100.0 * sensed / (0.5 * lining_area)), 3)
     # the same count as voxels_sensed on the true surface (voxel-sized cells of walls + ceiling, true poses):
     # free of the duplicate voxel layers that odometry drift adds to the onboard map on every re-pass
-    out["voxels_sensed_true"] = int((cov.mask("lining") & (cov.min_dist_m <= cfg.d_sensed_m)).sum())
+    out["voxels_sensed_true"] = int(lining_sensed.sum())
     s_true, _, _ = tunnel.local_coordinates(result.true_positions)
     s_mid = 0.5 * (cov.s_edges[:-1] + cov.s_edges[1:])
     section = (s_mid >= max(0.0, s_true.min() - 1.0)) & (s_mid <= min(tunnel.length, s_true.max() + 1.0))
