@@ -500,13 +500,9 @@ class _McapSource:
             scanner.check_magic()
             try:
                 for off, op, body in scanner:
-                    if op == 0x03:
-                        s = io.parse_record(op, body)
-                        self._schemas[s.id] = s
-                    elif op == 0x04:
-                        c = io.parse_record(op, body)
-                        self._channels[c.id] = c
-                    elif op == 0x0C:
+                    if self._register(op, body):
+                        continue
+                    if op == 0x0C:
                         rec = io.parse_record(op, body)
                         res["metadata"].append((rec.name, dict(rec.metadata)))
                     elif op == 0x09:
@@ -549,6 +545,18 @@ class _McapSource:
                 return None
         return None
 
+    def _register(self, op: int, body: bytes) -> bool:
+        """Keep a schema (0x03) or channel (0x04) record; False for any other record."""
+        if op == 0x03:
+            s = self._io.parse_record(op, body)
+            self._schemas[s.id] = s
+        elif op == 0x04:
+            c = self._io.parse_record(op, body)
+            self._channels[c.id] = c
+        else:
+            return False
+        return True
+
     # -- messages --------------------------------------------------------------------------
     def _messages_of(self, off: int, op: int, body: bytes, want: set[int] | None,
                      t_lo: int | None = None, t_hi: int | None = None) -> Iterator[tuple[int, int, Any]]:
@@ -572,12 +580,8 @@ class _McapSource:
                 cid, _, t, _ = unpack("<HIQQ", rb, 0)
                 if want is None or cid in want:
                     yield cid, t, rb[22:]
-            elif rop == 0x03:
-                s = io.parse_record(rop, bytes(rb))
-                self._schemas[s.id] = s
-            elif rop == 0x04:
-                c = io.parse_record(rop, bytes(rb))
-                self._channels[c.id] = c
+            elif rop in (0x03, 0x04):
+                self._register(rop, bytes(rb))
 
     def iter_raw(self, want: Callable[[int], bool], t_lo: int | None, t_hi: int | None,
                  on_damage: Callable[[int, str], None]) -> Iterator[tuple[int, int, Any]]:
@@ -618,13 +622,9 @@ class _McapSource:
                 scanner = io.RecordScanner(f, self.size)
                 scanner.check_magic()
                 for off, op, body in scanner:
-                    if op == 0x03:
-                        s = io.parse_record(op, body)
-                        self._schemas[s.id] = s
-                    elif op == 0x04:
-                        c = io.parse_record(op, body)
-                        self._channels[c.id] = c
-                    elif op in (0x05, 0x06):
+                    if self._register(op, body):
+                        continue
+                    if op in (0x05, 0x06):
                         for cid, t, raw in self._messages_of(off, op, body, None, t_lo, t_hi):
                             if keep(cid):
                                 yield t, cid, raw
