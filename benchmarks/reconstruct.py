@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python benchmarks/reconstruct.py FLIGHT.mcap [-o DIR] [--min-spacing 0.3] [--max-frames N]
-        [--register odometry|tunnel] [--depth-scale]
+        [--register odometry|tunnel] [--no-depth-scale]
     .venv/bin/python benchmarks/reconstruct.py --synthetic [-o DIR]   # no simulator images needed
 
 Runs ``poses`` first (frame extraction, SIFT, matching, triangulation with the logged poses), then
@@ -41,7 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--register", default="odometry", choices=["odometry", "tunnel"],
                     help="sfm anchoring: the logged trajectory, or also an ICP onto the tunnel's design surface")
-    ap.add_argument("--depth-scale", action="store_true", help="sfm: scale from the depth camera's ranges")
+    ap.add_argument("--no-depth-scale", dest="depth_scale", action="store_false",
+                    help="sfm: scale from the rig or the odometry instead of the depth camera's ranges")
     args = ap.parse_args(argv)
 
     from tunnelreport.photogrammetry.colmap import FeatureOptions, MapperOptions, MatchOptions

@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from tunnelreport.geometry.se3 import make_T, matrix_to_quat_xyzw, rpy_to_matrix
 from tunnelreport.photogrammetry.align import (
     Sim3,
     align_poses,
-    drift_weights,
+    gravity_align,
     position_errors,
+    rms,
     rotation_errors_deg,
     select_pairs,
+    tilt_to_z,
     umeyama,
 )
 from tunnelreport.photogrammetry.frames import interpolate_poses, select_keyframes, slerp_xyzw
@@ -72,10 +76,70 @@ def test_align_poses_rejects_an_outlier():
     assert np.median(position_errors(est.apply_pose(T), T)) < 1e-6
 
 
-def test_drift_weights_decrease_with_distance():
-    T = _straight_poses(10, np.random.default_rng(0))
-    w = drift_weights(T)
-    assert np.all(np.diff(w) < 0) and w[0] == pytest.approx(1 / 0.02**2)
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-1, 1), st.floats(-1, 1), st.floats(-1, 1))
+def test_tilt_to_z_takes_a_vector_onto_up(x, y, z):
+    v = np.array([x, y, z])
+    assume(np.linalg.norm(v) > 1e-3)
+    R = tilt_to_z(v)
+    np.testing.assert_allclose(R @ (v / np.linalg.norm(v)), [0, 0, 1], atol=1e-9)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("with_scale", [False, True])
+def test_gravity_align_recovers_a_known_transform_exactly(with_scale):
+    rng = np.random.default_rng(4)
+    sim = _random_sim(rng)
+    if not with_scale:
+        sim = Sim3(1.0, sim.R, sim.t)
+    T_dst = _straight_poses(25, rng)
+    inv = Sim3(1.0 / sim.scale, sim.R.T, -(sim.R.T @ sim.t) / sim.scale)
+    est = gravity_align(inv.apply_pose(T_dst), T_dst, with_scale=with_scale)
+    assert est.scale == pytest.approx(sim.scale, rel=1e-6)
+    np.testing.assert_allclose(est.R, sim.R, atol=1e-6)
+    np.testing.assert_allclose(est.apply_pose(inv.apply_pose(T_dst)), T_dst, atol=1e-5)
+
+
+def _drifting(T_true: np.ndarray, seed: int) -> np.ndarray:
+    """The simulator's odometry drift (sim/sensors.py) applied to a true trajectory; no vertical bias (the
+    downward rangefinder's z correction removes it in flight)."""
+    from tunnelreport.sim.sensors import DriftingOdometry, OdometryDrift
+
+    drift = OdometryDrift(z_bias_sigma_m_per_m=0.0)
+    rng = np.random.default_rng(seed)
+    odo = DriftingOdometry(drift, rng)
+    yaw = np.arctan2(T_true[:, 1, 0], T_true[:, 0, 0])
+    p, y = odo.update(T_true[:, :3, 3], yaw)
+    T = T_true.copy()
+    T[:, :3, 3] = p
+    for i in range(len(T)):  # the yaw drift, then the logged attitude's white noise (roll, pitch, yaw)
+        T[i, :3, :3] = rpy_to_matrix(*rng.normal(0, drift.attitude_noise_rad, 3)) @ rpy_to_matrix(
+            0.0, 0.0, y[i] - yaw[i]) @ T_true[i, :3, :3]
+    return T
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_gravity_align_removes_most_of_a_random_walk_drift(seed):
+    """A model with the true shape (in its own frame) aligned to odometry that drifts like the simulator's
+    over 100 m: anchored at take-off, with the tilt from gravity, the delivered trajectory keeps well under
+    half the raw drift, and less than an unweighted similarity keeps."""
+    rng = np.random.default_rng(seed)
+    n = 200
+    T_true = np.empty((n, 4, 4))
+    for i in range(n):  # 100 m along x, weaving 1 m across, level flight with small attitude jitter
+        x = 0.5 * i
+        T_true[i] = make_T(rpy_to_matrix(*rng.normal(0, 0.01, 2), 0.1 * np.cos(x / 8)),
+                           np.array([x, np.sin(x / 8), 4.5]))
+    T_odo = _drifting(T_true, seed)
+    m = _random_sim(rng)
+    T_src = Sim3(1.0, m.R, m.t).apply_pose(T_true)  # metric (the depth camera's scale), in its own frame
+    raw = rms(position_errors(T_odo, T_true))
+    ours = rms(position_errors(gravity_align(T_src, T_odo).apply_pose(T_src), T_true))
+    plain = rms(position_errors(align_poses(T_src, T_odo, with_scale=False).apply_pose(T_src), T_true))
+    assert raw > 0.05
+    assert ours <= 0.5 * raw, (ours, raw)
+    assert ours < plain
 
 
 def test_interpolate_poses_linear_and_slerp():

@@ -80,6 +80,8 @@ def test_sfm_is_metric_without_priors_and_removes_drift(sfm_run):
     # of the odometry, so the SfM model itself was metric (rig lever arms) to within 1 %
     assert s["alignment"]["scale"] == pytest.approx(FLIGHT.drift_scale, rel=0.01)
     assert s["drift_corrected_m"] <= 0.5 * s["drift_raw_m"]
+    assert s["alignment"]["scale_source"] == "depth"  # the log has depth clouds: they set the scale
+    assert s["alignment"]["applied_scale"] == pytest.approx(1.0, abs=0.01)
     assert s["median_surface_error_gt_aligned_mm"] < 2 * s["gsd_mm"]
     st, T = read_tum(out / "trajectory_tum.txt")
     assert len(st) == s["registered_frames"] == len(fs["frames"])
@@ -153,8 +155,9 @@ def test_mosaic_cli_on_a_reconstruction(poses_run, tmp_path):
 
 
 def test_depth_scale_makes_a_mis_scaled_model_metric(poses_run):
-    """A model 5 % too large (what an odometry-scaled fit can hand over): the depth camera's ranges from the
-    logged (drifting) poses give back the factor, whatever the odometry's own scale error (3 % here)."""
+    """A model 5 % too large (what an odometry-scaled fit can hand over): the depth camera's ranges, each cloud
+    placed with the model's own pose of its instant, give back the factor, whatever the odometry's own scale
+    error (3 % here)."""
     import numpy as np
 
     pc = pytest.importorskip("pycolmap")

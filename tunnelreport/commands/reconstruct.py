@@ -42,9 +42,10 @@ def reconstruct(
                                           "ICP of the points onto the tunnel's design surface).")] = "odometry",
     tunnel: Annotated[str | None, typer.Option(help="--register tunnel: tunnel preset or TOML (default: the "
                                                "log's tunnel_spec.json).")] = None,
-    depth_scale: Annotated[bool, typer.Option("--depth-scale/--no-depth-scale", help="sfm, when the rig cannot fix "
-                                              "the scale: take it from the depth camera's ranges instead of the "
-                                              "odometry.")] = False,
+    depth_scale: Annotated[bool, typer.Option("--depth-scale/--no-depth-scale", help="sfm: take the model's "
+                                              "metric scale from the depth camera's ranges (drift-free; used "
+                                              "when the log has depth clouds) instead of the rig's lever arms or "
+                                              "the odometry.")] = True,
     threads: Annotated[int, typer.Option(help="pycolmap threads.", min=1)] = 2,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:

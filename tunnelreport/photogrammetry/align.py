@@ -2,9 +2,11 @@
 
 Alignment uses positions *and* attitude: along a nearly straight tunnel the camera centres lie close
 to a line, which leaves the rotation about that line unconstrained (measured: 10-15 deg of roll
-with positions only, shared/notes/colmap.md section 1). Each pose therefore contributes its centre
-plus three virtual points ``C + L * axis_k`` on its body axes, which pins the roll to the logged
-attitude (gravity keeps the logged roll and pitch good even when odometry drifts).
+with positions only, shared/notes/colmap.md section 1). :func:`gravity_align` (the drift correction)
+takes the tilt from every pose's logged attitude (gravity keeps the logged roll and pitch good however
+far the odometry drifts) and the yaw and position from the poses weighted by the odometry's growing
+uncertainty; :func:`align_poses` (an unweighted similarity, for comparisons against ground truth)
+gives each pose its centre plus three virtual points ``C + L * axis_k`` on its body axes.
 """
 
 from __future__ import annotations
@@ -123,14 +125,121 @@ def align_poses(T_src: np.ndarray, T_dst: np.ndarray, weights: np.ndarray | None
     return sim
 
 
-def drift_weights(T_world_from_base: np.ndarray, sigma0_m: float = 0.02,
-                  rw_m_per_sqrt_m: float = 0.05) -> np.ndarray:
-    """Alignment weights 1 / var for odometry that starts exact (odom == map at take-off) and drifts as a
-    random walk in distance travelled: var = sigma0^2 + rw^2 * distance (T265-class drift grows with
-    path length; DriftingOdometry in sim/sensors.py uses the same model)."""
+@dataclass(frozen=True)
+class OdometryNoise:
+    """How the logged odometry's error grows: the weights of :func:`gravity_align`.
+
+    VIO starts exact (odom == map at take-off) and drifts as a random walk in distance travelled d:
+    position variance ``sigma0^2 + rw^2 d`` per axis, yaw variance ``att^2 + yaw_rw^2 d``. Roll and pitch
+    do not drift (the IMU sees gravity), so they are not weighted by distance at all. Defaults are
+    T265-class and deliberately 2-2.5x looser than the simulator's drift (sim/sensors.py OdometryDrift:
+    0.02 m/sqrt(m), 0.0015 rad/sqrt(m), 0.002 rad), so a simulated benchmark does not reward knowing it.
+    """
+
+    position_sigma0_m: float = 0.02
+    position_rw_m_per_sqrt_m: float = 0.05
+    attitude_sigma_rad: float = 0.003
+    yaw_rw_rad_per_sqrt_m: float = 0.003
+
+
+def path_distance(T_world_from_base: np.ndarray) -> np.ndarray:
+    """(N,) distance travelled along the pose centres (time order), 0 at the first pose."""
     p = np.asarray(T_world_from_base, float)[:, :3, 3]
-    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
-    return 1.0 / (sigma0_m**2 + rw_m_per_sqrt_m**2 * dist)
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+
+
+def rotation_mean(R: np.ndarray) -> np.ndarray:
+    """Chordal L2 mean of rotations (N, 3, 3): the rotation closest to their sum."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, float).sum(axis=0))
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def tilt_to_z(v: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking the unit vector ``v`` onto +z."""
+    v = np.asarray(v, float) / np.linalg.norm(v)
+    c = float(v[2])
+    if c < -1.0 + 1e-12:
+        return np.diag([1.0, -1.0, -1.0])
+    a = np.cross(v, [0.0, 0.0, 1.0])
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + K + K @ K / (1.0 + c)
+
+
+def _yaw(R: np.ndarray) -> np.ndarray:
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _random_walk_cholesky(d: np.ndarray, sigma0: float, rw: float) -> np.ndarray:
+    """Lower Cholesky factor of ``sigma0^2 I + rw^2 min(d_i, d_j)`` (white noise on a random walk in d)."""
+    cov = sigma0**2 * np.eye(len(d)) + rw**2 * np.minimum.outer(d, d)
+    return np.linalg.cholesky(cov)
+
+
+def gravity_align(T_src: np.ndarray, T_dst: np.ndarray, noise: OdometryNoise = OdometryNoise(),
+                  with_scale: bool = False, huber_sigma: float = 3.0) -> Sim3:
+    """Transform taking model poses ``T_src`` (N,4,4, time order) onto drifting odometry poses ``T_dst``.
+
+    The VIO-style alignment (the 4-DoF gauge of visual-inertial odometry; 5 with ``with_scale``):
+
+    1. *Tilt* from every pose, unweighted: roll and pitch of the odometry are referenced to gravity and
+       do not drift, so the rotation's tilt part is that of the chordal mean of ``R_dst R_src^T``.
+       (A position-only fit along a straight tunnel leaves the roll free, and an attitude fit weighted
+       towards take-off takes the tilt from a handful of noisy poses: 0.5 deg of roll and 0.2 deg of
+       pitch on the 60 s benchmark flight, 0.3 m at its end.)
+    2. *Yaw, translation* (and scale): generalised least squares on the centres and the yaws, each error
+       a random walk in the distance travelled on top of white noise (``noise``), Huber loss at
+       ``huber_sigma`` on the whitened residuals (the odometry's innovations: a jump is down-weighted).
+       The fit is anchored where the odometry is still good, near take-off, and the rest of the
+       flight adds what its independent increments say about the yaw.
+    """
+    from scipy.linalg import solve_triangular
+    from scipy.optimize import least_squares
+
+    T_src = np.asarray(T_src, float)
+    T_dst = np.asarray(T_dst, float)
+    n = len(T_src)
+    if n < 2:
+        raise ValueError("gravity_align needs at least 2 poses")
+    Rm = rotation_mean(np.einsum("nij,nkj->nik", T_dst[:, :3, :3], T_src[:, :3, :3]))
+    Rt = tilt_to_z(Rm.T @ np.array([0.0, 0.0, 1.0]))  # world up, seen in the source frame -> +z
+    p1 = T_src[:, :3, 3] @ Rt.T
+    ys = _yaw(np.einsum("ij,njk->nik", Rt, T_src[:, :3, :3]))
+    yd = _yaw(T_dst[:, :3, :3])
+    pd = T_dst[:, :3, 3]
+    d = path_distance(T_dst)
+    # the odometry's error is a random walk in distance: samples are correlated, cov_ij = s0^2 delta_ij +
+    # rw^2 min(d_i, d_j). Whitening the residuals with that covariance's Cholesky factor (generalised least
+    # squares) turns them into independent innovations: an independent-sample weighting would count a
+    # drift once per later pose and let the far end pull the yaw.
+    Lp = _random_walk_cholesky(d, noise.position_sigma0_m, noise.position_rw_m_per_sqrt_m)
+    Ly = _random_walk_cholesky(d, noise.attitude_sigma_rad, noise.yaw_rw_rad_per_sqrt_m)
+    c = p1.mean(axis=0)
+    yaw0 = float(np.angle(np.exp(1j * (yd[0] - ys[0]))))
+    spread_s = np.sqrt(((p1 - c) ** 2).sum(1).mean())
+    spread_d = np.sqrt(((pd - pd.mean(0)) ** 2).sum(1).mean())
+    ls0 = math.log(spread_d / spread_s) if with_scale and spread_s > 1e-12 and spread_d > 1e-12 else 0.0
+    t0 = pd[0] - (math.exp(ls0) * (p1[0] - c) @ _rot_z(yaw0).T) - c
+
+    def parts(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        return math.exp(x[4]) if with_scale else 1.0, _rot_z(x[0]), x[1:4]
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        s, Rz, t = parts(x)
+        q = s * (p1 - c) @ Rz.T + c + t
+        ry = np.angle(np.exp(1j * (ys + x[0] - yd)))
+        return np.concatenate([solve_triangular(Lp, q - pd, lower=True).ravel(),
+                               solve_triangular(Ly, ry, lower=True)])
+
+    x0 = np.array([yaw0, *t0, ls0])
+    sol = least_squares(residuals, x0 if with_scale else x0[:4], loss="huber", f_scale=huber_sigma)
+    x = np.append(sol.x, 0.0) if not with_scale else sol.x
+    s, Rz, t = parts(x)
+    return Sim3(s, Rz @ Rt, c + t - s * Rz @ c)
 
 
 def position_errors(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
@@ -208,12 +317,13 @@ def select_pairs(frame_index: np.ndarray, camera: np.ndarray, T_world_from_cam: 
 
 def register_to_surface(points: np.ndarray, closest: Callable[[np.ndarray], np.ndarray], iterations: int = 30,
                         trim: float = 3.0, min_residual_m: float = 0.02, max_points: int = 8000,
-                        seed: int = 0) -> tuple[Sim3, dict[str, float]]:
+                        seed: int = 0, with_scale: bool = True) -> tuple[Sim3, dict[str, float]]:
     """Similarity ICP of a point cloud onto a reference surface (the tunnel's design model).
 
     ``closest(P)`` returns the closest surface point of each row of P (N, 3). Each iteration matches every
     (sub-sampled) point to its closest surface point, keeps the matches within ``trim`` x the median
-    residual (at least ``min_residual_m``), and composes the weighted Umeyama similarity. Along a straight
+    residual (at least ``min_residual_m``), and composes the Umeyama similarity (rigid without ``with_scale``:
+    when the scale is already metric). Along a straight
     tunnel the axis direction is unobservable (closest points pull across it, never along it), so the
     along-axis position stays where the trajectory alignment put it. Returns (transform, figures).
     """
@@ -231,7 +341,7 @@ def register_to_surface(points: np.ndarray, closest: Callable[[np.ndarray], np.n
         keep = r <= max(trim * float(np.median(r)), min_residual_m)
         if keep.sum() < 10:
             break
-        S = umeyama(X[keep], Y[keep], None, True)
+        S = umeyama(X[keep], Y[keep], None, with_scale)
         X = S.apply(X)
         total = total.then(S)
     r1 = float(np.median(np.linalg.norm(X - closest(X), axis=1)))

@@ -12,16 +12,17 @@ matches are reused; the model stage is recomputed)::
     DIR/summary.json                      figures (see :func:`summarise`)
 
 Modes: ``poses`` holds the logged poses fixed and triangulates (fast; its accuracy is the
-odometry's); ``sfm`` runs rig-aware global (default) or incremental mapping without priors (the rig's
-lever arms give metric scale) and aligns the model to the logged trajectory with a similarity fitted to positions
-and attitude, weighted by the odometry's growing uncertainty (:func:`align.drift_weights`). The
-aligned SfM trajectory is the drift-corrected pose estimate.
+odometry's); ``sfm`` runs rig-aware global (default) or incremental mapping without priors, takes the
+metric scale from the depth camera (or the rig's lever arms), and aligns the model to the logged
+trajectory: tilt from gravity, yaw and position weighted by the odometry's growing uncertainty
+(:func:`align.gravity_align`). The aligned SfM trajectory is the drift-corrected pose estimate.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 import time
@@ -43,25 +44,24 @@ MIN_FRAMES = 3
 
 @dataclass(frozen=True)
 class AlignOptions:
-    """Alignment of the SfM model to the logged trajectory (see align.align_poses).
+    """Alignment of the SfM model to the logged trajectory (see :func:`map_and_align`).
 
-    The rig's lever arms make the SfM model metric, so by default the applied alignment is rigid
+    The model's scale comes from the depth camera or the rig, so by default the applied alignment is rigid
     (``with_scale=False``): a similarity would hand the odometry's scale error (T265-class: ~1-3 %)
     back to the model. The similarity is still fitted and its scale reported (``alignment.scale``:
     odometry scale / model scale, a check of the metric rig)."""
 
-    arm_m: float = 2.0
-    outlier_m: float = 0.5
-    sigma0_m: float = 0.02
-    rw_m_per_sqrt_m: float = 0.05
+    # weights of the trajectory alignment (align.gravity_align): how the odometry's error grows
+    noise: A.OdometryNoise = field(default_factory=A.OdometryNoise)
     with_scale: bool = False
     # 5 %: well above a T265-class odometry scale error (sim/sensors.py: sigma 0.4 %; real T265 ~1-2 %)
     max_scale_error: float = 0.05
-    # when the rig cannot fix the scale: take it from the depth camera (pipeline.depth_scale), not the odometry.
-    # Off by default: on the 60 s benchmark flight the depth ranges from the logged poses were 1.3 % short of
-    # the truth (the wall beside a camera was mapped from ~5 m back, and the drift between the two poses is
-    # not zero-mean over one flight), worse than the odometry's scale; on a 10 s flight it halved the drift.
-    depth_scale: bool = False
+    # scale from the depth camera's ranges (pipeline.depth_scale) when the log has depth clouds: drift-free,
+    # and far tighter than the rig's lever arms or the odometry (0.01 % vs 0.35 % on the 60 s benchmark)
+    depth_scale: bool = True
+    # for the ground-truth figures only (the model's shape accuracy): attitude arm and outlier gate
+    gt_arm_m: float = 2.0
+    gt_outlier_m: float = 0.5
     # "tunnel": after the trajectory alignment, register the points onto the tunnel's design surface
     # (similarity ICP, align.register_to_surface): scale and cross-section position from the as-built
     # geometry instead of the drifting odometry. ``tunnel``: preset or TOML (default: the log's tunnel spec).
@@ -184,8 +184,8 @@ def _with_true_poses(fs: FrameSet) -> FrameSet:
 
 def fit_alignment(rec: Any, fs: FrameSet, opts: AlignOptions, with_scale: bool
                   ) -> tuple[list[str], np.ndarray, A.Sim3]:
-    """(frame keys, SfM base poses (K,4,4), transform onto the logged trajectory) for a model: positions
-    and attitude, drift-weighted (:func:`align.drift_weights`), outliers dropped."""
+    """(frame keys, SfM base poses (K,4,4), transform onto the logged trajectory) for a model: tilt from
+    gravity, yaw and position weighted by the odometry's growing uncertainty (:func:`align.gravity_align`)."""
     from tunnelreport.photogrammetry import colmap as pcm
 
     sfm = pcm.frame_poses(rec, fs)
@@ -193,25 +193,27 @@ def fit_alignment(rec: Any, fs: FrameSet, opts: AlignOptions, with_scale: bool
     logged = {f.key: f.T_world_from_base for f in fs.frames}
     T_src = np.stack([sfm[k] for k in keys])
     T_dst = np.stack([logged[k] for k in keys])
-    w = A.drift_weights(np.stack([f.T_world_from_base for f in fs.frames]), opts.sigma0_m, opts.rw_m_per_sqrt_m)
-    w_by_key = {f.key: w[i] for i, f in enumerate(fs.frames)}
-    ww = np.array([w_by_key[k] for k in keys])
-    return keys, T_src, A.align_poses(T_src, T_dst, ww, opts.arm_m, with_scale, iterations=3,
-                                      outlier_m=opts.outlier_m)
+    return keys, T_src, A.gravity_align(T_src, T_dst, opts.noise, with_scale)
 
 
 def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: ReconstructOptions
                   ) -> tuple[Any, dict[str, np.ndarray], A.Sim3, dict[str, Any]]:
     """SfM, then the alignment onto the logged trajectory, applied to the model.
 
-    Scale: the similarity fit's scale (odometry / model) is the check. Within ``max_scale_error`` of 1
-    the rig made the model metric and the applied transform is rigid (``with_scale=False``). Beyond it
-    the rig's cross-camera overlap was too weak to fix the scale (e.g. the paper's rig flying straight:
-    left, up and right barely overlap), and a model with fixed metric lever arms but a wrong scene
-    scale is also distorted (each camera displaced by scale error x lever arm); the mapping is then
-    redone with the lever arms free (``refine_sensor_from_rig``) and the similarity applied, so the
-    scale comes from the odometry (``scale_source: odometry``).
+    Scale, best source first:
 
+    - ``depth``: the depth camera's ranges against the model, each cloud placed with the SfM pose of its
+      instant (:func:`depth_scale`; drift-free; measured 0.01 % off on the 60 s benchmark flight);
+    - ``rig``: the lever arms, when the similarity fit's scale (odometry / model, reported as
+      ``alignment.scale``) is within ``max_scale_error`` of 1;
+    - ``odometry``: beyond that the rig's cross-camera overlap was too weak to fix the scale (e.g. the
+      paper's rig flying straight: left, up and right barely overlap), and a model with fixed metric lever
+      arms but a wrong scene scale is also distorted (each camera displaced by scale error x lever arm);
+      the mapping is then redone with the lever arms free (``refine_sensor_from_rig``) and the odometry's
+      scale taken, unless the depth camera gives it.
+
+    The model, scaled, is then aligned to the odometry by :func:`align.gravity_align` (scale fixed unless
+    it came from the odometry), and optionally registered onto the tunnel's design surface.
     Returns (model, corrected base poses by key, applied transform, info).
     """
     from tunnelreport.photogrammetry import colmap as pcm
@@ -231,26 +233,22 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
             rec = rec2
             keys, T_src, sim = fit_alignment(rec, fs, a, True)
             info["scale_free_rig"] = round(sim.scale, 6)
-    elif not a.with_scale:
-        keys, T_src, sim = fit_alignment(rec, fs, a, False)
-    _transform(rec, sim)
-    corrected = sim.apply_pose(T_src)
-    if info["scale_source"] == "odometry" and a.depth_scale:
-        # the odometry's scale error and the weighted fit's short early baseline both leak into the model's
-        # scale: take it from the depth camera instead, about the drift-weighted centroid, then re-fit rigidly
+    pre = A.Sim3(1.0, np.eye(3), np.zeros(3))
+    if a.depth_scale:
         s_depth, dinfo = depth_scale(rec, fs)
         info["depth_scale"] = dinfo
         if s_depth is not None:
-            w = A.drift_weights(corrected, a.sigma0_m, a.rw_m_per_sqrt_m)
-            c = (w / w.sum()) @ corrected[:, :3, 3]
-            S = A.Sim3(s_depth, np.eye(3), (1.0 - s_depth) * c)
-            _transform(rec, S)
-            keys, T_src2, rigid = fit_alignment(rec, fs, a, False)
-            _transform(rec, rigid)
-            corrected = rigid.apply_pose(T_src2)
-            sim = sim.then(S).then(rigid)
-            info["scale_source"] = "depth"
             dinfo["ratio"] = round(s_depth, 6)
+            pre = A.Sim3(s_depth, np.eye(3), np.zeros(3))
+            info["scale_source"] = "depth"
+    if info["scale_source"] != "odometry" and not (info["scale_source"] == "rig" and a.with_scale):
+        _transform(rec, pre)
+        keys, T_src, sim = fit_alignment(rec, fs, a, False)
+        sim_total = pre.then(sim)
+    else:
+        sim_total = sim
+    _transform(rec, sim)
+    corrected = sim.apply_pose(T_src)
     if a.register == "tunnel":
         from tunnelreport.config import load_dataclass
         from tunnelreport.geometry.tunnel import Tunnel, TunnelSpec, load_tunnel_spec
@@ -262,14 +260,15 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
         else:
             raise BadInput(f"{fs.log}: --register tunnel needs a tunnel model (--tunnel PRESET|TOML); the log has none")
         xyz, _, _ = pcm.points(rec)
-        S, rinfo = A.register_to_surface(xyz, Tunnel(spec).closest_points)
+        S, rinfo = A.register_to_surface(xyz, Tunnel(spec).closest_points,
+                                         with_scale=info["scale_source"] == "odometry")
         _transform(rec, S)
         corrected = S.apply_pose(corrected)
-        sim = sim.then(S)
+        sim_total = sim_total.then(S)
         info["surface_registration"] = rinfo
-    info.update({"applied_scale": round(sim.scale, 6), "rotation_deg": round(sim.rotation_deg, 4),
-                 "translation_m": [round(float(v), 4) for v in sim.t]})
-    return rec, {k: corrected[i] for i, k in enumerate(keys)}, sim, info
+    info.update({"applied_scale": round(sim_total.scale, 6), "rotation_deg": round(sim_total.rotation_deg, 4),
+                 "translation_m": [round(float(v), 4) for v in sim_total.t]})
+    return rec, {k: corrected[i] for i, k in enumerate(keys)}, sim_total, info
 
 
 def _transform(rec: Any, S: A.Sim3) -> None:
@@ -280,19 +279,26 @@ def _transform(rec: Any, S: A.Sim3) -> None:
     rec.transform(pc.Sim3d(S.scale, pc.Rotation3d(np.ascontiguousarray(S.R)), np.asarray(S.t, float).reshape(3, 1)))
 
 
-def depth_scale(rec: Any, fs: FrameSet, per_image: int = 40, min_rays: int = 50, seed: int = 0
-                ) -> tuple[float | None, dict[str, Any]]:
-    """Metric scale of an aligned model from the depth camera, independent of the odometry's scale.
+def depth_scale(rec: Any, fs: FrameSet, max_dt_s: float = 0.06, radius_m: float = 8.0, max_angle_deg: float = 2.0,
+                min_pairs: int = 50) -> tuple[float | None, dict[str, Any]]:
+    """Metric scale of a model (metric / model units) from the depth camera, free of the odometry's drift.
 
-    For a sample of each registered image's observations, the pixel's ray is cast from the *logged* camera
-    pose into the surface mapped from the logged depth clouds (``gsd.flight.build_surface``: voxel ray cast,
-    then a plane fit of the raw depth points), and that metric range is compared with the model's own
-    range to the point along its ray. The logged pose and the depth map drift together, so the pair is
-    locally consistent however far the odometry has drifted; only its range is used. Returns (the median
-    ratio metric / model, or None with the reason), info with the ray count and the ratio's spread.
+    Each depth cloud logged within ``max_dt_s`` of a registered frame is placed with that frame's *SfM*
+    pose (plus the depth mount, plus the odometry's motion over those few ms): the model points near it
+    are expressed in the depth camera's frame in model units, and the cloud gives their metric range,
+    interpolated on the plane of the 4 cloud points around each point's ray (no more than
+    ``max_angle_deg`` away). Every quantity except the cloud's range comes from the model itself, so the
+    ratio is the model's scale error alone; the depth camera need not see what the inspection cameras
+    see at that instant (the SfM points of the wall ahead were seen by them later or earlier). Returns
+    (median ratio, or None with the reason), info with the pair count and the ratio's spread.
     """
+    from scipy.spatial import cKDTree
+
     from tunnelreport.errors import LogError
-    from tunnelreport.gsd.flight import build_surface, load_flight
+    from tunnelreport.gsd.flight import T_batch, interp_poses, load_flight
+    from tunnelreport.photogrammetry import colmap as pcm
+    from tunnelreport.replay import contract as C
+    from tunnelreport.replay.reader import open_log
 
     try:
         fc = load_flight(Path(fs.log))
@@ -300,53 +306,82 @@ def depth_scale(rec: Any, fs: FrameSet, per_image: int = 40, min_rays: int = 50,
         return None, {"reason": f"log not readable: {e}"}
     if not fc.has_depth:
         return None, {"reason": "no depth topic"}
-    t = fc.est[0]
-    if len(t) < 2:
-        return None, {"reason": "no odometry"}
-    mid = int((int(t[0]) + int(t[-1])) // 2)
-    try:
-        surf = build_surface(fc, Path(fs.log), mid, (int(t[-1]) - int(t[0])) / 2e9 + 1.0)
-    except LogError as e:
-        return None, {"reason": str(e)}
-    by_name = {f.images[c]: (f, c) for f in fs.frames for c in f.images}
-    rng = np.random.default_rng(seed)
-    pts = rec.points3D
-    O, D, L = [], [], []
-    for iid in rec.reg_image_ids():
-        im = rec.image(iid)
-        if im.name not in by_name:
-            continue
-        frame, cam = by_name[im.name]
-        obs = im.get_observation_points2D()
-        if not obs:
-            continue
-        pick = rng.choice(len(obs), size=min(per_image, len(obs)), replace=False)
-        xy = np.array([obs[k].xy for k in pick], float)
-        X = np.array([pts[obs[k].point3D_id].xyz for k in pick], float)
-        T_cw = matrix(im.cam_from_world())
-        C = -T_cw[:3, :3].T @ T_cw[:3, 3]
-        rays_cam = np.asarray(im.camera.cam_from_img(xy), float)
-        rays_cam = np.column_stack([rays_cam, np.ones(len(rays_cam))])
-        T_log = fs.T_world_from_camera(frame, cam)
-        d = rays_cam @ T_log[:3, :3].T
-        O.append(np.broadcast_to(T_log[:3, 3], d.shape))
-        D.append(d / np.linalg.norm(d, axis=1, keepdims=True))
-        L.append(np.linalg.norm(X - C, axis=1))
-    if not O:
-        return None, {"reason": "no observations"}
-    hits = surf.cast(np.vstack(O), np.vstack(D))
-    model = np.concatenate(L)
-    ok = np.isfinite(hits.t) & (model > 1e-6)
-    r = hits.t[ok] / model[ok]
-    if len(r) >= min_rays:  # robust: drop rays that hit another surface than the point (MAD, 3 sigma)
+    if "depth" not in fc.T_base_from_optical:
+        return None, {"reason": "no depth camera mount in /tf_static"}
+    t, p, q = fc.est
+    sfm = pcm.frame_poses(rec, fs)
+    frames = [f for f in fs.frames if f.key in sfm]
+    if len(t) < 2 or not frames or len(rec.points3D) == 0:
+        return None, {"reason": "no odometry, registered frame or model point"}
+    stamps = np.array([f.stamp_ns for f in frames], np.int64)
+    xyz = np.array([pt.xyz for pt in rec.points3D.values()], float)
+    tree = cKDTree(xyz)
+    # the search radius is in model units: take the model's scale from the odometry's (a few % off at most)
+    steps = np.linalg.norm(np.diff(np.stack([sfm[f.key][:3, 3] for f in frames]), axis=0), axis=1)
+    logged = np.linalg.norm(np.diff(np.stack([f.T_world_from_base[:3, 3] for f in frames]), axis=0), axis=1)
+    model_per_m = float(steps.sum() / logged.sum()) if logged.sum() > 1e-6 else 1.0
+    T_bd = fc.T_base_from_optical["depth"]
+    max_range = 1.2 * fc.depth_max_range_m  # beyond: no-return rays published for free space, not surface
+    tan_max = math.radians(max_angle_deg)
+    ratios, clouds = [], 0
+    with open_log(Path(fs.log)) as log:
+        for _, msg in log.messages([C.DEPTH_POINTS], start_ns=int(stamps[0]) - int(max_dt_s * 1e9),
+                                   end_ns=int(stamps[-1]) + int(max_dt_s * 1e9)):
+            k = int(np.argmin(np.abs(stamps - msg.stamp_ns)))
+            if abs(int(stamps[k]) - msg.stamp_ns) > max_dt_s * 1e9:
+                continue
+            cloud = np.asarray(msg.points, float).reshape(-1, 3)
+            r_c = np.linalg.norm(cloud, axis=1)
+            cloud = cloud[np.isfinite(r_c) & (r_c > 1e-6) & (r_c < max_range)]
+            if len(cloud) < 8:
+                continue
+            P, Q, ok = interp_poses(np.array([stamps[k], msg.stamp_ns]), t, p, q)
+            if not ok.all():
+                continue
+            T_k, T_d = T_batch(P, Q)
+            motion = invert_T(T_k) @ T_d  # base(frame) <- base(depth stamp), metric: a few cm at most
+            motion[:3, 3] *= model_per_m
+            T_dm = invert_T(sfm[frames[k].key] @ motion @ _scaled(T_bd, model_per_m))
+            X = xyz[tree.query_ball_point(invert_T(T_dm)[:3, 3], radius_m * model_per_m)]
+            if len(X) == 0:
+                continue
+            Xd = X @ T_dm[:3, :3].T + T_dm[:3, 3]
+            Xd = Xd[Xd[:, 2] > 1e-6]
+            clouds += 1
+            r_x = np.linalg.norm(Xd, axis=1)
+            u = Xd / r_x[:, None]
+            dist, j = cKDTree(cloud / np.linalg.norm(cloud, axis=1, keepdims=True)).query(
+                u, k=4, distance_upper_bound=tan_max)
+            m = np.isfinite(dist).all(axis=1)
+            if not m.any():
+                continue
+            nb = cloud[j[m]]  # (M, 4, 3): a plane through the 4 cloud points around each ray
+            c = nb.mean(axis=1)
+            evals, evecs = np.linalg.eigh(np.einsum("mki,mkj->mij", nb - c[:, None], nb - c[:, None]))
+            nrm = evecs[:, :, 0]
+            cos = np.einsum("mi,mi->m", nrm, u[m])
+            good = (evals[:, 0] < 0.05 * np.maximum(evals[:, 1], 1e-12)) & (np.abs(cos) > 0.2)
+            rng = np.einsum("mi,mi->m", nrm[good], c[good]) / cos[good]
+            ratios.append(rng / r_x[m][good])
+    r = np.concatenate(ratios) if ratios else np.zeros(0)
+    r = r[np.isfinite(r) & (r > 0)]
+    info: dict[str, Any] = {"clouds": clouds, "pairs": int(len(r))}
+    if len(r) >= min_pairs:  # robust: drop pairs on another surface than the point (MAD, 3 sigma)
         med = float(np.median(r))
         mad = 1.4826 * float(np.median(np.abs(r - med)))
         r = r[np.abs(r - med) <= 3.0 * max(mad, 1e-4)]
-    info = {"rays": int(ok.sum()), "inliers": int(len(r))}
-    if len(r) < min_rays:
-        return None, {**info, "reason": f"only {len(r)} depth rays agree (need {min_rays})"}
+    info["inliers"] = int(len(r))
+    if len(r) < min_pairs:
+        return None, {**info, "reason": f"only {len(r)} depth pairs agree (need {min_pairs})"}
     info["ratio_iqr"] = [round(float(np.percentile(r, 25)), 5), round(float(np.percentile(r, 75)), 5)]
     return float(np.median(r)), info
+
+
+def _scaled(T: np.ndarray, s: float) -> np.ndarray:
+    """A rigid transform with its translation scaled (a metric mount in model units)."""
+    T = np.array(T, float, copy=True)
+    T[:3, 3] *= s
+    return T
 
 
 # ----------------------------------------------------------------------------------------------
@@ -531,7 +566,7 @@ def _ground_truth_figures(fs: FrameSet, rec: Any, est: dict[str, np.ndarray], xy
         out["p90_surface_error_mm"] = round(float(np.percentile(d, 90)) * 1000, 3)
         if len(keys) >= 3:
             g = A.align_poses(np.stack([est[k] for k in keys]), np.stack([T_gt[k] for k in keys]),
-                              arm_m=opts.alignment.arm_m, outlier_m=opts.alignment.outlier_m)
+                              arm_m=opts.alignment.gt_arm_m, outlier_m=opts.alignment.gt_outlier_m)
             out["median_surface_error_gt_aligned_mm"] = round(float(np.median(tunnel.clearance(g.apply(xyz))))
                                                               * 1000, 3)
         out["completeness_pct"] = round(completeness(fs, tunnel, xyz, opts.completeness_radius_m), 3)
