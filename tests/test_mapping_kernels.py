@@ -165,7 +165,13 @@ def test_mark_inspected_matches_reference(seed, vs, d_sensed):
         cam = rng.integers(0, 4, 120) if call % 2 else np.array([call])
         g1 = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam, count_only=True)
         assert g1 == rmap.mark_inspected(o, D, 5.0, d_sensed, cam, count_only=True)
-        g2 = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam)
+        rc = M.raycast(vmap, o, D, 5.0)
+        if call == 1:  # the shared walk returns raycast's hits, and the same gain and map update
+            g2, hits = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam, hits=True)
+            assert np.array_equal(hits.hit, rc.hit) and np.array_equal(hits.ijk[rc.hit], rc.ijk[rc.hit])
+            assert np.array_equal(hits.distance_m, rc.distance_m)
+        else:
+            g2 = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam)
         assert g2 == rmap.mark_inspected(o, D, 5.0, d_sensed, cam)
         assert g1 == g2  # count_only predicts the update
         _assert_same(vmap, rmap)

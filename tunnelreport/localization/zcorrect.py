@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from statistics import median
 from typing import Literal
 
 import numpy as np
@@ -148,13 +149,15 @@ class ZCorrector:
         if self._floor_ref is None:
             self._ref.append(z_floor_est)
             if len(self._ref) >= p.ref_samples:
-                self._floor_ref = float(np.median(self._ref))
+                self._floor_ref = float(median(self._ref))
             return self.offset_m
         sample = self._floor_ref - z_floor_est
         self._recent.append(sample)
         if len(self._recent) >= 5:
-            r = np.asarray(self._recent)
-            if float(np.median(np.abs(r - np.median(r)))) > p.rough_mad_m:
+            # statistics.median: these windows hold a few dozen samples, where numpy's call overhead is
+            # most of the replay's z-correction time (50 Hz readings); the values are the same
+            m = median(self._recent)
+            if median([abs(x - m) for x in self._recent]) > p.rough_mad_m:
                 self.stats.range_rough += 1
                 return self.offset_m
         if abs(sample - self.offset_m) > p.gate_m:
@@ -162,7 +165,7 @@ class ZCorrector:
             return self.offset_m
         self.stats.range_accepted += 1
         self._acc.append(sample)
-        self.offset_m = float(np.median(self._acc))
+        self.offset_m = float(median(self._acc))
         return self.offset_m
 
     def update_tag(self, tag_id: int, p_optical: np.ndarray, T_map_from_optical_est: np.ndarray) -> float:
@@ -182,7 +185,7 @@ class ZCorrector:
             return self.offset_m
         self.stats.tag_accepted += 1
         self._tags.append(sample)
-        self.offset_m = float(np.median(self._tags))
+        self.offset_m = float(median(self._tags))
         return self.offset_m
 
     def correct(self, T_map_from_base_est: np.ndarray) -> np.ndarray:

@@ -1083,7 +1083,7 @@ def _set_find_insert(skeys, sused, nused, key):
 
 @njit(cache=True)
 def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs, cam_idx, max_dist, d_sensed,
-                   count_only, vs, inv_vs, skeys, sused):
+                   count_only, vs, inv_vs, skeys, sused, out_ijk, out_dist):
     """Gain (paper Eq. 5-6) of inspection rays, and optionally record the sensing in the map.
 
     Each ray (unit-normalised here) walks to its first occupied voxel within ``max_dist`` (unknown and
@@ -1092,8 +1092,11 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
     sensing distance is > d_sensed (it was not sensed before). Unless ``count_only``, every hit voxel
     gets min distance / camera (ties: lower camera index), the inspected flag if d <= d_sensed, and one
     more view per call. ``skeys`` (S,) int64 all -1 and ``sused`` (S//2,) int64 are scratch (S >= 2 R,
-    power of two); they are left all -1 on return. Returns the gain (int).
+    power of two); they are left all -1 on return. ``out_ijk`` (R, 3) int64 / ``out_dist`` (R,) float64, when
+    of length R (else length 0), receive what :func:`raycast` returns for the same rays (the walk is shared:
+    the replay needs both). Returns the gain (int).
     """
+    record = out_dist.shape[0] == dirs.shape[0]
     d_sensed_mm = np.int64(d_sensed * 1000.0 + 0.5)
     length = max_dist
     if count_only and d_sensed + 0.001 < max_dist:
@@ -1122,10 +1125,15 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
         if not nrm > 0.0:
             continue
         inv = 1.0 / nrm
-        v, _i, _j, _k, d = _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i0, j0, k0, v0,
+        v, vi, vj, vk, d = _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i0, j0, k0, v0,
                                            skip0, dx * inv, dy * inv, dz * inv, length, vs, inv_vs)
         if v < 0:
             continue
+        if record:
+            out_ijk[r, 0] = vi
+            out_ijk[r, 1] = vj
+            out_ijk[r, 2] = vk
+            out_dist[r] = d
         f = flags[v]
         d_mm = np.int64(d * 1000.0 + 0.5)
         not_floor = ((f & CLASS_MASK) >> CLASS_SHIFT) != CLS_FLOOR

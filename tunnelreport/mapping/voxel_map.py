@@ -423,8 +423,13 @@ def fov_ray_grid(hfov_deg: float, vfov_deg: float, n_u: int = 24, n_v: int = 18)
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+_NO_IJK = np.zeros((0, 3), np.int64)
+_NO_DIST = np.zeros(0)
+
+
 def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_dist: float, d_sensed: float,
-                   camera_idx: int | np.ndarray, count_only: bool = False) -> int:
+                   camera_idx: int | np.ndarray, count_only: bool = False, hits: bool = False
+                   ) -> int | tuple[int, RaycastResult]:
     """Inspection gain of a set of camera rays (paper Eq. 5-6) and, unless ``count_only``, record it.
 
     Parameters
@@ -435,11 +440,14 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     d_sensed : desired sensing distance (m; paper: 1.5 / 2.5 / 3.5 m).
     camera_idx : int or (R,) ints in [0, 254], the camera of each ray (stored with the min distance).
     count_only : evaluate without modifying the map (planner candidates).
+    hits : also return what :func:`raycast` (same rays, ``max_dist``) returns, from the same walk; not
+        with ``count_only`` (whose rays stop at d_sensed).
 
     Returns
     -------
     Number of voxels newly sensed: hit (first occupied voxel on a ray) at distance <= d_sensed, not floor,
     and not sensed before (stored minimum distance > d_sensed). Distances are compared in mm.
+    With ``hits``: (that number, RaycastResult).
     """
     O, D = _rays(origins, dirs, "mark_inspected")
     md = _positive(max_dist, "mark_inspected: max_dist")
@@ -447,8 +455,14 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     c = _camera_idx(camera_idx, D.shape[0], "mark_inspected")
     vmap.refresh_classes()
     sk, su = vmap._scratch(D.shape[0])
-    return int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews, O, D,
-                                c, md, ds, bool(count_only), vmap.voxel_size_m, vmap.inv_voxel, sk, su))
+    if hits and count_only:
+        raise BadInput("mark_inspected: hits=True needs count_only=False (count-only rays stop at d_sensed)")
+    n = D.shape[0] if hits else 0
+    ijk, dist = (np.full((n, 3), -1, np.int64), np.full(n, np.inf)) if hits else (_NO_IJK, _NO_DIST)
+    gain = int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
+                                O, D, c, md, ds, bool(count_only), vmap.voxel_size_m, vmap.inv_voxel, sk, su, ijk,
+                                dist))
+    return (gain, RaycastResult(ijk, dist, np.isfinite(dist))) if hits else gain
 
 
 def _camera_idx(camera_idx: int | np.ndarray, n_rays: int, what: str) -> np.ndarray:
@@ -483,7 +497,7 @@ class YawedGain:
         sk, su = vmap._scratch(self._D.shape[0])
         return int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam,
                                     vmap.nviews, self._O, self._D, self.camera_idx, self.max_dist, self.d_sensed,
-                                    True, vmap.voxel_size_m, vmap.inv_voxel, sk, su))
+                                    True, vmap.voxel_size_m, vmap.inv_voxel, sk, su, _NO_IJK, _NO_DIST))
 
 
 # --- walls ----------------------------------------------------------------------------------------------

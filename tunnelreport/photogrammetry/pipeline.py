@@ -233,9 +233,12 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
             rec = rec2
             keys, T_src, sim = fit_alignment(rec, fs, a, True)
             info["scale_free_rig"] = round(sim.scale, 6)
+    # a rig-fixed model a little off scale is a little distorted (each camera off by scale error x lever arm:
+    # 5 mm for 2 % and 0.25 m); re-mapping it with free lever arms changed the corrected drift by 1 % on a
+    # benchmark flight whose rig scale was 2.2 % off, for a second mapping's time, so it is not done
+    s_depth, dinfo = depth_scale(rec, fs) if a.depth_scale else (None, {})
     pre = A.Sim3(1.0, np.eye(3), np.zeros(3))
     if a.depth_scale:
-        s_depth, dinfo = depth_scale(rec, fs)
         info["depth_scale"] = dinfo
         if s_depth is not None:
             dinfo["ratio"] = round(s_depth, 6)
@@ -280,7 +283,7 @@ def _transform(rec: Any, S: A.Sim3) -> None:
 
 
 def depth_scale(rec: Any, fs: FrameSet, max_dt_s: float = 0.06, radius_m: float = 8.0, max_angle_deg: float = 2.0,
-                min_pairs: int = 50) -> tuple[float | None, dict[str, Any]]:
+                min_pairs: int = 50, min_cos: float = 0.2) -> tuple[float | None, dict[str, Any]]:
     """Metric scale of a model (metric / model units) from the depth camera, free of the odometry's drift.
 
     Each depth cloud logged within ``max_dt_s`` of a registered frame is placed with that frame's *SfM*
@@ -360,7 +363,7 @@ def depth_scale(rec: Any, fs: FrameSet, max_dt_s: float = 0.06, radius_m: float 
             evals, evecs = np.linalg.eigh(np.einsum("mki,mkj->mij", nb - c[:, None], nb - c[:, None]))
             nrm = evecs[:, :, 0]
             cos = np.einsum("mi,mi->m", nrm, u[m])
-            good = (evals[:, 0] < 0.05 * np.maximum(evals[:, 1], 1e-12)) & (np.abs(cos) > 0.2)
+            good = (evals[:, 0] < 0.05 * np.maximum(evals[:, 1], 1e-12)) & (np.abs(cos) > min_cos)
             rng = np.einsum("mi,mi->m", nrm[good], c[good]) / cos[good]
             ratios.append(rng / r_x[m][good])
     r = np.concatenate(ratios) if ratios else np.zeros(0)

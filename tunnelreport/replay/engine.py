@@ -171,9 +171,14 @@ CLASS_NAMES = {0: "none", 1: "floor", 2: "wall", 3: "ceiling"}
 
 
 def _quat_to_R(q: np.ndarray) -> np.ndarray:
-    from tunnelreport.geometry.se3 import quat_xyzw_to_matrix
-
-    return quat_xyzw_to_matrix(q)
+    """One xyzw quaternion -> (3, 3), normalised first: geometry.se3.quat_xyzw_to_matrix's formulas in scalar
+    Python (a replay converts one pose per event; numpy's per-call overhead was 35 us of it)."""
+    x, y, z, w = (float(v) for v in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def _T(p: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -798,7 +803,7 @@ class _Engine:
             self.recent_clouds.append((t, pts_odom))
 
     def _on_trigger(self, t: int, _payload: Any) -> None:
-        from tunnelreport.mapping.voxel_map import mark_inspected, raycast
+        from tunnelreport.mapping.voxel_map import mark_inspected
 
         T = self.pose(t)
         if T is None:
@@ -811,9 +816,10 @@ class _Engine:
             self.model_ids.append(("", t))
             return
         o, d = self.bundle.world_pose(T)
-        rc = raycast(self.vmap, o, d, self.mark_len)
-        # = InspectionGain.mark(vmap, T) (same rays, length and d_sensed), without recomputing the rays
-        newly = mark_inspected(self.vmap, o, d, self.mark_len, self.gain.d_sensed, self.bundle.camera_idx)
+        # = InspectionGain.mark(vmap, T) (same rays, length and d_sensed), without recomputing the rays; the
+        # same walk returns each ray's first hit (raycast) for the coverage table
+        newly, rc = mark_inspected(self.vmap, o, d, self.mark_len, self.gain.d_sensed, self.bundle.camera_idx,
+                                   hits=True)
         self.sensed_series.append((t, newly))
         hit = rc.hit
         if hit.any():
