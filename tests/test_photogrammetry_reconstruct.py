@@ -87,6 +87,19 @@ def test_sfm_is_metric_without_priors_and_removes_drift(sfm_run):
     assert len(st) == s["registered_frames"] == len(fs["frames"])
 
 
+def test_one_camera_sfm_takes_its_scale_from_the_depth_camera(log, tmp_path):
+    """One camera: no lever arm fixes the scale and the mapper's is arbitrary. The model is brought near metric
+    from the camera centres, then the depth camera fixes the scale (no warning: points and trajectory agree)."""
+    opts = dataclasses.replace(OPTS, mode="sfm", frames=dataclasses.replace(OPTS.frames, cameras=("left",)))
+    s = reconstruct(log, tmp_path, opts)
+    assert s["registered_pct"] >= 95.0
+    al = s["alignment"]
+    assert al["scale_source"] == "depth" and "warning" not in al
+    assert al["depth_scale"]["ratio"] == pytest.approx(1.0, abs=0.05)  # the centres already made it ~metric
+    assert s["drift_corrected_m"] <= 0.5 * s["drift_raw_m"]
+    assert s["median_surface_error_gt_aligned_mm"] < 2 * s["gsd_mm"]
+
+
 def test_rerun_resumes_from_the_database(log, sfm_run):
     out, s = sfm_run
     s2 = reconstruct(log, out, dataclasses.replace(OPTS, mode="poses"))

@@ -93,6 +93,11 @@ def reconstruct(
 
         summary = run(flight, out, opts, on_stage)
         bar.update(task, completed=len(stages), description="done")
+    warning = (summary.get("alignment") or {}).get("warning")
+    if warning:
+        import sys
+
+        print(f"tunnelreport: warning: {flight}: {warning}", file=sys.stderr)
     emit_summary(summary, None, json_out)
     if not json_out:
         msg = (f"wrote {out}: {summary['registered_frames']}/{summary['frames']} frames registered, "

@@ -310,7 +310,9 @@ def map_incremental(db_path: Path, image_dir: Path, out_dir: Path, options: Mapp
         for rig in db.read_all_rigs():
             orig[rig.rig_id] = rig
     if not pc.align_reconstruction_to_orig_rig_scales(orig, rec):
-        raise RuntimeError("could not restore the rig's metric scale (no registered frame with two cameras)")
+        # no registered frame with two cameras (e.g. a one-camera reconstruction): there is no lever arm to
+        # take the scale from; map_and_align's scale check then takes it from the depth camera or odometry
+        return rec
     return rec
 
 

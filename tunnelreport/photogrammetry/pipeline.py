@@ -223,33 +223,51 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
     if rec is None or rec.num_reg_frames() < MIN_FRAMES:
         raise BadInput(f"{fs.log}: SfM registered fewer than {MIN_FRAMES} frames (too little texture or "
                        f"overlap); try --mode poses")
-    keys, T_src, sim = fit_alignment(rec, fs, a, True)
-    info: dict[str, Any] = {"scale": round(sim.scale, 6), "scale_source": "rig"}
-    if abs(sim.scale - 1.0) > a.max_scale_error:
-        info["scale_source"] = "odometry"
-        rec2 = pcm.map_sfm(db, image_dir, work / "sfm_free_rig",
-                           dataclasses.replace(opts.mapper, refine_sensor_from_rig=True))
-        if rec2 is not None and rec2.num_reg_frames() >= MIN_FRAMES:
-            rec = rec2
-            keys, T_src, sim = fit_alignment(rec, fs, a, True)
-            info["scale_free_rig"] = round(sim.scale, 6)
+    one_camera = len(fs.recon_cameras) == 1  # no lever arm: the model's scale is arbitrary
+    pre = A.Sim3(1.0, np.eye(3), np.zeros(3))  # what is applied to the model before the final alignment
+    if one_camera:
+        s0 = _centre_scale(rec, fs)
+        info: dict[str, Any] = {"scale": round(s0, 6), "scale_source": "odometry"}
+    else:
+        keys, T_src, sim = fit_alignment(rec, fs, a, True)
+        rig_ok = abs(sim.scale - 1.0) <= a.max_scale_error
+        info = {"scale": round(sim.scale, 6), "scale_source": "rig" if rig_ok else "odometry"}
+        s0 = 1.0
+        if not rig_ok:
+            rec2 = pcm.map_sfm(db, image_dir, work / "sfm_free_rig",
+                               dataclasses.replace(opts.mapper, refine_sensor_from_rig=True))
+            if rec2 is not None and rec2.num_reg_frames() >= MIN_FRAMES:
+                rec = rec2
+            s0 = _centre_scale(rec, fs)
+            info["scale_free_rig"] = round(s0, 6)
+    if s0 != 1.0:
+        # bring a model of arbitrary scale near metric first (from the camera centres, which need no lever
+        # arm): the base poses and the depth camera are placed with the logged metric mounts
+        pre = A.Sim3(s0, np.eye(3), np.zeros(3))
+        _transform(rec, pre)
     # a rig-fixed model a little off scale is a little distorted (each camera off by scale error x lever arm:
     # 5 mm for 2 % and 0.25 m); re-mapping it with free lever arms changed the corrected drift by 1 % on a
     # benchmark flight whose rig scale was 2.2 % off, for a second mapping's time, so it is not done
     s_depth, dinfo = depth_scale(rec, fs) if a.depth_scale else (None, {})
-    pre = A.Sim3(1.0, np.eye(3), np.zeros(3))
     if a.depth_scale:
         info["depth_scale"] = dinfo
         if s_depth is not None:
             dinfo["ratio"] = round(s_depth, 6)
-            pre = A.Sim3(s_depth, np.eye(3), np.zeros(3))
+            S = A.Sim3(s_depth, np.eye(3), np.zeros(3))
+            _transform(rec, S)
+            pre = pre.then(S)
+            if info["scale_source"] == "odometry":
+                # the depth camera measures the scale of the points, the odometry (through the camera centres)
+                # that of the trajectory: far apart, the model is distorted
+                gap = s_depth - 1.0
+                if abs(gap) > a.max_scale_error:
+                    info["warning"] = (f"the model's point scale (depth camera) and trajectory scale (odometry) "
+                                       f"differ by {100 * gap:+.1f} %: the model is distorted; use more cameras "
+                                       f"or --mode poses")
             info["scale_source"] = "depth"
-    if info["scale_source"] != "odometry" and not (info["scale_source"] == "rig" and a.with_scale):
-        _transform(rec, pre)
-        keys, T_src, sim = fit_alignment(rec, fs, a, False)
-        sim_total = pre.then(sim)
-    else:
-        sim_total = sim
+    with_scale = info["scale_source"] == "odometry" or (info["scale_source"] == "rig" and a.with_scale)
+    keys, T_src, sim = fit_alignment(rec, fs, a, with_scale)
+    sim_total = pre.then(sim)
     _transform(rec, sim)
     corrected = sim.apply_pose(T_src)
     if a.register == "tunnel":
@@ -272,6 +290,28 @@ def map_and_align(db: Path, image_dir: Path, work: Path, fs: FrameSet, opts: Rec
     info.update({"applied_scale": round(sim_total.scale, 6), "rotation_deg": round(sim_total.rotation_deg, 4),
                  "translation_m": [round(float(v), 4) for v in sim_total.t]})
     return rec, {k: corrected[i] for i, k in enumerate(keys)}, sim_total, info
+
+
+def _centre_scale(rec: Any, fs: FrameSet) -> float:
+    """metric / model scale from the spread of the reference camera's centres, logged against model (no lever
+    arm is involved, so it holds for a model of any scale)."""
+    cam = fs.recon_cameras[0]
+    by_name = {f.images[cam]: f for f in fs.frames if cam in f.images}
+    model, logged = [], []
+    for iid in rec.reg_image_ids():
+        im = rec.image(iid)
+        f = by_name.get(im.name)
+        if f is None:
+            continue
+        T_cw = matrix(im.cam_from_world())
+        model.append(-T_cw[:3, :3].T @ T_cw[:3, 3])
+        logged.append(fs.T_world_from_camera(f, cam)[:3, 3])
+    if len(model) < 2:
+        return 1.0
+    M, L = np.array(model), np.array(logged)
+    sm = float(np.sqrt(((M - M.mean(0)) ** 2).sum(1).mean()))
+    sl = float(np.sqrt(((L - L.mean(0)) ** 2).sum(1).mean()))
+    return sl / sm if sm > 1e-12 and sl > 1e-12 else 1.0
 
 
 def _transform(rec: Any, S: A.Sim3) -> None:
