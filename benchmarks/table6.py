@@ -17,7 +17,10 @@ projected with the true pose (the inspector's clicks). Methods:
 Besides the chosen image, every right-camera image that sees the whole element with a true axis
 distance within 2.52 +- 0.15 m is measured too (mean and max |error| per method).
 
-Usage: ``python benchmarks/table6.py [--log FLIGHT.mcap]`` (without --log the flight is simulated into
+With ``--poses TUM`` (the drift-corrected trajectory of ``tunnelreport reconstruct`` on the same flight)
+a fourth source, ``sfm``, measures with those poses for both the surface and the image.
+
+Usage: ``python benchmarks/table6.py [--log FLIGHT.mcap] [--poses TUM]`` (without --log the flight is simulated into
 a temporary folder, ~5 min on a loaded machine). The last line is a JSON object.
 """
 
@@ -68,6 +71,9 @@ def main() -> None:
     ap.add_argument("--log", type=Path, default=None, help="reuse a flight simulated with SIM_ARGS")
     ap.add_argument("--seed", type=int, default=0, help="seed of the simulated flight (without --log)")
     ap.add_argument("--band", type=float, default=0.15, help="images with true d in 2.52 +- band (m)")
+    ap.add_argument("--poses", type=Path, default=None,
+                    help="also measure with these corrected poses (TUM, e.g. reconstruct's trajectory_tum.txt "
+                         "of the same flight): row 'sfm'")
     args = ap.parse_args()
     t0 = time.perf_counter()
     if args.log is None:
@@ -94,6 +100,8 @@ def main() -> None:
     sources = {"gt": dataclasses.replace(fc, est=fc.gt), "est": fc}
     if zposes is not None:
         sources["zcorr"] = dataclasses.replace(fc, est=zposes)
+    if args.poses is not None:
+        sources["sfm"] = dataclasses.replace(fc, est=load_flight(flight, args.poses).est)
     pin = fc.cameras["right"]
     rows, stats, chosen = [], {}, {}
     cams_T_true, _ = camera_pose(fc, "right", fc.stamps["right"], "gt")
