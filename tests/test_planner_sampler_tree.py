@@ -252,6 +252,26 @@ def test_visited_nodes_and_crumbs_carry_no_gain():
     assert tr.visited[[i for i in range(tr.n) if tuple(tr.pos[i]) == (2.0, 0.0, 2.0)][0]]
 
 
+def test_prune_keeps_the_frontier_and_its_branch():
+    """Far nodes are pruned, except the strongest unvisited ones (the frontier) and the branch leading to them."""
+    pl = _bare_planner(prune_distance_m=10.0, frontier_keep=1, frontier_keep_gain=3.0, min_gain=8.0,
+                       min_gain_per_d2=0.0)
+    tr = pl.tree
+    tr.add(np.array([0.0, 0.0, 2.0]), 0.0, -1, 0.0, 0.0, 0)  # 0: root, at the vehicle
+    for x, par, g in [(8.0, 0, 10.0), (16.0, 1, 5.0), (24.0, 2, 200.0), (30.0, 3, 0.0),  # 1-4: a branch ahead
+                      (-15.0, 0, 100.0), (-20.0, 0, 20.0)]:  # 5: strong but behind, 6: weak
+        tr.add(np.array([x, 0.0, 2.0]), 0.0, par, g, abs(x - tr.pos[par][0]), 0)
+    tr.visited[5] = True  # the vehicle stood there: not a frontier
+    pl._prune(np.array([0.0, 0.0, 2.0]))
+    xs = sorted(float(v) for v in tr.pos[: tr.n, 0])
+    assert xs == [0.0, 8.0, 16.0, 24.0]  # the 200-voxel node 24 m ahead and its branch; its child and the rest go
+    pl2 = _bare_planner(prune_distance_m=10.0, frontier_keep=0)
+    for p, par, g in [((0.0, 0.0, 2.0), -1, 0.0), ((24.0, 0.0, 2.0), 0, 200.0)]:
+        pl2.tree.add(np.array(p), 0.0, par, g, 0.0, 0)
+    pl2._prune(np.zeros(3))
+    assert pl2.tree.n == 1  # frontier_keep = 0: the paper's receding horizon
+
+
 def test_planner_preset_loads_and_names_a_bad_key(tmp_path):
     from tunnelreport.errors import ConfigError
     from tunnelreport.planner.inspection import load_inspection_params

@@ -57,6 +57,8 @@ class InspectionParams:
     refresh_per_plan: int = 2
     max_nodes: int = 400
     prune_distance_m: float = 25.0
+    frontier_keep: int = 10  # ours: far nodes of highest gain kept through pruning (the frontier); 0: the paper
+    frontier_keep_gain: float = 3.0  # ... if their gain is at least this x the gain floor
     sample_ahead_m: float = 6.0
     sample_behind_m: float = 6.0
     rough_width_m: float = 10.0
@@ -581,11 +583,30 @@ class InspectionPlanner:
         return None
 
     def _prune(self, p: np.ndarray) -> None:
+        """Drop nodes farther than ``prune_distance_m``, except the ``frontier_keep`` far nodes of highest gain
+        (at least ``frontier_keep_gain`` x the gain floor) and the branches leading to them.
+
+        Without the exception the receding horizon forgets the frontier: after the value (Eq. 3) has taken
+        the vehicle back for a patch it missed, the unexplored tunnel ahead is out of the tree and out of
+        the sampling volume, and nearby leftovers above the gain floor keep it in the explored section
+        (measured on rome-sim: two of three seeds shuttled within the first 30-35 m for 900 s). A kept
+        frontier node competes by its value like any other (AEP's cached frontier, Selin et al. 2019)."""
         tr = self.tree
-        far = np.linalg.norm(tr.pos[: tr.n] - p, axis=1) > self.p.prune_distance_m
+        n = tr.n
+        far = np.linalg.norm(tr.pos[:n] - p, axis=1) > self.p.prune_distance_m
         far[0] = False
-        if far.any():
-            tr.keep(~far)
+        if not far.any():
+            return
+        keep = ~far
+        k = self.p.frontier_keep
+        if k > 0:
+            strong = np.flatnonzero(far & ~tr.visited[:n] & (tr.gain[:n] >= self.p.frontier_keep_gain * self.p.gain_floor))
+            for i in strong[np.argsort(-tr.gain[strong], kind="stable")][:k]:
+                j = int(i)
+                while j > 0 and not keep[j]:  # the node and its branch back to the kept part of the tree
+                    keep[j] = True
+                    j = int(tr.parent[j])
+        tr.keep(keep)
 
     # -- the planner interface ----------------------------------------------------------------
     def plan(self, inp: PlannerInput) -> Setpoint:
