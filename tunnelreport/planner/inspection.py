@@ -600,7 +600,8 @@ class InspectionPlanner:
         keep = ~far
         k = self.p.frontier_keep
         if k > 0:
-            strong = np.flatnonzero(far & ~tr.visited[:n] & (tr.gain[:n] >= self.p.frontier_keep_gain * self.p.gain_floor))
+            floor = self.p.frontier_keep_gain * self.p.gain_floor
+            strong = np.flatnonzero(far & ~tr.visited[:n] & (tr.gain[:n] >= floor))
             for i in strong[np.argsort(-tr.gain[strong], kind="stable")][:k]:
                 j = int(i)
                 while j > 0 and not keep[j]:  # the node and its branch back to the kept part of the tree
