@@ -83,3 +83,23 @@ def test_oracle_flies_its_path_without_collision(straight):
     assert np.all(np.abs((3.5 - np.abs(y)) - 1.125) < 0.35)
     assert sum(n for _, n in r.sensed_series) > 0
 
+
+
+def test_goal_return_reaches_the_goal_and_comes_back(straight):
+    """The real test's mission, shortened: a goal 8 m ahead, then back to take-off; the flight ends 2 s after
+    the planner reports it complete, well before the cap."""
+    from tunnelreport.evaluate.runner import _load_planners
+    from tunnelreport.planner.base import Limits
+
+    _load_planners()
+    cfg = SimConfig(tunnel=straight, planner="ours", mission="goal-return", goal_distance_m=8.0, d_sensed_m=2.5,
+                    duration_s=300.0, images=False, seed=0,
+                    limits=Limits(v_max_m_s=1.0, max_height_m=5.0, collision_radius_m=1.0, safety_distance_m=1.0))
+    w = build_world(cfg)
+    r = run_flight(cfg, w, _Null())
+    s, _, _ = w.tunnel.local_coordinates(r.true_positions)
+    assert r.collisions == 0
+    assert [e.kind for e in r.events] == ["mission-complete"]
+    assert r.duration_s < 300.0
+    assert s.max() >= s[0] + 8.0 - 1.5  # within 1.5 m of the goal (the planner's switching radius)
+    assert abs(s[-1] - s[0]) < 1.5  # back at take-off

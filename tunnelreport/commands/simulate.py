@@ -7,6 +7,9 @@ from typing import Annotated
 
 import typer
 
+# goal-return flights end when the mission completes; this only caps one that never does
+GOAL_RETURN_CAP_S = 900.0
+
 
 def register(app: typer.Typer) -> None:
     app.command("simulate")(simulate)
@@ -34,7 +37,9 @@ def simulate(
     mission: Annotated[str, typer.Option(help="explore (fly for --duration) or goal-return.")] = "explore",
     d_sensed: Annotated[float, typer.Option(help="Desired sensing distance d_sensed (m); wall following "
                                             "uses Table 4's distance and height for it.")] = 2.5,
-    duration: Annotated[float, typer.Option(help="Simulated flight time (s).", min=0.1)] = 60.0,
+    duration: Annotated[float | None, typer.Option(help="Simulated flight time (s); default 60 for explore, and "
+                                                   "for goal-return a 900 s cap (the flight ends 2 s after the "
+                                                   "mission completes).", min=0.1)] = None,
     seed: Annotated[int, typer.Option(help="Seed of every random draw (same seed, same log).")] = 0,
     images: Annotated[bool, typer.Option("--images/--no-images", help="Render the inspection cameras.")]
     = True,
@@ -94,6 +99,8 @@ def simulate(
                        "correction runs offline: replay --z-correction apriltag on a log with /apriltags)")
     from tunnelreport.geometry.tunnel import load_tunnel_spec
 
+    if duration is None:
+        duration = GOAL_RETURN_CAP_S if mission == "goal-return" else 60.0
     site = load_tunnel_spec(tunnel).limits
     max_speed = max_speed if max_speed is not None else (site.max_speed_m_s or 2.0)
     max_height = max_height if max_height is not None else (site.max_height_m or 100.0)

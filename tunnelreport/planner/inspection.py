@@ -81,7 +81,7 @@ class InspectionParams:
     # goal-return missions: value per metre of progress towards the mission goal. A viewpoint near the
     # wall gains up to ~200 voxels per camera (16 x 12 rays), so 25 per metre (100 per 4 m segment)
     # makes progress matter without drowning the inspection gain.
-    p_goal: float = 25.0
+    p_goal: float = 5.0
     mission_behind_m: float = 1.0  # goal-return: samples at most this far behind the vehicle
     # geofence along the tunnel (the operator's survey section, as the wall follower's): no node more than
     # this far behind the take-off point (the take-off is near the portal; beyond it is open air)
