@@ -253,13 +253,15 @@ def test_visited_nodes_and_crumbs_carry_no_gain():
 
 
 def test_prune_keeps_the_frontier_and_its_branch():
-    """Far nodes are pruned, except the strongest unvisited ones (the frontier) and the branch leading to them."""
+    """Far nodes are pruned, except the strongest unvisited one at the leading edge (the frontier) and the
+    branch leading to it; a stronger leftover far behind the farthest point flown goes."""
     pl = _bare_planner(prune_distance_m=10.0, frontier_keep=1, frontier_keep_gain=3.0, min_gain=8.0,
-                       min_gain_per_d2=0.0)
+                       min_gain_per_d2=0.0, frontier_band_m=6.0)
     tr = pl.tree
     tr.add(np.array([0.0, 0.0, 2.0]), 0.0, -1, 0.0, 0.0, 0)  # 0: root, at the vehicle
     for x, par, g in [(8.0, 0, 10.0), (16.0, 1, 5.0), (24.0, 2, 200.0), (30.0, 3, 0.0),  # 1-4: a branch ahead
-                      (-15.0, 0, 100.0), (-20.0, 0, 20.0)]:  # 5: strong but behind, 6: weak
+                      (-15.0, 0, 100.0), (-20.0, 0, 20.0),  # 5: strong but visited, 6: weak
+                      (-12.0, 0, 500.0)]:  # 7: the strongest, but a leftover 12 m behind the leading edge
         tr.add(np.array([x, 0.0, 2.0]), 0.0, par, g, abs(x - tr.pos[par][0]), 0)
     tr.visited[5] = True  # the vehicle stood there: not a frontier
     pl._prune(np.array([0.0, 0.0, 2.0]))

@@ -59,6 +59,7 @@ class InspectionParams:
     prune_distance_m: float = 25.0
     frontier_keep: int = 10  # ours: far nodes of highest gain kept through pruning (the frontier); 0: the paper
     frontier_keep_gain: float = 3.0  # ... if their gain is at least this x the gain floor
+    frontier_band_m: float = 6.0  # ... and they lie at most this far behind the farthest point flown
     sample_ahead_m: float = 6.0
     sample_behind_m: float = 6.0
     rough_width_m: float = 10.0
@@ -287,6 +288,7 @@ class InspectionPlanner:
         self.explore_sign = 1.0
         self.extent_m = float(extent_m)  # geofence: the survey section's length ahead of take-off (m)
         self._s_est = 0.0  # distance flown along the tunnel axis from take-off (m), for the geofence
+        self._s_max = 0.0  # the farthest of it so far: the explored section's leading edge
         self._p_prev: np.ndarray | None = None
         self._fence_sign = 1.0
 
@@ -583,14 +585,17 @@ class InspectionPlanner:
         return None
 
     def _prune(self, p: np.ndarray) -> None:
-        """Drop nodes farther than ``prune_distance_m``, except the ``frontier_keep`` far nodes of highest gain
-        (at least ``frontier_keep_gain`` x the gain floor) and the branches leading to them.
+        """Drop nodes farther than ``prune_distance_m``, except the frontier: the ``frontier_keep`` unvisited far
+        nodes of highest gain (at least ``frontier_keep_gain`` x the gain floor) that lie at the leading edge of
+        the section explored (within ``frontier_band_m`` behind the farthest point flown, or beyond it), and
+        the branches leading to them.
 
         Without the exception the receding horizon forgets the frontier: after the value (Eq. 3) has taken
         the vehicle back for a patch it missed, the unexplored tunnel ahead is out of the tree and out of
         the sampling volume, and nearby leftovers above the gain floor keep it in the explored section
         (measured on rome-sim: two of three seeds shuttled within the first 30-35 m for 900 s). A kept
-        frontier node competes by its value like any other (AEP's cached frontier, Selin et al. 2019)."""
+        frontier node competes by its value like any other (AEP's cached frontier, Selin et al. 2019).
+        Far leftovers behind are not kept: kept, they pulled the vehicle back and forth at 3.5 m."""
         tr = self.tree
         n = tr.n
         far = np.linalg.norm(tr.pos[:n] - p, axis=1) > self.p.prune_distance_m
@@ -601,7 +606,9 @@ class InspectionPlanner:
         k = self.p.frontier_keep
         if k > 0:
             floor = self.p.frontier_keep_gain * self.p.gain_floor
-            strong = np.flatnonzero(far & ~tr.visited[:n] & (tr.gain[:n] >= floor))
+            s_node = self._s_est + ((tr.pos[:n] - p) @ self.axis) * self._fence_sign
+            lead = s_node >= self._s_max - self.p.frontier_band_m
+            strong = np.flatnonzero(far & lead & ~tr.visited[:n] & (tr.gain[:n] >= floor))
             for i in strong[np.argsort(-tr.gain[strong], kind="stable")][:k]:
                 j = int(i)
                 while j > 0 and not keep[j]:  # the node and its branch back to the kept part of the tree
@@ -623,6 +630,7 @@ class InspectionPlanner:
                 self.sampler.behind_m = self.p.mission_behind_m
         if self._p_prev is not None:
             self._s_est += float((p - self._p_prev) @ self.axis) * self._fence_sign
+            self._s_max = max(self._s_max, self._s_est)
         self._p_prev = p.copy()
         self._robot = p
         if self.phase == "takeoff":  # climb vertically clear of the floor before planning
