@@ -274,6 +274,26 @@ def test_prune_keeps_the_frontier_and_its_branch():
     assert pl2.tree.n == 1  # frontier_keep = 0: the paper's receding horizon
 
 
+def test_segments_keep_clear_of_unknown_space_beyond_the_clearing_sphere():
+    """A depth frame carves a pyramid of free space towards a wall 8 m ahead; around it all is unknown. A segment
+    down the pyramid's axis is free on its centreline, but near the apex unknown space (possibly a surface never
+    seen) lies within unknown_clearance_m of it: blocked; far from the apex, or with the optimistic check, free."""
+    from tunnelreport.mapping.voxel_map import MapParams, VoxelMap, integrate_cloud
+
+    vmap = VoxelMap(MapParams(voxel_size_m=0.2))
+    g = np.linspace(-1.5, 1.5, 31)
+    yy, zz = np.meshgrid(g, g)
+    wall = np.column_stack([np.full(yy.size, 8.0), yy.ravel(), zz.ravel()])
+    for _ in range(3):
+        integrate_cloud(vmap, wall, np.zeros(3), 10.0)
+    for ru, near, far in ((0.6, False, True), (0.0, True, True)):
+        pl = InspectionPlanner(load_rig(), InspectionParams(unknown_clearance_m=ru))
+        pl._robot = np.array([-20.0, 0.0, 0.0])  # the clearing sphere is elsewhere
+        # half-width of the free pyramid: 1.5 / 8 of the range (0.4 m at 2 m, 1.1 m at 6 m)
+        assert pl._free(vmap, np.array([2.0, 0.0, 0.0]), np.array([3.0, 0.0, 0.0])) is near
+        assert pl._free(vmap, np.array([5.5, 0.0, 0.0]), np.array([6.0, 0.0, 0.0])) is far
+
+
 def test_planner_preset_loads_and_names_a_bad_key(tmp_path):
     from tunnelreport.errors import ConfigError
     from tunnelreport.planner.inspection import load_inspection_params

@@ -67,6 +67,7 @@ class InspectionParams:
     rough_height_m: float = 8.0
     goal_reached_m: float = 0.3
     clearing_radius_m: float = 1.5
+    unknown_clearance_m: float = 0.6  # ours: keep this far from unknown space too (0: the optimistic check)
     takeoff_height_m: float = 2.5
     min_node_spacing_m: float = 0.5
     walls_every: int = 5  # wall detection every this many planner calls (2 Hz at 10 Hz; it costs ~1.4 ms)
@@ -316,7 +317,12 @@ class InspectionPlanner:
                     if t_exit >= 1.0:
                         return True
                     start = a + max(0.0, t_exit) * d
-        return is_free_segment(vmap, start, b, 0.0, UnknownPolicy.CENTRELINE)
+        if not is_free_segment(vmap, start, b, 0.0, UnknownPolicy.CENTRELINE):
+            return False
+        # unknown space near the path may be a surface the depth camera never saw (the arch above a level
+        # camera): keep ``unknown_clearance_m`` from it too (the radius pass above sees occupied voxels only)
+        ru = self.p.unknown_clearance_m
+        return ru <= 0 or is_free_segment(vmap, start, b, ru, UnknownPolicy.OCCUPIED)
 
     def _in_fence(self, x: np.ndarray) -> bool:
         """Inside the survey section: from ``fence_behind_takeoff_m`` behind take-off to ``extent_m`` ahead,
