@@ -6,6 +6,8 @@ Quaternions are xyzw (ROS order) unless the name says ``wxyz`` (COLMAP's order).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 # Rotation from a camera *link* frame (x forward, y left, z up; REP 103) to its *optical* frame
@@ -59,6 +61,17 @@ def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
     R[..., 2, 1] = 2 * (y * z + x * w)
     R[..., 2, 2] = 1 - 2 * (x * x + y * y)
     return R
+
+
+def quat_xyzw_to_matrix_one(q) -> np.ndarray:
+    """:func:`quat_xyzw_to_matrix` for one quaternion, in scalar arithmetic: per-event callers (the replay
+    converts one pose per message) would spend most of the time in numpy's per-call overhead (~35 us)."""
+    x, y, z, w = (float(v) for v in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:

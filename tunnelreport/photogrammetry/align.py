@@ -165,15 +165,6 @@ def tilt_to_z(v: np.ndarray) -> np.ndarray:
     return np.eye(3) + K + K @ K / (1.0 + c)
 
 
-def _yaw(R: np.ndarray) -> np.ndarray:
-    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def _random_walk_cholesky(d: np.ndarray, sigma0: float, rw: float) -> np.ndarray:
     """Lower Cholesky factor of ``sigma0^2 I + rw^2 min(d_i, d_j)`` (white noise on a random walk in d)."""
     cov = sigma0**2 * np.eye(len(d)) + rw**2 * np.minimum.outer(d, d)
@@ -200,6 +191,8 @@ def gravity_align(T_src: np.ndarray, T_dst: np.ndarray, noise: OdometryNoise = O
     from scipy.linalg import solve_triangular
     from scipy.optimize import least_squares
 
+    from tunnelreport.geometry.se3 import matrix_to_rpy, rot_z, wrap_angle
+
     T_src = np.asarray(T_src, float)
     T_dst = np.asarray(T_dst, float)
     n = len(T_src)
@@ -208,8 +201,8 @@ def gravity_align(T_src: np.ndarray, T_dst: np.ndarray, noise: OdometryNoise = O
     Rm = rotation_mean(np.einsum("nij,nkj->nik", T_dst[:, :3, :3], T_src[:, :3, :3]))
     Rt = tilt_to_z(Rm.T @ np.array([0.0, 0.0, 1.0]))  # world up, seen in the source frame -> +z
     p1 = T_src[:, :3, 3] @ Rt.T
-    ys = _yaw(np.einsum("ij,njk->nik", Rt, T_src[:, :3, :3]))
-    yd = _yaw(T_dst[:, :3, :3])
+    ys = matrix_to_rpy(np.einsum("ij,njk->nik", Rt, T_src[:, :3, :3]))[:, 2]
+    yd = matrix_to_rpy(T_dst[:, :3, :3])[:, 2]
     pd = T_dst[:, :3, 3]
     d = path_distance(T_dst)
     # the odometry's error is a random walk in distance: samples are correlated, cov_ij = s0^2 delta_ij +
@@ -219,19 +212,19 @@ def gravity_align(T_src: np.ndarray, T_dst: np.ndarray, noise: OdometryNoise = O
     Lp = _random_walk_cholesky(d, noise.position_sigma0_m, noise.position_rw_m_per_sqrt_m)
     Ly = _random_walk_cholesky(d, noise.attitude_sigma_rad, noise.yaw_rw_rad_per_sqrt_m)
     c = p1.mean(axis=0)
-    yaw0 = float(np.angle(np.exp(1j * (yd[0] - ys[0]))))
+    yaw0 = float(wrap_angle(yd[0] - ys[0]))
     spread_s = np.sqrt(((p1 - c) ** 2).sum(1).mean())
     spread_d = np.sqrt(((pd - pd.mean(0)) ** 2).sum(1).mean())
     ls0 = math.log(spread_d / spread_s) if with_scale and spread_s > 1e-12 and spread_d > 1e-12 else 0.0
-    t0 = pd[0] - (math.exp(ls0) * (p1[0] - c) @ _rot_z(yaw0).T) - c
+    t0 = pd[0] - (math.exp(ls0) * (p1[0] - c) @ rot_z(yaw0).T) - c
 
     def parts(x: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        return math.exp(x[4]) if with_scale else 1.0, _rot_z(x[0]), x[1:4]
+        return math.exp(x[4]) if with_scale else 1.0, rot_z(x[0]), x[1:4]
 
     def residuals(x: np.ndarray) -> np.ndarray:
         s, Rz, t = parts(x)
         q = s * (p1 - c) @ Rz.T + c + t
-        ry = np.angle(np.exp(1j * (ys + x[0] - yd)))
+        ry = wrap_angle(ys + x[0] - yd)
         return np.concatenate([solve_triangular(Lp, q - pd, lower=True).ravel(),
                                solve_triangular(Ly, ry, lower=True)])
 

@@ -309,10 +309,9 @@ def map_incremental(db_path: Path, image_dir: Path, out_dir: Path, options: Mapp
     with pc.Database.open(str(db_path)) as db:
         for rig in db.read_all_rigs():
             orig[rig.rig_id] = rig
-    if not pc.align_reconstruction_to_orig_rig_scales(orig, rec):
-        # no registered frame with two cameras (e.g. a one-camera reconstruction): there is no lever arm to
-        # take the scale from; map_and_align's scale check then takes it from the depth camera or odometry
-        return rec
+    # False when no registered frame has two cameras (e.g. a one-camera reconstruction): there is no lever arm
+    # to take the scale from, and map_and_align takes it from the camera centres and the depth camera
+    pc.align_reconstruction_to_orig_rig_scales(orig, rec)
     return rec
 
 

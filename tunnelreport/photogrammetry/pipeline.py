@@ -303,8 +303,7 @@ def _centre_scale(rec: Any, fs: FrameSet) -> float:
         f = by_name.get(im.name)
         if f is None:
             continue
-        T_cw = matrix(im.cam_from_world())
-        model.append(-T_cw[:3, :3].T @ T_cw[:3, 3])
+        model.append(np.asarray(im.projection_center(), float).reshape(3))
         logged.append(fs.T_world_from_camera(f, cam)[:3, 3])
     if len(model) < 2:
         return 1.0
@@ -365,7 +364,7 @@ def depth_scale(rec: Any, fs: FrameSet, max_dt_s: float = 0.06, radius_m: float 
     model_per_m = float(steps.sum() / logged.sum()) if logged.sum() > 1e-6 else 1.0
     T_bd = fc.T_base_from_optical["depth"]
     max_range = 1.2 * fc.depth_max_range_m  # beyond: no-return rays published for free space, not surface
-    tan_max = math.radians(max_angle_deg)
+    max_chord = math.radians(max_angle_deg)  # neighbours are searched among unit vectors: chord ~ angle
     ratios, clouds = [], 0
     with open_log(Path(fs.log)) as log:
         for _, msg in log.messages([C.DEPTH_POINTS], start_ns=int(stamps[0]) - int(max_dt_s * 1e9),
@@ -375,7 +374,8 @@ def depth_scale(rec: Any, fs: FrameSet, max_dt_s: float = 0.06, radius_m: float 
                 continue
             cloud = np.asarray(msg.points, float).reshape(-1, 3)
             r_c = np.linalg.norm(cloud, axis=1)
-            cloud = cloud[np.isfinite(r_c) & (r_c > 1e-6) & (r_c < max_range)]
+            ret = np.isfinite(r_c) & (r_c > 1e-6) & (r_c < max_range)
+            cloud, r_c = cloud[ret], r_c[ret]
             if len(cloud) < 8:
                 continue
             P, Q, ok = interp_poses(np.array([stamps[k], msg.stamp_ns]), t, p, q)
@@ -384,17 +384,17 @@ def depth_scale(rec: Any, fs: FrameSet, max_dt_s: float = 0.06, radius_m: float 
             T_k, T_d = T_batch(P, Q)
             motion = invert_T(T_k) @ T_d  # base(frame) <- base(depth stamp), metric: a few cm at most
             motion[:3, 3] *= model_per_m
-            T_dm = invert_T(sfm[frames[k].key] @ motion @ _scaled(T_bd, model_per_m))
-            X = xyz[tree.query_ball_point(invert_T(T_dm)[:3, 3], radius_m * model_per_m)]
+            T_md = sfm[frames[k].key] @ motion @ _scaled(T_bd, model_per_m)  # the depth camera in the model
+            X = xyz[tree.query_ball_point(T_md[:3, 3], radius_m * model_per_m)]
             if len(X) == 0:
                 continue
+            T_dm = invert_T(T_md)
             Xd = X @ T_dm[:3, :3].T + T_dm[:3, 3]
             Xd = Xd[Xd[:, 2] > 1e-6]
             clouds += 1
             r_x = np.linalg.norm(Xd, axis=1)
             u = Xd / r_x[:, None]
-            dist, j = cKDTree(cloud / np.linalg.norm(cloud, axis=1, keepdims=True)).query(
-                u, k=4, distance_upper_bound=tan_max)
+            dist, j = cKDTree(cloud / r_c[:, None]).query(u, k=4, distance_upper_bound=max_chord)
             m = np.isfinite(dist).all(axis=1)
             if not m.any():
                 continue
@@ -518,6 +518,8 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 def image_depths(rec: Any) -> dict[str, float]:
     """Image name -> median depth (m) of the points it observes."""
+    from tunnelreport.photogrammetry import colmap as pcm
+
     out = {}
     pts = rec.points3D
     for iid in rec.reg_image_ids():
@@ -526,16 +528,10 @@ def image_depths(rec: Any) -> dict[str, float]:
         if not ids:
             continue
         xyz = np.array([pts[i].xyz for i in ids])
-        T = matrix(im.cam_from_world())
+        T = pcm.matrix(im.cam_from_world())
         z = xyz @ T[:3, :3][2] + T[2, 3]
         out[im.name] = float(np.median(z))
     return out
-
-
-def matrix(r: Any) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :4] = r.matrix()
-    return T
 
 
 def summarise(fs: FrameSet, rec: Any, est: dict[str, np.ndarray], xyz: np.ndarray, err: np.ndarray, tl: np.ndarray,

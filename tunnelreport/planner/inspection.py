@@ -317,11 +317,15 @@ class InspectionPlanner:
                     if t_exit >= 1.0:
                         return True
                     start = a + max(0.0, t_exit) * d
-        if not is_free_segment(vmap, start, b, 0.0, UnknownPolicy.CENTRELINE):
-            return False
         # unknown space near the path may be a surface the depth camera never saw (the arch above a level
         # camera): keep ``unknown_clearance_m`` from it too (the radius pass above sees occupied voxels only)
         ru = self.p.unknown_clearance_m
+        if ru >= 0.5 * math.sqrt(3.0) * vmap.voxel_size_m:
+            # every voxel the segment crosses has its centre within ru of it: this one check also requires
+            # the centreline to run through observed free voxels
+            return is_free_segment(vmap, start, b, ru, UnknownPolicy.OCCUPIED)
+        if not is_free_segment(vmap, start, b, 0.0, UnknownPolicy.CENTRELINE):
+            return False
         return ru <= 0 or is_free_segment(vmap, start, b, ru, UnknownPolicy.OCCUPIED)
 
     def _in_fence(self, x: np.ndarray) -> bool:

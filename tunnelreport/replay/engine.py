@@ -171,14 +171,9 @@ CLASS_NAMES = {0: "none", 1: "floor", 2: "wall", 3: "ceiling"}
 
 
 def _quat_to_R(q: np.ndarray) -> np.ndarray:
-    """One xyzw quaternion -> (3, 3), normalised first: geometry.se3.quat_xyzw_to_matrix's formulas in scalar
-    Python (a replay converts one pose per event; numpy's per-call overhead was 35 us of it)."""
-    x, y, z, w = (float(v) for v in q)
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    from tunnelreport.geometry.se3 import quat_xyzw_to_matrix_one
+
+    return quat_xyzw_to_matrix_one(q)
 
 
 def _T(p: np.ndarray, R: np.ndarray) -> np.ndarray:
