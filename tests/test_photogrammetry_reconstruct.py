@@ -136,6 +136,18 @@ def test_cli_exit_2_on_too_few_frames(tmp_path_factory):
     assert isinstance(r.exception, BadInput) and r.exception.exit_code == 2
 
 
+def test_an_unreadable_log_fails_before_any_output(tmp_path):
+    from tunnelreport.errors import LogError
+
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not a log")
+    for log in (tmp_path / "missing.mcap", junk):
+        out = tmp_path / f"out_{log.stem}"
+        with pytest.raises(LogError):
+            reconstruct(log, out, OPTS)
+        assert not out.exists()
+
+
 def test_interrupted_run_leaves_a_resumable_database(log, tmp_path, monkeypatch):
     """Ctrl-C after feature extraction (before the rig is applied): the rerun reuses every feature."""
     from tunnelreport.photogrammetry import colmap as pcm

@@ -121,9 +121,12 @@ def reconstruct(log: str | Path, out_dir: str | Path, opts: ReconstructOptions =
     """Run the chain (module doc) and return the summary (also written to ``out_dir/summary.json``)."""
     from tunnelreport.atomic import write_json
     from tunnelreport.photogrammetry import colmap as pcm
+    from tunnelreport.replay.reader import open_log
 
     log = Path(log)
     out_dir = Path(out_dir)
+    with open_log(log):  # a missing or unreadable log fails here, before the output folder exists
+        pass
     out_dir.mkdir(parents=True, exist_ok=True)
 
     def stage(name: str, frac: float = 0.0) -> None:
