@@ -116,6 +116,7 @@ def gain_timing(world, res, n: int = 300, seed: int = 5) -> dict:
         tr.append(time.perf_counter() - t0)
     return {"gain_eval_us_median": float(np.median(tg) * 1e6), "gain_eval_us_p90": float(np.percentile(tg, 90) * 1e6),
             "gain_rays": int(len(gain.bundle.dirs_base)), "gain_mean_voxels": float(np.mean(vals)),
+            "gain_zero_share": float(np.mean(np.asarray(vals) == 0)),
             "recon_gain_eval_us_median": float(np.median(tr) * 1e6), "recon_gain_rays": int(len(recon.dirs)),
             "map_blocks": int(vmap.n_blocks)}
 

@@ -197,6 +197,36 @@ def test_collision_check_against_a_wall():
     assert list(M.segments_free(vmap, A, B, 1.0)) == [True, False, False]
 
 
+def test_free_space_not_seen_for_trust_m_counts_as_unknown():
+    """The map's odometer is the path length of the integrated sensor origins; free space of blocks no ray
+    has passed in the last ``trust_m`` metres blocks the unknown-aware checks (not FREE), until seen again."""
+    rng = np.random.default_rng(0)
+
+    def cloud_at(x0):  # a wall 5 m ahead of a sensor at (x0, 0, 0)
+        yz = rng.uniform(-3, 3, (3000, 2))
+        return np.column_stack([np.full(3000, x0 + 5.0), yz])
+
+    vmap = M.VoxelMap()
+    M.integrate_cloud(vmap, cloud_at(0.0), np.zeros(3), 8.0)
+    seg = ([1.5, 0, 0], [2.0, 0, 0])  # inside the cone of rays
+    assert M.is_free_segment(vmap, *seg, 0.6, M.UnknownPolicy.OCCUPIED, trust_m=40.0)
+    for x0 in np.arange(100.0, 160.1, 10.0):  # fly 160 m elsewhere (the first hop counts too)
+        M.integrate_cloud(vmap, cloud_at(x0), np.array([x0, 0.0, 0.0]), 8.0)
+    assert vmap.odometer_m == pytest.approx(160.0)
+    for pol in (M.UnknownPolicy.OCCUPIED, M.UnknownPolicy.CENTRELINE):
+        assert M.is_free_segment(vmap, *seg, 0.6 if pol is M.UnknownPolicy.OCCUPIED else 0.0, pol)
+        assert not M.is_free_segment(vmap, *seg, 0.6 if pol is M.UnknownPolicy.OCCUPIED else 0.0, pol,
+                                     trust_m=40.0)
+        assert M.is_free_segment(vmap, *seg, 0.6 if pol is M.UnknownPolicy.OCCUPIED else 0.0, pol,
+                                 trust_m=200.0)
+    assert M.is_free_segment(vmap, *seg, 0.6, M.UnknownPolicy.FREE, trust_m=40.0)  # FREE ignores age
+    # seen again (the odometer moves 160 m back to x = 0): free again
+    M.integrate_cloud(vmap, cloud_at(0.0), np.zeros(3), 8.0)
+    assert M.is_free_segment(vmap, *seg, 0.6, M.UnknownPolicy.OCCUPIED, trust_m=40.0)
+    with pytest.raises(BadInput):
+        M.segments_free(vmap, np.zeros((1, 3)), np.ones((1, 3)), 1.0, trust_m=0.0)
+
+
 def box_tunnel_map(theta: float, half_width: float = 3.5, height: float = 6.0, both: bool = True):
     """Straight box tunnel (walls y = +-half_width, floor z = 0, ceiling z = height) along yaw theta."""
     rng = np.random.default_rng(3)

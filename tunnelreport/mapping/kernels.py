@@ -601,8 +601,9 @@ def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
 # the step leaves the block.
 @njit(cache=True)
 def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hit, ends_count, origin, vs,
-              inv_vs, start, min_hits, wmax_q, col_n, counters):
-    """Cast rays origin -> ends[start:]; free along, hit at the end of hit rays.
+              inv_vs, start, min_hits, wmax_q, col_n, counters, bseen, now):
+    """Cast rays origin -> ends[start:]; free along, hit at the end of hit rays. Every block a ray passes
+    gets ``bseen[slot] = now`` (the map's odometer, see ``VoxelMap.odometer_m``).
 
     Returns (next_ray, status): status ST_NEED_BLOCKS means ray ``next_ray`` needs a block that does not
     fit; grow and call again with ``start = next_ray``. ``counters`` int64 (4,) accumulates
@@ -635,6 +636,7 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
         slot = alloc_slot(hkeys, hvals, blk, dlist, meta, i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
         if slot < 0:
             return r, ST_NEED_BLOCKS
+        bseen[slot] = now
         v = slot * BLOCK_VOXELS + local_index(i, j, k)
         for s in range(total + 1):
             if s == total and hit:
@@ -704,6 +706,7 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
                                   k >> BLOCK_SHIFT)
                 if slot < 0:
                     return r, ST_NEED_BLOCKS
+                bseen[slot] = now
                 v = slot * BLOCK_VOXELS + local_index(i, j, k)
         counters[0] += 1
         counters[1] += total + 1
@@ -1176,13 +1179,15 @@ def _seg_d2(px, py, pz, ax, ay, az, ux, uy, uz, uu):
 
 
 @njit(cache=True)
-def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_vs):
+def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_vs, bseen, stale_before):
     """Collision check of segments A[s] -> B[s] (K, 3) against voxels whose centre lies within ``radius``.
 
     A segment is blocked by an occupied voxel whose centre is within ``radius`` of it, and depending on
     ``unknown_mode`` by unknown voxels: UNKNOWN_FREE never, UNKNOWN_CENTRELINE when a voxel the segment
     itself crosses is unknown, UNKNOWN_OCCUPIED when any voxel within ``radius`` is unknown.
-    Returns (K,) bool (True = free).
+    With UNKNOWN_CENTRELINE / UNKNOWN_OCCUPIED, the free voxels of a block last passed by a ray before
+    ``stale_before`` (``bseen``, the map's odometer) count as unknown: drifting odometry has moved the
+    vehicle's frame since (occupied voxels still block). Returns (K,) bool (True = free).
     """
     K = A.shape[0]
     out = np.ones(K, np.bool_)
@@ -1202,6 +1207,11 @@ def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_
             for q in range(path.shape[0]):
                 f = voxel_flags(hkeys, hvals, flags, path[q, 0], path[q, 1], path[q, 2])
                 if (f & (FREE | OCC)) == 0 or (f & OCC) != 0:
+                    free = False
+                    break
+                qs = get_slot(hkeys, hvals, path[q, 0] >> BLOCK_SHIFT, path[q, 1] >> BLOCK_SHIFT,
+                              path[q, 2] >> BLOCK_SHIFT)
+                if bseen[qs] < stale_before:
                     free = False
                     break
         if free:
@@ -1226,11 +1236,12 @@ def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_
                         if db > radius + half_diag:
                             continue
                         slot = get_slot(hkeys, hvals, bx, by, bz)
+                        stale = slot >= 0 and unknown_mode == UNKNOWN_OCCUPIED and bseen[slot] < stale_before
                         if slot < 0:
                             if unknown_mode != UNKNOWN_OCCUPIED:
                                 continue
                         elif blk[slot, 3] == 0 and (unknown_mode != UNKNOWN_OCCUPIED
-                                                    or blk[slot, 4] == BLOCK_VOXELS):
+                                                    or (blk[slot, 4] == BLOCK_VOXELS and not stale)):
                             continue
                         for i in range(max(i0, bx << BLOCK_SHIFT), min(i1, (bx << BLOCK_SHIFT) + LOCAL_MASK) + 1):
                             for j in range(max(j0, by << BLOCK_SHIFT),
@@ -1240,7 +1251,7 @@ def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_
                                     if _seg_d2((i + 0.5) * vs, (j + 0.5) * vs, (k + 0.5) * vs, ax, ay, az,
                                                ux, uy, uz, uu) > r2:
                                         continue
-                                    if slot < 0:
+                                    if slot < 0 or stale:
                                         free = False
                                         break
                                     f = flags[slot * BLOCK_VOXELS + local_index(i, j, k)]

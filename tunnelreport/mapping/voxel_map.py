@@ -129,6 +129,10 @@ class VoxelMap:
         self._col_n = max(1, int(round(p.floor_scan_m / self.voxel_size_m)))
         self._band_n = int(round(p.floor_band_m / self.voxel_size_m))
         self.meta = np.zeros(4, np.int64)
+        # path length (m) of the sensor origins integrated so far: the age of a block's observations in metres
+        # flown, over which odometry drifts (segments_free's ``stale_before``)
+        self.odometer_m = 0.0
+        self._last_origin: np.ndarray | None = None
         self._alloc(p.initial_blocks)
         self._skeys = np.full(4096, K.EMPTY, np.int64)
         self._sused = np.empty(2048, np.int64)
@@ -146,18 +150,21 @@ class VoxelMap:
         self.nviews = np.zeros(nv, np.uint8)
         self.hkeys = np.full(_next_pow2(2 * cap), K.EMPTY, np.int64)
         self.hvals = np.full(self.hkeys.shape[0], -1, np.int32)
+        self.bseen = np.zeros(cap, np.float64)  # per block: odometer_m when a ray last passed it
 
     def _grow(self) -> None:
         old_cap = self.blk.shape[0]
         n = int(self.meta[0])
         cap = max(old_cap + 1024, int(old_cap * 1.5))
-        old = {f: getattr(self, f) for f in ("blk", "dlist", "flags", "hits", "weight", "min_mm", "cam", "nviews")}
+        old = {f: getattr(self, f) for f in ("blk", "dlist", "flags", "hits", "weight", "min_mm", "cam", "nviews",
+                                            "bseen")}
         self._alloc(cap)
         nv = n * K.BLOCK_VOXELS
         self.blk[:n] = old["blk"][:n]
         self.dlist[: old_cap] = old["dlist"]
         for f in ("flags", "hits", "weight", "min_mm", "cam", "nviews"):
             getattr(self, f)[:nv] = old[f][:nv]
+        self.bseen[:n] = old["bseen"][:n]
         K.rehash(self.blk, n, self.hkeys, self.hvals)
 
     @property
@@ -172,7 +179,8 @@ class VoxelMap:
         """Bytes held by the map's arrays (capacity included)."""
         return sum(
             getattr(self, f).nbytes
-            for f in ("blk", "dlist", "flags", "hits", "weight", "min_mm", "cam", "nviews", "hkeys", "hvals")
+            for f in ("blk", "dlist", "flags", "hits", "weight", "min_mm", "cam", "nviews", "hkeys", "hvals",
+                      "bseen")
         )
 
     def bytes_per_voxel(self) -> float:
@@ -186,7 +194,7 @@ class VoxelMap:
             start, status = K.cast_rays(
                 self.hkeys, self.hvals, self.blk, self.dlist, self.meta, self.flags, self.hits, self.weight,
                 ends, ends_hit, ends_count, origin, self.voxel_size_m, self.inv_voxel, start,
-                self.params.min_hits, self._wmax_q, self._col_n, counters)
+                self.params.min_hits, self._wmax_q, self._col_n, counters, self.bseen, self.odometer_m)
             if status == K.ST_OK:
                 return
             self._grow()
@@ -252,6 +260,9 @@ def integrate_cloud(vmap: VoxelMap, points_world: np.ndarray, origin_world: np.n
     o = _vec3(origin_world, "integrate_cloud: origin_world")
     r = _positive(max_range, "integrate_cloud: max_range")
     vmap._check_extent(o, r, "integrate_cloud: origin_world + max_range")
+    if vmap._last_origin is not None:
+        vmap.odometer_m += float(np.linalg.norm(o - vmap._last_origin))
+    vmap._last_origin = o
     ends, ends_hit, ends_count = K.bundle_points(pts, o, r, vmap.inv_voxel)
     counters = np.zeros(4, np.int64)
     vmap._run_cast(ends, ends_hit, ends_count, o, counters)
@@ -358,11 +369,13 @@ def voxel_centres(vmap: VoxelMap, ijk: np.ndarray) -> np.ndarray:
 
 
 def segments_free(vmap: VoxelMap, a: np.ndarray, b: np.ndarray, radius: float = 1.0,
-                  unknown: UnknownPolicy = UnknownPolicy.CENTRELINE) -> np.ndarray:
+                  unknown: UnknownPolicy = UnknownPolicy.CENTRELINE, trust_m: float = math.inf) -> np.ndarray:
     """Vectorised collision check of segments a[s] -> b[s] ((K, 3) each); (K,) bool, True = free.
 
     Blocked when an occupied voxel's centre is within ``radius`` (m; paper Table 3: collision radius
     1.0 m) of the segment, or by unknown voxels as ``unknown`` says (see :class:`UnknownPolicy`).
+    ``trust_m``: with CENTRELINE / OCCUPIED, free space of a block no ray has passed in the last
+    ``trust_m`` metres of the map's odometer counts as unknown (odometry drifted since it was seen).
     """
     A = _points(a, "segments_free: a", allow_f32=False)
     B = _points(b, "segments_free: b", allow_f32=False)
@@ -371,16 +384,19 @@ def segments_free(vmap: VoxelMap, a: np.ndarray, b: np.ndarray, radius: float = 
     r = float(radius)
     if not (math.isfinite(r) and r >= 0.0):
         raise BadInput(f"segments_free: radius must be finite and >= 0, got {radius!r}")
+    t = float(trust_m)
+    if not t > 0.0:
+        raise BadInput(f"segments_free: trust_m must be > 0, got {trust_m!r}")
     return K.segments_free(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, A, B, r, unknown.value,
-                           vmap.voxel_size_m, vmap.inv_voxel)
+                           vmap.voxel_size_m, vmap.inv_voxel, vmap.bseen, vmap.odometer_m - t)
 
 
 def is_free_segment(vmap: VoxelMap, a: np.ndarray, b: np.ndarray, radius: float = 1.0,
-                    unknown: UnknownPolicy = UnknownPolicy.CENTRELINE) -> bool:
+                    unknown: UnknownPolicy = UnknownPolicy.CENTRELINE, trust_m: float = math.inf) -> bool:
     """True if the segment a -> b (3,) keeps ``radius`` m from occupied voxels (see ``segments_free``)."""
     A = _vec3(a, "is_free_segment: a").reshape(1, 3)
     B = _vec3(b, "is_free_segment: b").reshape(1, 3)
-    return bool(segments_free(vmap, A, B, radius, unknown)[0])
+    return bool(segments_free(vmap, A, B, radius, unknown, trust_m)[0])
 
 
 def _rays(origins: np.ndarray, dirs: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:

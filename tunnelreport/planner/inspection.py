@@ -68,6 +68,7 @@ class InspectionParams:
     goal_reached_m: float = 0.3
     clearing_radius_m: float = 1.5
     unknown_clearance_m: float = 0.6  # ours: keep this far from unknown space too (0: the optimistic check)
+    map_trust_m: float = 40.0  # ours: free space no ray passed in the last 40 m flown counts as unknown (inf: off)
     takeoff_height_m: float = 2.5
     min_node_spacing_m: float = 0.5
     walls_every: int = 5  # wall detection every this many planner calls (2 Hz at 10 Hz; it costs ~1.4 ms)
@@ -319,14 +320,16 @@ class InspectionPlanner:
                     start = a + max(0.0, t_exit) * d
         # unknown space near the path may be a surface the depth camera never saw (the arch above a level
         # camera): keep ``unknown_clearance_m`` from it too (the radius pass above sees occupied voxels only)
-        ru = self.p.unknown_clearance_m
+        # free space last seen ``map_trust_m`` or more metres ago was mapped in a frame the odometry has drifted
+        # from since (a revisit after 100 m can be 1-2 m off: the lining is no longer where the map says)
+        ru, tr = self.p.unknown_clearance_m, self.p.map_trust_m
         if ru >= 0.5 * math.sqrt(3.0) * vmap.voxel_size_m:
             # every voxel the segment crosses has its centre within ru of it: this one check also requires
             # the centreline to run through observed free voxels
-            return is_free_segment(vmap, start, b, ru, UnknownPolicy.OCCUPIED)
-        if not is_free_segment(vmap, start, b, 0.0, UnknownPolicy.CENTRELINE):
+            return is_free_segment(vmap, start, b, ru, UnknownPolicy.OCCUPIED, tr)
+        if not is_free_segment(vmap, start, b, 0.0, UnknownPolicy.CENTRELINE, tr):
             return False
-        return ru <= 0 or is_free_segment(vmap, start, b, ru, UnknownPolicy.OCCUPIED)
+        return ru <= 0 or is_free_segment(vmap, start, b, ru, UnknownPolicy.OCCUPIED, tr)
 
     def _in_fence(self, x: np.ndarray) -> bool:
         """Inside the survey section: from ``fence_behind_takeoff_m`` behind take-off to ``extent_m`` ahead,
