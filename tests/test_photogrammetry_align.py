@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from tunnelreport.geometry.se3 import make_T, matrix_to_quat_xyzw, rpy_to_matrix
 from tunnelreport.photogrammetry.align import (
+    RandomWalkWhitener,
     Sim3,
     align_poses,
     gravity_align,
@@ -215,3 +216,41 @@ def test_sim3_then_composes_in_order():
     first, second = Sim3(2.0, Rz, np.array([1.0, 0.0, 0.0])), Sim3(0.5, Rz.T, np.array([0.0, 3.0, -1.0]))
     x = np.random.default_rng(0).normal(size=(20, 3))
     assert np.allclose(first.then(second).apply(x), second.apply(first.apply(x)))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 60), st.integers(0, 2**31 - 1), st.floats(1e-3, 0.5), st.floats(0.0, 0.3))
+def test_random_walk_whitener_equals_the_dense_cholesky(n, seed, sigma0, rw):
+    """O(n) innovations == L^-1 r with L = chol(sigma0^2 I + rw^2 min(d_i, d_j)), repeated d included."""
+    from scipy.linalg import solve_triangular
+
+    rng = np.random.default_rng(seed)
+    steps = rng.exponential(1.0, n) * (rng.random(n) > 0.2)  # some zero steps (hovering)
+    d = np.cumsum(steps) - steps[0] * rng.integers(0, 2)  # starts at 0 or beyond
+    r = rng.normal(0, 1, (n, 3))
+    L = np.linalg.cholesky(sigma0**2 * np.eye(n) + rw**2 * np.minimum.outer(d, d))
+    W = RandomWalkWhitener(d, sigma0, rw)
+    assert np.allclose(W(r), solve_triangular(L, r, lower=True), rtol=1e-9, atol=1e-9)
+    assert np.allclose(W(r[:, 0]), solve_triangular(L, r[:, 0], lower=True), rtol=1e-9, atol=1e-9)
+
+
+def test_random_walk_whitener_scales_to_a_long_flight():
+    """3500 frames (1750 s at 2 Hz): no n x n matrix; a whitening takes well under a millisecond."""
+    import time
+
+    d = np.linspace(0.0, 1750.0, 3500)
+    W = RandomWalkWhitener(d, 0.02, 0.01)
+    rng = np.random.default_rng(0)
+    # residuals drawn from the model itself: 2 cm white noise on a 1 cm/sqrt(m) random walk
+    walk = np.cumsum(0.01 * np.sqrt(np.diff(d, prepend=0.0))[:, None] * rng.normal(0, 1, (3500, 3)), axis=0)
+    r = 0.02 * rng.normal(0, 1, (3500, 3)) + walk
+    W(r)
+    t0 = time.perf_counter()
+    for _ in range(20):
+        w = W(r)
+    assert (time.perf_counter() - t0) / 20 < 0.01
+    assert abs(float(w.std()) - 1.0) < 0.05  # the model's residuals come out as unit white innovations
+    lag1 = float(np.mean([np.corrcoef(w[:-1, c], w[1:, c])[0, 1] for c in range(3)]))
+    assert abs(lag1) < 0.05 and float(np.abs(r).max()) > 0.3  # uncorrelated, though r wandered 30+ cm
+    with pytest.raises(ValueError):
+        RandomWalkWhitener(d[::-1], 0.02, 0.01)

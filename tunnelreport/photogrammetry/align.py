@@ -16,6 +16,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 
 @dataclass(frozen=True)
@@ -165,10 +166,50 @@ def tilt_to_z(v: np.ndarray) -> np.ndarray:
     return np.eye(3) + K + K @ K / (1.0 + c)
 
 
-def _random_walk_cholesky(d: np.ndarray, sigma0: float, rw: float) -> np.ndarray:
-    """Lower Cholesky factor of ``sigma0^2 I + rw^2 min(d_i, d_j)`` (white noise on a random walk in d)."""
-    cov = sigma0**2 * np.eye(len(d)) + rw**2 * np.minimum.outer(d, d)
-    return np.linalg.cholesky(cov)
+class RandomWalkWhitener:
+    """``L^-1 r`` for the lower Cholesky factor L of ``sigma0^2 I + rw^2 min(d_i, d_j)`` in O(n), no n x n matrix.
+
+    That covariance is the one of y_i = b(d_i) + w_i: white noise w (sigma0) on a random walk b in the
+    distance d (non-decreasing, b(0) = 0). Its Cholesky-whitened residuals are the innovations of the
+    scalar Kalman filter of that model taken in order (the prediction-error decomposition), whose gains
+    depend on d alone: they are computed once here, and each call runs the O(n) recurrence. (A dense
+    factor is 100 MB and an O(n^2) solve per residual evaluation at 3500 frames, a 1750 s flight at 2 Hz.)
+    """
+
+    def __init__(self, d: np.ndarray, sigma0: float, rw: float) -> None:
+        d = np.asarray(d, float)
+        if d.ndim != 1 or len(d) == 0 or d[0] < 0 or np.any(np.diff(d) < 0) or not sigma0 > 0:
+            raise ValueError("RandomWalkWhitener: d must be non-negative and non-decreasing, sigma0 > 0")
+        n = len(d)
+        self.inv_sqrt_s = np.empty(n)
+        self.gain = np.empty(n)
+        P = rw * rw * float(d[0])
+        for i in range(n):
+            if i:
+                P += rw * rw * float(d[i] - d[i - 1])
+            S = P + sigma0 * sigma0
+            self.inv_sqrt_s[i] = 1.0 / math.sqrt(S)
+            self.gain[i] = P / S
+            P = P * sigma0 * sigma0 / S
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        """(n,) or (n, k) residuals -> the same shape, whitened column by column."""
+        r = np.asarray(r, float)
+        out = _rw_innovations(r.reshape(len(r), -1), self.gain, self.inv_sqrt_s)
+        return out.reshape(r.shape)
+
+
+@njit(cache=True)
+def _rw_innovations(r, gain, inv_sqrt_s):
+    n, k = r.shape
+    out = np.empty_like(r)
+    for c in range(k):
+        m = 0.0
+        for i in range(n):
+            e = r[i, c] - m
+            out[i, c] = e * inv_sqrt_s[i]
+            m += gain[i] * e
+    return out
 
 
 def gravity_align(T_src: np.ndarray, T_dst: np.ndarray, noise: OdometryNoise = OdometryNoise(),
@@ -188,7 +229,6 @@ def gravity_align(T_src: np.ndarray, T_dst: np.ndarray, noise: OdometryNoise = O
        The fit is anchored where the odometry is still good, near take-off, and the rest of the
        flight adds what its independent increments say about the yaw.
     """
-    from scipy.linalg import solve_triangular
     from scipy.optimize import least_squares
 
     from tunnelreport.geometry.se3 import matrix_to_rpy, rot_z, wrap_angle
@@ -209,8 +249,8 @@ def gravity_align(T_src: np.ndarray, T_dst: np.ndarray, noise: OdometryNoise = O
     # rw^2 min(d_i, d_j). Whitening the residuals with that covariance's Cholesky factor (generalised least
     # squares) turns them into independent innovations: an independent-sample weighting would count a
     # drift once per later pose and let the far end pull the yaw.
-    Lp = _random_walk_cholesky(d, noise.position_sigma0_m, noise.position_rw_m_per_sqrt_m)
-    Ly = _random_walk_cholesky(d, noise.attitude_sigma_rad, noise.yaw_rw_rad_per_sqrt_m)
+    Wp = RandomWalkWhitener(d, noise.position_sigma0_m, noise.position_rw_m_per_sqrt_m)
+    Wy = RandomWalkWhitener(d, noise.attitude_sigma_rad, noise.yaw_rw_rad_per_sqrt_m)
     c = p1.mean(axis=0)
     yaw0 = float(wrap_angle(yd[0] - ys[0]))
     spread_s = np.sqrt(((p1 - c) ** 2).sum(1).mean())
@@ -225,8 +265,7 @@ def gravity_align(T_src: np.ndarray, T_dst: np.ndarray, noise: OdometryNoise = O
         s, Rz, t = parts(x)
         q = s * (p1 - c) @ Rz.T + c + t
         ry = wrap_angle(ys + x[0] - yd)
-        return np.concatenate([solve_triangular(Lp, q - pd, lower=True).ravel(),
-                               solve_triangular(Ly, ry, lower=True)])
+        return np.concatenate([Wp(q - pd).ravel(), Wy(ry)])
 
     x0 = np.array([yaw0, *t0, ls0])
     sol = least_squares(residuals, x0 if with_scale else x0[:4], loss="huber", f_scale=huber_sigma)
