@@ -66,3 +66,52 @@ def test_unreachable_scheduler_exits_2_naming_it(tmp_path: Path):
     assert r.returncode == 2, r.stderr
     assert addr in r.stderr and r.stderr.count("\n") == 1
     assert json.loads(keep.read_text()) == {}  # nothing lost
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            out.append(int(stat.parent.name))
+    return out
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_sigterm_stops_the_runs_in_flight_and_keeps_finished_ones(tmp_path: Path):
+    """``kill`` of evaluate stops its pool workers (they are not left running orphaned) and exits 130."""
+    import signal
+    import time
+
+    out = tmp_path / "ev"
+    (out / "runs").mkdir(parents=True)
+    keep = out / "runs" / "kept.json"
+    keep.write_text("{}")
+    p = subprocess.Popen([sys.executable, "-m", "tunnelreport.cli", "evaluate", "--methods", "wall-following",
+                          "--d-sensed", "2.5", "--runs", "1", "--duration", "900", "--processes", "1",
+                          "-o", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        workers: list[int] = []
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 120 and p.poll() is None:
+            workers = [c for c in _children(p.pid) if "spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()
+                       .decode(errors="replace")]
+            if workers:
+                break
+            time.sleep(0.2)
+        assert workers, "no pool worker started"
+        time.sleep(3.0)  # the worker is importing / flying
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=60)
+        assert p.returncode == 130
+        time.sleep(0.5)
+        alive = [w for w in workers if Path(f"/proc/{w}").exists() and
+                 Path(f"/proc/{w}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"]
+        assert alive == []
+        assert json.loads(keep.read_text()) == {}
+    finally:
+        if p.poll() is None:
+            p.kill()

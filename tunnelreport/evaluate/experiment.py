@@ -134,20 +134,41 @@ def execute(specs: list[RunSpec], out_dir: Path, *, workers: int | None = None, 
 
 def _run_pool(specs, out_dir, processes, keep_logs, done) -> None:
     import multiprocessing as mp
+    import signal
+    import threading
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     n = max(1, min(processes or os.cpu_count() or 1, len(specs)))
+    # SIGTERM (a job scheduler, ``kill``) stops like Ctrl-C: finished runs are saved already, the runs in
+    # flight are stopped (their workers would otherwise go on for minutes, orphaned)
+    main = threading.current_thread() is threading.main_thread()
+    old = signal.getsignal(signal.SIGTERM) if main else None
+
+    def _term(_signum, _frame):
+        raise KeyboardInterrupt
+
+    if main:
+        signal.signal(signal.SIGTERM, _term)
     # spawn: a clean interpreter per worker (no forked numba/Open3D state)
-    with ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn")) as ex:
+    ex = ProcessPoolExecutor(max_workers=n, mp_context=mp.get_context("spawn"))
+    try:
         futs = {ex.submit(_task, s, _log_path(out_dir, s, keep_logs)): s for s in specs}
-        try:
-            for f in as_completed(futs):
-                err = f.exception()
-                done(futs[f], None if err else f.result(), err)
-        except KeyboardInterrupt:
-            for f in futs:
-                f.cancel()
-            raise
+        for f in as_completed(futs):
+            err = f.exception()
+            done(futs[f], None if err else f.result(), err)
+    except KeyboardInterrupt:
+        procs = list((getattr(ex, "_processes", None) or {}).values())
+        ex.shutdown(wait=False, cancel_futures=True)
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.join(10)
+        raise
+    else:
+        ex.shutdown(wait=True)
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, old)
 
 
 def connect(scheduler: str, timeout_s: float = 5.0):
