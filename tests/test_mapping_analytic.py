@@ -227,6 +227,32 @@ def test_free_space_not_seen_for_trust_m_counts_as_unknown():
         M.segments_free(vmap, np.zeros((1, 3)), np.ones((1, 3)), 1.0, trust_m=0.0)
 
 
+def test_surfaces_hit_long_ago_keep_a_drift_margin():
+    """Occupied voxels of a block last hit ``a`` odometer metres ago block within radius + rate * a (capped)."""
+    rng = np.random.default_rng(1)
+
+    def cloud_at(x0):  # a wall 5 m ahead of a sensor at (x0, 0, 0)
+        yz = rng.uniform(-3, 3, (3000, 2))
+        return np.column_stack([np.full(3000, x0 + 5.0), yz])
+
+    vmap = M.VoxelMap()
+    M.integrate_cloud(vmap, cloud_at(0.0), np.zeros(3), 8.0)
+    # parallel to the wall (voxel centres at x = 5.1), 1.3 m from them
+    seg = ([3.8, -0.5, 0.0], [3.8, 0.5, 0.0])
+    pol = M.UnknownPolicy.FREE
+    assert M.is_free_segment(vmap, *seg, 1.0, pol, margin_per_m=0.01, margin_max_m=0.5)  # fresh: 1.0 m
+    for x0 in (40.0, 70.0):  # the odometer runs 70 m while the wall is not seen
+        M.integrate_cloud(vmap, cloud_at(x0), np.array([x0, 0.0, 0.0]), 8.0)
+    assert M.is_free_segment(vmap, *seg, 1.0, pol)  # no margin asked
+    assert M.is_free_segment(vmap, *seg, 1.0, pol, margin_per_m=0.002, margin_max_m=0.5)  # 1.14 m < 1.3
+    assert not M.is_free_segment(vmap, *seg, 1.0, pol, margin_per_m=0.01, margin_max_m=0.5)  # 1.5 m
+    assert M.is_free_segment(vmap, *seg, 1.0, pol, margin_per_m=0.01, margin_max_m=0.2)  # capped at 1.2 m
+    M.integrate_cloud(vmap, cloud_at(0.0), np.zeros(3), 8.0)  # seen (hit) again
+    assert M.is_free_segment(vmap, *seg, 1.0, pol, margin_per_m=0.01, margin_max_m=0.5)
+    with pytest.raises(BadInput):
+        M.segments_free(vmap, np.zeros((1, 3)), np.ones((1, 3)), 1.0, margin_per_m=-1.0)
+
+
 def box_tunnel_map(theta: float, half_width: float = 3.5, height: float = 6.0, both: bool = True):
     """Straight box tunnel (walls y = +-half_width, floor z = 0, ceiling z = height) along yaw theta."""
     rng = np.random.default_rng(3)

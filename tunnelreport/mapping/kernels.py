@@ -601,9 +601,10 @@ def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
 # the step leaves the block.
 @njit(cache=True)
 def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hit, ends_count, origin, vs,
-              inv_vs, start, min_hits, wmax_q, col_n, counters, bseen, now):
+              inv_vs, start, min_hits, wmax_q, col_n, counters, bseen, bhit, now):
     """Cast rays origin -> ends[start:]; free along, hit at the end of hit rays. Every block a ray passes
-    gets ``bseen[slot] = now`` (the map's odometer, see ``VoxelMap.odometer_m``).
+    gets ``bseen[slot] = now`` (the map's odometer, see ``VoxelMap.odometer_m``), every block a ray ends
+    in with a hit ``bhit[slot] = now``.
 
     Returns (next_ray, status): status ST_NEED_BLOCKS means ray ``next_ray`` needs a block that does not
     fit; grow and call again with ``start = next_ray``. ``counters`` int64 (4,) accumulates
@@ -640,6 +641,7 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
         v = slot * BLOCK_VOXELS + local_index(i, j, k)
         for s in range(total + 1):
             if s == total and hit:
+                bhit[slot] = now
                 h = np.int64(hits[v])
                 if h < 255:
                     h += 1
@@ -1179,7 +1181,8 @@ def _seg_d2(px, py, pz, ax, ay, az, ux, uy, uz, uu):
 
 
 @njit(cache=True)
-def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_vs, bseen, stale_before):
+def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_vs, bseen, stale_before, bhit, now,
+                  margin_per_m, margin_max):
     """Collision check of segments A[s] -> B[s] (K, 3) against voxels whose centre lies within ``radius``.
 
     A segment is blocked by an occupied voxel whose centre is within ``radius`` of it, and depending on
@@ -1187,11 +1190,14 @@ def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_
     itself crosses is unknown, UNKNOWN_OCCUPIED when any voxel within ``radius`` is unknown.
     With UNKNOWN_CENTRELINE / UNKNOWN_OCCUPIED, the free voxels of a block last passed by a ray before
     ``stale_before`` (``bseen``, the map's odometer) count as unknown: drifting odometry has moved the
-    vehicle's frame since (occupied voxels still block). Returns (K,) bool (True = free).
+    vehicle's frame since (occupied voxels still block). Occupied voxels of a block last hit by a ray
+    ``a`` odometer metres ago (``bhit``) block within ``radius + min(margin_max, margin_per_m * a)``: the
+    surface has moved by the drift since in the vehicle's frame. Returns (K,) bool (True = free).
     """
     K = A.shape[0]
     out = np.ones(K, np.bool_)
     r2 = radius * radius
+    rmax = radius + max(0.0, margin_max)
     half_diag = 0.5 * BLOCK_SIDE * vs * math.sqrt(3.0)
     for s in range(K):
         ax = A[s, 0]
@@ -1215,12 +1221,12 @@ def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_
                     free = False
                     break
         if free:
-            i0 = vidx(min(ax, ax + ux) - radius, inv_vs)
-            i1 = vidx(max(ax, ax + ux) + radius, inv_vs)
-            j0 = vidx(min(ay, ay + uy) - radius, inv_vs)
-            j1 = vidx(max(ay, ay + uy) + radius, inv_vs)
-            k0 = vidx(min(az, az + uz) - radius, inv_vs)
-            k1 = vidx(max(az, az + uz) + radius, inv_vs)
+            i0 = vidx(min(ax, ax + ux) - rmax, inv_vs)
+            i1 = vidx(max(ax, ax + ux) + rmax, inv_vs)
+            j0 = vidx(min(ay, ay + uy) - rmax, inv_vs)
+            j1 = vidx(max(ay, ay + uy) + rmax, inv_vs)
+            k0 = vidx(min(az, az + uz) - rmax, inv_vs)
+            k1 = vidx(max(az, az + uz) + rmax, inv_vs)
             bsz = BLOCK_SIDE * vs
             for bx in range(i0 >> BLOCK_SHIFT, (i1 >> BLOCK_SHIFT) + 1):
                 if not free:
@@ -1233,10 +1239,16 @@ def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_
                         cyb = (by + 0.5) * bsz
                         czb = (bz + 0.5) * bsz
                         db = math.sqrt(_seg_d2(cxb, cyb, czb, ax, ay, az, ux, uy, uz, uu))
-                        if db > radius + half_diag:
+                        if db > rmax + half_diag:
                             continue
                         slot = get_slot(hkeys, hvals, bx, by, bz)
                         stale = slot >= 0 and unknown_mode == UNKNOWN_OCCUPIED and bseen[slot] < stale_before
+                        ro2 = r2  # occupied voxels of this block block within sqrt(ro2)
+                        if slot >= 0 and blk[slot, 3] > 0 and margin_per_m > 0.0:
+                            ro = radius + min(margin_max, margin_per_m * max(0.0, now - bhit[slot]))
+                            ro2 = ro * ro
+                        if db > math.sqrt(max(ro2, r2)) + half_diag:
+                            continue
                         if slot < 0:
                             if unknown_mode != UNKNOWN_OCCUPIED:
                                 continue
@@ -1248,14 +1260,22 @@ def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_
                                            min(j1, (by << BLOCK_SHIFT) + LOCAL_MASK) + 1):
                                 for k in range(max(k0, bz << BLOCK_SHIFT),
                                                min(k1, (bz << BLOCK_SHIFT) + LOCAL_MASK) + 1):
-                                    if _seg_d2((i + 0.5) * vs, (j + 0.5) * vs, (k + 0.5) * vs, ax, ay, az,
-                                               ux, uy, uz, uu) > r2:
+                                    vd2 = _seg_d2((i + 0.5) * vs, (j + 0.5) * vs, (k + 0.5) * vs, ax, ay, az,
+                                                  ux, uy, uz, uu)
+                                    if vd2 > r2 and vd2 > ro2:
                                         continue
-                                    if slot < 0 or stale:
+                                    if slot < 0:
+                                        if vd2 > r2:
+                                            continue
                                         free = False
                                         break
                                     f = flags[slot * BLOCK_VOXELS + local_index(i, j, k)]
-                                    if (f & OCC) != 0 or (unknown_mode == UNKNOWN_OCCUPIED and (f & FREE) == 0):
+                                    if (f & OCC) != 0:
+                                        if vd2 <= ro2:
+                                            free = False
+                                            break
+                                        continue
+                                    if vd2 <= r2 and (stale or (unknown_mode == UNKNOWN_OCCUPIED and (f & FREE) == 0)):
                                         free = False
                                         break
                                 if not free:

@@ -151,13 +151,14 @@ class VoxelMap:
         self.hkeys = np.full(_next_pow2(2 * cap), K.EMPTY, np.int64)
         self.hvals = np.full(self.hkeys.shape[0], -1, np.int32)
         self.bseen = np.zeros(cap, np.float64)  # per block: odometer_m when a ray last passed it
+        self.bhit = np.zeros(cap, np.float64)  # per block: odometer_m when a ray last ended in it with a hit
 
     def _grow(self) -> None:
         old_cap = self.blk.shape[0]
         n = int(self.meta[0])
         cap = max(old_cap + 1024, int(old_cap * 1.5))
         old = {f: getattr(self, f) for f in ("blk", "dlist", "flags", "hits", "weight", "min_mm", "cam", "nviews",
-                                            "bseen")}
+                                            "bseen", "bhit")}
         self._alloc(cap)
         nv = n * K.BLOCK_VOXELS
         self.blk[:n] = old["blk"][:n]
@@ -165,6 +166,7 @@ class VoxelMap:
         for f in ("flags", "hits", "weight", "min_mm", "cam", "nviews"):
             getattr(self, f)[:nv] = old[f][:nv]
         self.bseen[:n] = old["bseen"][:n]
+        self.bhit[:n] = old["bhit"][:n]
         K.rehash(self.blk, n, self.hkeys, self.hvals)
 
     @property
@@ -180,7 +182,7 @@ class VoxelMap:
         return sum(
             getattr(self, f).nbytes
             for f in ("blk", "dlist", "flags", "hits", "weight", "min_mm", "cam", "nviews", "hkeys", "hvals",
-                      "bseen")
+                      "bseen", "bhit")
         )
 
     def bytes_per_voxel(self) -> float:
@@ -194,7 +196,8 @@ class VoxelMap:
             start, status = K.cast_rays(
                 self.hkeys, self.hvals, self.blk, self.dlist, self.meta, self.flags, self.hits, self.weight,
                 ends, ends_hit, ends_count, origin, self.voxel_size_m, self.inv_voxel, start,
-                self.params.min_hits, self._wmax_q, self._col_n, counters, self.bseen, self.odometer_m)
+                self.params.min_hits, self._wmax_q, self._col_n, counters, self.bseen, self.bhit,
+                self.odometer_m)
             if status == K.ST_OK:
                 return
             self._grow()
@@ -369,13 +372,16 @@ def voxel_centres(vmap: VoxelMap, ijk: np.ndarray) -> np.ndarray:
 
 
 def segments_free(vmap: VoxelMap, a: np.ndarray, b: np.ndarray, radius: float = 1.0,
-                  unknown: UnknownPolicy = UnknownPolicy.CENTRELINE, trust_m: float = math.inf) -> np.ndarray:
+                  unknown: UnknownPolicy = UnknownPolicy.CENTRELINE, trust_m: float = math.inf,
+                  margin_per_m: float = 0.0, margin_max_m: float = 0.0) -> np.ndarray:
     """Vectorised collision check of segments a[s] -> b[s] ((K, 3) each); (K,) bool, True = free.
 
     Blocked when an occupied voxel's centre is within ``radius`` (m; paper Table 3: collision radius
     1.0 m) of the segment, or by unknown voxels as ``unknown`` says (see :class:`UnknownPolicy`).
     ``trust_m``: with CENTRELINE / OCCUPIED, free space of a block no ray has passed in the last
     ``trust_m`` metres of the map's odometer counts as unknown (odometry drifted since it was seen).
+    ``margin_per_m``, ``margin_max_m``: occupied voxels of a block last hit ``a`` odometer metres ago block
+    within ``radius + min(margin_max_m, margin_per_m * a)`` (the surface has moved by the drift since).
     """
     A = _points(a, "segments_free: a", allow_f32=False)
     B = _points(b, "segments_free: b", allow_f32=False)
@@ -387,16 +393,21 @@ def segments_free(vmap: VoxelMap, a: np.ndarray, b: np.ndarray, radius: float = 
     t = float(trust_m)
     if not t > 0.0:
         raise BadInput(f"segments_free: trust_m must be > 0, got {trust_m!r}")
+    mp, mm = float(margin_per_m), float(margin_max_m)
+    if not (math.isfinite(mp) and mp >= 0.0 and math.isfinite(mm) and mm >= 0.0):
+        raise BadInput(f"segments_free: margin_per_m and margin_max_m must be finite and >= 0, got {mp}, {mm}")
     return K.segments_free(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, A, B, r, unknown.value,
-                           vmap.voxel_size_m, vmap.inv_voxel, vmap.bseen, vmap.odometer_m - t)
+                           vmap.voxel_size_m, vmap.inv_voxel, vmap.bseen, vmap.odometer_m - t, vmap.bhit,
+                           vmap.odometer_m, mp, mm)
 
 
 def is_free_segment(vmap: VoxelMap, a: np.ndarray, b: np.ndarray, radius: float = 1.0,
-                    unknown: UnknownPolicy = UnknownPolicy.CENTRELINE, trust_m: float = math.inf) -> bool:
+                    unknown: UnknownPolicy = UnknownPolicy.CENTRELINE, trust_m: float = math.inf,
+                    margin_per_m: float = 0.0, margin_max_m: float = 0.0) -> bool:
     """True if the segment a -> b (3,) keeps ``radius`` m from occupied voxels (see ``segments_free``)."""
     A = _vec3(a, "is_free_segment: a").reshape(1, 3)
     B = _vec3(b, "is_free_segment: b").reshape(1, 3)
-    return bool(segments_free(vmap, A, B, radius, unknown, trust_m)[0])
+    return bool(segments_free(vmap, A, B, radius, unknown, trust_m, margin_per_m, margin_max_m)[0])
 
 
 def _rays(origins: np.ndarray, dirs: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:

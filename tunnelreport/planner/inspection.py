@@ -78,6 +78,8 @@ class InspectionParams:
     clearing_radius_m: float = 1.5
     unknown_clearance_m: float = 0.6  # ours: keep this far from unknown space too (0: the optimistic check)
     map_trust_m: float = 40.0  # ours: free space no ray passed in the last 40 m flown counts as unknown (inf: off)
+    drift_margin_per_m: float = 0.01  # ours: + 1 cm of collision radius per metre flown since a surface was seen
+    drift_margin_max_m: float = 0.5  # ... at most this much (0: off)
     takeoff_height_m: float = 2.5
     min_node_spacing_m: float = 0.5
     walls_every: int = 5  # wall detection every this many planner calls (2 Hz at 10 Hz; it costs ~1.4 ms)
@@ -329,8 +331,13 @@ class InspectionPlanner:
                     start = a + max(0.0, t_exit) * d
         # unknown space near the path may be a surface the depth camera never saw (the arch above a level
         # camera): keep ``unknown_clearance_m`` from it too (the radius pass above sees occupied voxels only)
-        # free space last seen ``map_trust_m`` or more metres ago was mapped in a frame the odometry has drifted
-        # from since (a revisit after 100 m can be 1-2 m off: the lining is no longer where the map says)
+        # a surface last seen many metres ago was mapped in a frame the odometry has drifted from since (a
+        # revisit after 100 m can be 1-2 m off): beyond the clearing sphere keep a larger radius from it ...
+        mr, mm = self.p.drift_margin_per_m, self.p.drift_margin_max_m
+        if mr > 0 and mm > 0 and not is_free_segment(vmap, start, b, r, UnknownPolicy.FREE, margin_per_m=mr,
+                                                     margin_max_m=mm):
+            return False
+        # ... and free space no ray has passed in the last ``map_trust_m`` metres counts as unknown
         ru, tr = self.p.unknown_clearance_m, self.p.map_trust_m
         if ru >= 0.5 * math.sqrt(3.0) * vmap.voxel_size_m:
             # every voxel the segment crosses has its centre within ru of it: this one check also requires
