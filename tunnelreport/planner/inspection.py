@@ -23,11 +23,12 @@ distribution is reset to uniform (documented in PAPER.md "Our reading").
 Collision checks (``_free``, beyond the paper's occupied-only radius check): a segment keeps the
 collision radius from occupied voxels; beyond ``clearing_radius_m`` of the vehicle it must also run
 through observed free space and keep ``unknown_clearance_m`` from unknown voxels (the arch a level
-depth camera never saw); and free space that no depth ray has passed in the last ``map_trust_m``
-metres flown counts as unknown there (the map's per-block odometer): odometry drifts about 1 % of
-the distance, so a part of the map seen 100 m ago is offset by a metre or more in the vehicle's
-current frame (a 1.84 m lateral error on a reconstruction-baseline flight that hit the lining at a
-revisit).
+depth camera never saw). Odometry drifts about 1 % of the distance, so a part of the map seen 100 m
+ago is offset by a metre or more in the vehicle's current frame (a 1.84 m lateral error on a
+reconstruction-baseline flight that hit the lining at a revisit). Beyond the clearing radius, then,
+occupied voxels last hit by a depth ray ``a`` metres flown ago keep ``min(drift_margin_max_m,
+drift_margin_per_m * a)`` more than the collision radius, and free space that no depth ray has passed
+in the last ``map_trust_m`` metres counts as unknown (the map's per-block odometers).
 
 The parts (sampler, gain, cost, value, selector) are small classes so the reconstruction-gain
 baseline shares the tree and the harness with only another gain.
