@@ -197,15 +197,20 @@ def test_collision_check_against_a_wall():
     assert list(M.segments_free(vmap, A, B, 1.0)) == [True, False, False]
 
 
-def test_free_space_not_seen_for_trust_m_counts_as_unknown():
-    """The map's odometer is the path length of the integrated sensor origins; free space of blocks no ray
-    has passed in the last ``trust_m`` metres blocks the unknown-aware checks (not FREE), until seen again."""
-    rng = np.random.default_rng(0)
+def _wall_ahead(rng):
+    """cloud_at(x0): 3000 points of a 6 x 6 m wall 5 m ahead of a sensor at (x0, 0, 0)."""
 
-    def cloud_at(x0):  # a wall 5 m ahead of a sensor at (x0, 0, 0)
+    def cloud_at(x0):
         yz = rng.uniform(-3, 3, (3000, 2))
         return np.column_stack([np.full(3000, x0 + 5.0), yz])
 
+    return cloud_at
+
+
+def test_free_space_not_seen_for_trust_m_counts_as_unknown():
+    """The map's odometer is the path length of the integrated sensor origins; free space of blocks no ray
+    has passed in the last ``trust_m`` metres blocks the unknown-aware checks (not FREE), until seen again."""
+    cloud_at = _wall_ahead(np.random.default_rng(0))
     vmap = M.VoxelMap()
     M.integrate_cloud(vmap, cloud_at(0.0), np.zeros(3), 8.0)
     seg = ([1.5, 0, 0], [2.0, 0, 0])  # inside the cone of rays
@@ -229,12 +234,7 @@ def test_free_space_not_seen_for_trust_m_counts_as_unknown():
 
 def test_surfaces_hit_long_ago_keep_a_drift_margin():
     """Occupied voxels of a block last hit ``a`` odometer metres ago block within radius + rate * a (capped)."""
-    rng = np.random.default_rng(1)
-
-    def cloud_at(x0):  # a wall 5 m ahead of a sensor at (x0, 0, 0)
-        yz = rng.uniform(-3, 3, (3000, 2))
-        return np.column_stack([np.full(3000, x0 + 5.0), yz])
-
+    cloud_at = _wall_ahead(np.random.default_rng(1))
     vmap = M.VoxelMap()
     M.integrate_cloud(vmap, cloud_at(0.0), np.zeros(3), 8.0)
     # parallel to the wall (voxel centres at x = 5.1), 1.3 m from them
