@@ -153,20 +153,22 @@ class VoxelMap:
         self.bseen = np.zeros(cap, np.float64)  # per block: odometer_m when a ray last passed it
         self.bhit = np.zeros(cap, np.float64)  # per block: odometer_m when a ray last ended in it with a hit
 
+    # the arrays _alloc sizes: per voxel, per block (indexed by slot), and the hash table (rebuilt on growth)
+    _VOXEL_ARRAYS = ("flags", "hits", "weight", "min_mm", "cam", "nviews")
+    _BLOCK_ARRAYS = ("blk", "bseen", "bhit")
+
     def _grow(self) -> None:
         old_cap = self.blk.shape[0]
         n = int(self.meta[0])
         cap = max(old_cap + 1024, int(old_cap * 1.5))
-        old = {f: getattr(self, f) for f in ("blk", "dlist", "flags", "hits", "weight", "min_mm", "cam", "nviews",
-                                            "bseen", "bhit")}
+        old = {f: getattr(self, f) for f in ("dlist", *self._VOXEL_ARRAYS, *self._BLOCK_ARRAYS)}
         self._alloc(cap)
         nv = n * K.BLOCK_VOXELS
-        self.blk[:n] = old["blk"][:n]
         self.dlist[: old_cap] = old["dlist"]
-        for f in ("flags", "hits", "weight", "min_mm", "cam", "nviews"):
+        for f in self._BLOCK_ARRAYS:
+            getattr(self, f)[:n] = old[f][:n]
+        for f in self._VOXEL_ARRAYS:
             getattr(self, f)[:nv] = old[f][:nv]
-        self.bseen[:n] = old["bseen"][:n]
-        self.bhit[:n] = old["bhit"][:n]
         K.rehash(self.blk, n, self.hkeys, self.hvals)
 
     @property
@@ -181,8 +183,7 @@ class VoxelMap:
         """Bytes held by the map's arrays (capacity included)."""
         return sum(
             getattr(self, f).nbytes
-            for f in ("blk", "dlist", "flags", "hits", "weight", "min_mm", "cam", "nviews", "hkeys", "hvals",
-                      "bseen", "bhit")
+            for f in ("dlist", "hkeys", "hvals", *self._VOXEL_ARRAYS, *self._BLOCK_ARRAYS)
         )
 
     def bytes_per_voxel(self) -> float:

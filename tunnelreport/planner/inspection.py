@@ -330,15 +330,15 @@ class InspectionPlanner:
                     if t_exit >= 1.0:
                         return True
                     start = a + max(0.0, t_exit) * d
-        # unknown space near the path may be a surface the depth camera never saw (the arch above a level
-        # camera): keep ``unknown_clearance_m`` from it too (the radius pass above sees occupied voxels only)
         # a surface last seen many metres ago was mapped in a frame the odometry has drifted from since (a
-        # revisit after 100 m can be 1-2 m off): beyond the clearing sphere keep a larger radius from it ...
+        # revisit after 100 m can be 1-2 m off): beyond the clearing sphere keep a larger radius from it
         mr, mm = self.p.drift_margin_per_m, self.p.drift_margin_max_m
         if mr > 0 and mm > 0 and not is_free_segment(vmap, start, b, r, UnknownPolicy.FREE, margin_per_m=mr,
                                                      margin_max_m=mm):
             return False
-        # ... and free space no ray has passed in the last ``map_trust_m`` metres counts as unknown
+        # unknown space near the path may be a surface the depth camera never saw (the arch above a level
+        # camera): keep ``unknown_clearance_m`` from it too (the radius passes above see occupied voxels only);
+        # free space no ray has passed in the last ``map_trust_m`` metres counts as unknown
         ru, tr = self.p.unknown_clearance_m, self.p.map_trust_m
         if ru >= 0.5 * math.sqrt(3.0) * vmap.voxel_size_m:
             # every voxel the segment crosses has its centre within ru of it: this one check also requires

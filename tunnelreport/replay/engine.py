@@ -47,6 +47,7 @@ import numpy as np
 from tunnelreport import messages as M
 from tunnelreport.arrays import union_sorted, unique_sorted
 from tunnelreport.errors import BadInput, LogError
+from tunnelreport.geometry.se3 import quat_xyzw_to_matrix_one as _quat_to_R
 from tunnelreport.replay import contract as C
 
 _NS = 1_000_000_000
@@ -168,12 +169,6 @@ CLASS_NAMES = {0: "none", 1: "floor", 2: "wall", 3: "ceiling"}
 
 # =============================================================================================
 # Poses
-
-
-def _quat_to_R(q: np.ndarray) -> np.ndarray:
-    from tunnelreport.geometry.se3 import quat_xyzw_to_matrix_one
-
-    return quat_xyzw_to_matrix_one(q)
 
 
 def _T(p: np.ndarray, R: np.ndarray) -> np.ndarray:
