@@ -11,8 +11,9 @@ in view) and drifting odometry. For each element, the image is the one the ``mea
 projected with the true pose (the inspector's clicks). Methods:
 
 - paper: Equation 1 with d_sensed along the optical axis, estimated pose, map from the same poses;
-- 3D: ends back-projected on the mapped surface, with ground-truth poses, drifting poses, and (when
-  the replay engine's z correction is available) z-corrected poses.
+- 3D: ends back-projected on the mapped surface, with ground-truth poses (``gt``), drifting poses
+  (``est``), the replay engine's range z correction (``zcorr``), and z plus its lateral correction
+  against the tunnel model (``zlat``, localization/lateral.py).
 
 Besides the chosen image, every right-camera image that sees the whole element with a true axis
 distance within 2.52 +- 0.15 m is measured too (mean and max |error| per method).
@@ -50,20 +51,17 @@ def simulate(out: Path, seed: int) -> None:
                    stdout=subprocess.DEVNULL)
 
 
-def zcorrected(flight: Path):
-    """Poses after the replay engine's range z correction (None if the engine is not there)."""
-    try:
-        from tunnelreport.replay.engine import ReplayOptions, replay
-    except ImportError:
-        return None, "replay engine not available"
-    try:
-        res = replay(flight, ReplayOptions(z_correction="range", shadow=False, pose_table_rate_hz=200.0))
-    except Exception as e:  # noqa: BLE001 - report without z correction
-        return None, f"replay failed: {type(e).__name__}: {e}"
+def corrected(flight: Path, lateral: str = "off"):
+    """Poses after the replay engine's range z correction (and, with ``lateral="model"``, its lateral
+    correction against the tunnel model), with the engine's correction summary."""
+    from tunnelreport.replay.engine import ReplayOptions, replay
+
+    res = replay(flight, ReplayOptions(z_correction="range", lateral_correction=lateral, shadow=False,
+                                       pose_table_rate_hz=200.0))
     P = res.poses
-    zc = (res.summary.get("z_correction") or {})
+    info = {"z": res.summary.get("z_correction") or {}, "lateral": res.summary.get("lateral_correction")}
     return (np.asarray(P.stamp_ns, np.int64), np.asarray(P.corrected_position, float),
-            np.asarray(P.corrected_quat_xyzw, float)), zc
+            np.asarray(P.corrected_quat_xyzw, float)), info
 
 
 def main() -> None:
@@ -96,10 +94,10 @@ def main() -> None:
     fc = load_flight(flight)
     tunnel = load_tunnel(fc, None)
     model = ModelSurface(tunnel)
-    zposes, zinfo = zcorrected(flight)
-    sources = {"gt": dataclasses.replace(fc, est=fc.gt), "est": fc}
-    if zposes is not None:
-        sources["zcorr"] = dataclasses.replace(fc, est=zposes)
+    zposes, zinfo = corrected(flight)
+    lposes, linfo = corrected(flight, "model")
+    sources = {"gt": dataclasses.replace(fc, est=fc.gt), "est": fc,
+               "zcorr": dataclasses.replace(fc, est=zposes), "zlat": dataclasses.replace(fc, est=lposes)}
     if args.poses is not None:
         sources["sfm"] = dataclasses.replace(fc, est=load_flight(flight, args.poses).est)
     pin = fc.cameras["right"]
@@ -145,7 +143,8 @@ def main() -> None:
                 "3d_max_abs_pct": round(float(np.nanmax(np.abs(errs_3))), 3) if errs_3 else None}
     # ---- print ------------------------------------------------------------------------------------
     print(f"flight: {flight}  (simulate {' '.join(SIM_ARGS)} --seed S)")
-    print(f"z correction: {json.dumps(zinfo) if isinstance(zinfo, dict) else zinfo}")
+    print(f"z correction: {json.dumps(zinfo['z'])}")
+    print(f"lateral correction (zlat rows: z + lateral against the tunnel model): {json.dumps(linfo['lateral'])}")
     print()
     print("Table 6 (paper: Basler image, d_sensed 2.52 m, GSD 1.084 mm; element 1: 1.5 m, 2.0 %; "
           "element 2: 0.8 m, 1.65 %)")
@@ -164,7 +163,7 @@ def main() -> None:
         print(f"  {k:>9}: {v['images']:2d} images; Eq.1 |err| mean {v['gsd_mean_abs_pct']} % max "
               f"{v['gsd_max_abs_pct']} %; 3D |err| mean {v['3d_mean_abs_pct']} % max {v['3d_max_abs_pct']} %")
     out = {"paper": PAPER, "chosen": chosen, "rows": rows, "band_stats": stats,
-           "z_correction": zinfo if isinstance(zinfo, dict) else {"unavailable": zinfo},
+           "z_correction": zinfo["z"], "lateral_correction": linfo["lateral"],
            "wall_s": round(time.perf_counter() - t0, 1), "flight": str(flight)}
     for name in ("1", "2"):
         by = {r["poses"]: r for r in rows if r["element"] == name}

@@ -48,6 +48,7 @@ from tunnelreport import messages as M
 from tunnelreport.arrays import union_sorted, unique_sorted
 from tunnelreport.errors import BadInput, LogError
 from tunnelreport.geometry.se3 import quat_xyzw_to_matrix_one as _quat_to_R
+from tunnelreport.localization.lateral import LATERAL_MODES
 from tunnelreport.replay import contract as C
 
 _NS = 1_000_000_000
@@ -67,6 +68,8 @@ class ReplayOptions:
     topics_map : ``{file_topic: contract_topic}`` [--topics].
     poses_file : TUM trajectory (``t x y z qx qy qz qw``, seconds) replacing /odometry poses [--poses].
     z_correction : ``off`` | ``range`` | ``apriltag`` [--z-correction].
+    lateral_correction : ``off`` | ``model``: each depth frame against the tunnel model pins the estimate
+        across the tunnel (localization/lateral.py) [--lateral-correction].
     allow_partial : on log damage keep going (warning) instead of raising after the outputs [--allow-partial].
     triggers : ``auto`` (the rig grid for simulated logs, else logged), ``logged``, ``rig``.
     voxel_size_m, coverage_rays_x, coverage_rays_y : mapping / coverage parameters.
@@ -83,6 +86,7 @@ class ReplayOptions:
     topics_map: dict[str, str] | None = None
     poses_file: str | None = None
     z_correction: Literal["auto", "off", "range", "apriltag"] = "auto"  # auto: as the log's simulator ran, else off
+    lateral_correction: Literal["off", "model"] = "off"
     allow_partial: bool = False
     triggers: Literal["auto", "logged", "rig"] = "auto"
     voxel_size_m: float | None = None
@@ -99,6 +103,9 @@ class ReplayOptions:
     def __post_init__(self) -> None:
         if self.z_correction not in (*Z_MODES, "auto"):
             raise BadInput(f"--z-correction must be one of {', '.join(Z_MODES)}, got {self.z_correction!r}")
+        if self.lateral_correction not in LATERAL_MODES:
+            raise BadInput(f"--lateral-correction must be one of {', '.join(LATERAL_MODES)}, "
+                           f"got {self.lateral_correction!r}")
         if self.triggers not in ("auto", "logged", "rig"):
             raise BadInput(f"triggers must be auto, logged or rig, got {self.triggers!r}")
         if self.d_sensed_m is not None and not (math.isfinite(self.d_sensed_m) and self.d_sensed_m > 0):
@@ -522,6 +529,9 @@ def replay(log_path: str | Path, options: ReplayOptions | None = None,
         if not has_depth and ctx.tunnel is None:
             raise LogError(f"{log_path}: no {C.DEPTH_POINTS} and no tunnel model: give --tunnel for coverage "
                            f"on the model; present: {', '.join(sorted(topics)) or 'none'}")
+        if opt.lateral_correction == "model" and (not has_depth or ctx.tunnel is None):
+            raise LogError(f"{log_path}: --lateral-correction model needs {C.DEPTH_POINTS} and a tunnel model "
+                           f"(the log's tunnel_spec.json or --tunnel); present: {', '.join(sorted(topics))}")
         if opt.z_correction == "range" and C.RANGE not in topics:
             raise LogError(f"{log_path}: --z-correction range needs {C.RANGE}; present: {', '.join(sorted(topics))}")
         if opt.z_correction == "apriltag" and C.APRILTAGS not in topics and not any(
@@ -576,6 +586,12 @@ class _Engine:
 
             self.zc = ZCorrector.for_rig(rig, ZCorrectionParams(mode=opt.z_correction), ctx.tunnel)
         self._zbuf: list[tuple[int, float]] = []  # (stamp, offset) history, for exact lookups
+        self.lc = None
+        self._lbuf: list[tuple[int, float, float]] = []  # (stamp, x, y) lateral offset history
+        if opt.lateral_correction == "model":
+            from tunnelreport.localization.lateral import LateralCorrector
+
+            self.lc = LateralCorrector(ctx.tunnel)
         # event queue: (stamp, order, seq, kind, payload)
         self.events: list = []
         self.seq = 0
@@ -626,6 +642,10 @@ class _Engine:
         T = _T(p, R)
         if self.zc is not None:
             T[2, 3] += self._offset_at(t)
+        if self.lc is not None:
+            ox, oy = self._lateral_at(t)
+            T[0, 3] += ox
+            T[1, 3] += oy
         return T
 
     def _offset_at(self, t: int) -> float:
@@ -634,6 +654,13 @@ class _Engine:
             return 0.0
         i = bisect.bisect_right(zb, (t, math.inf)) - 1
         return zb[i][1] if i >= 0 else 0.0
+
+    def _lateral_at(self, t: int) -> tuple[float, float]:
+        lb = self._lbuf
+        if not lb:
+            return 0.0, 0.0
+        i = bisect.bisect_right(lb, (t, math.inf, math.inf)) - 1
+        return (lb[i][1], lb[i][2]) if i >= 0 else (0.0, 0.0)
 
     def true_pose(self, t: int) -> np.ndarray | None:
         pq = self.gt.at(t)
@@ -787,6 +814,15 @@ class _Engine:
             return
         T_est = T @ self.T_base_from_depth
         pts_odom = pts.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
+        if self.lc is not None:  # measured against the model without the current offset, then applied
+            ox, oy = self._lateral_at(t)
+            shift = np.array([ox, oy, 0.0])
+            off = self.lc.update(pts_odom - shift, T_est[:3, 3] - shift)
+            self._lbuf.append((t, float(off[0]), float(off[1])))
+            d = np.array([off[0], off[1], 0.0]) - shift
+            pts_odom = pts_odom + d
+            T_est = T_est.copy()
+            T_est[:3, 3] += d
         integrate_cloud(self.vmap, pts_odom, T_est[:3, 3], self.ctx.rig.depth.max_range_m)
         self.clouds += 1
         if self.shadow is not None:
@@ -899,6 +935,7 @@ class _Engine:
             "clouds_integrated": self.clouds,
             "images": dict(sorted(self.per_camera_images.items())),
             "z_correction": z,
+            "lateral_correction": self._lateral_summary(poses),
             "shadow": _shadow_summary(shadow),
             "input": {
                 "kind": self.log.kind,
@@ -934,6 +971,21 @@ class _Engine:
                             shadow, summary, names, ctx.tunnel, ctx.rig, ctx.cfg,
                             summary["warnings"], self.damage, self.sensed_series)
 
+    def _lateral_summary(self, poses: PoseTable) -> dict[str, Any] | None:
+        if self.lc is None:
+            return None
+        out: dict[str, Any] = {"mode": "model", **self.lc.stats.as_dict(),
+                               "offset_m_final": [round(float(v), 4) for v in self.lc.offset[:2]]}
+        tp = poses.true_position
+        ok = np.isfinite(tp[:, 0]) if tp is not None else np.zeros(0, bool)
+        if ok.any():  # across the tunnel, against /ground_truth/odometry (simulation)
+            s, _, _ = self.ctx.tunnel.centreline.project(tp[ok])
+            _, _, n = self.ctx.tunnel.centreline.frame(s)
+            out["lateral_error_before_m"] = _err_stats(np.einsum("ij,ij->i", poses.raw_position[ok] - tp[ok], n))
+            out["lateral_error_after_m"] = _err_stats(
+                np.einsum("ij,ij->i", poses.corrected_position[ok] - tp[ok], n))
+        return out
+
     def _pose_table(self) -> PoseTable:
         # the decimated table is rebuilt from the kept raw poses
         rows = self.poses_kept
@@ -945,6 +997,8 @@ class _Engine:
         Q = np.array([r[2] for r in rows])
         Pc = np.array([r[3] for r in rows])
         Qc = np.array([r[4] for r in rows])
+        if self._lbuf:  # the lateral offset in force at each stamp (frames are integrated after the poses)
+            Pc[:, :2] += np.array([self._lateral_at(int(x)) for x in t])
         Pt = Qt = None
         if self.gt_kept:
             nanp, nanq = np.full(3, np.nan), np.full(4, np.nan)
