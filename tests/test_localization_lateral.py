@@ -158,3 +158,28 @@ def test_lateral_correction_without_depth_is_a_clear_error(tmp_path, tunnel):
         replay(p, ReplayOptions(tunnel="italy-real", lateral_correction="model", shadow=False))
     with pytest.raises(BadInput, match="--lateral-correction"):
         ReplayOptions(lateral_correction="icp")  # type: ignore[arg-type]
+
+
+def test_cli_replay_with_lateral_correction(tmp_path, tunnel):
+    import json
+
+    from typer.testing import CliRunner
+
+    from tunnelreport.cli import app
+
+    p = tmp_path / "drift.mcap"
+    _drift_log(p, tunnel, load_rig("paper"), 0.02)
+    res = CliRunner().invoke(app, ["replay", str(p), "-o", str(tmp_path / "o"), "--tunnel", "italy-real",
+                                   "--lateral-correction", "model", "--no-shadow", "--json"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout[res.stdout.index("{"):])
+    assert s["lateral_correction"]["mode"] == "model"
+    assert abs(s["lateral_correction"]["lateral_error_after_m"]["final"]) < 0.02
+    # no tunnel model (the log carries none): exit 2 naming what is missing, nothing written
+    res = CliRunner().invoke(app, ["replay", str(p), "-o", str(tmp_path / "o2"), "--lateral-correction", "model",
+                                   "--no-shadow"])
+    assert res.exception is not None and res.exception.exit_code == 2 and "tunnel model" in str(res.exception)
+    assert not (tmp_path / "o2" / "summary.json").exists()
+    res = CliRunner().invoke(app, ["replay", str(p), "-o", str(tmp_path / "o3"), "--lateral-correction", "icp"])
+    assert res.exception is not None and res.exception.exit_code == 2
+    assert "--lateral-correction" in str(res.exception)
