@@ -115,3 +115,21 @@ def test_sigterm_stops_the_runs_in_flight_and_keeps_finished_ones(tmp_path: Path
     finally:
         if p.poll() is None:
             p.kill()
+
+
+def test_no_drift_runs_are_kept_apart_and_fly_on_perfect_odometry(tmp_path: Path):
+    import dataclasses
+
+    from tunnelreport.evaluate.report import write_outputs
+
+    drifting = plan_runs(dataclasses.replace(TINY, runs=1, duration_s=20.0))
+    perfect = plan_runs(dataclasses.replace(TINY, runs=1, duration_s=20.0, drift=False))
+    assert drifting[0].key + "__nodrift" == perfect[0].key and not perfect[0].drift
+    assert execute(drifting + perfect, tmp_path, processes=2) == []
+    a, b = collect(tmp_path, drifting)[0], collect(tmp_path, perfect)[0]
+    assert a["drift"] is True and b["drift"] is False
+    # perfect odometry keeps only the online z correction's rangefinder noise (~1 cm)
+    assert b["odometry_error_m_final"] < 0.03 < a["odometry_error_m_final"]
+    s = write_outputs(tmp_path, [b], {"drift": False}, plots=False)
+    assert s["runs"][0]["drift"] is False
+    assert (tmp_path / "table5.txt").read_text().startswith("odometry: perfect")

@@ -46,6 +46,10 @@ def evaluate(
                                                   min=1)] = None,
     keep_logs: Annotated[bool, typer.Option("--keep-logs", help="Also write each run's MCAP flight log to "
                                             "DIR/logs/.")] = False,
+    drift: Annotated[bool, typer.Option("--drift/--no-drift", help="The simulator's T265-like odometry drift "
+                                        "(default), or perfect odometry: the paper's simulation section names no "
+                                        "localisation error. Runs are kept apart by their key (__nodrift).")]
+    = True,
     plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Draw figure7.png.")] = True,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
@@ -61,7 +65,7 @@ def evaluate(
         raise BadInput("--workers and --scheduler are exclusive: --workers starts a local cluster")
     proto = Protocol(methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
                      d_sensed=_floats(d_sensed, "--d-sensed"), runs=runs, duration_s=duration, first_seed=seed,
-                     tunnel=tunnel, oracle_runs=oracle_runs)
+                     tunnel=tunnel, oracle_runs=oracle_runs, drift=drift)
     specs = plan_runs(proto)
     todo = pending(specs, out)
     if scheduler is not None:  # fail early (exit 2) before anything is started

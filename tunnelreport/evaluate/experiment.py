@@ -46,6 +46,7 @@ class Protocol:
     tunnel: str = "rome-sim"
     oracle_runs: int = 1
     series_step_s: float = field(default=5.0)
+    drift: bool = True  # the simulator's T265-like odometry drift; False: perfect odometry
 
 
 def validate(methods: Iterable[str], d_sensed: Iterable[float]) -> None:
@@ -70,11 +71,11 @@ def plan_runs(p: Protocol) -> list[RunSpec]:
         raise BadInput(f"--runs must be >= 1, got {p.runs}")
     if not p.duration_s > 0:
         raise BadInput(f"--duration must be > 0 s, got {p.duration_s}")
-    specs = [RunSpec(m, float(d), p.first_seed + k, float(p.duration_s), p.tunnel, p.series_step_s)
+    specs = [RunSpec(m, float(d), p.first_seed + k, float(p.duration_s), p.tunnel, p.series_step_s, p.drift)
              for d in p.d_sensed for m in p.methods for k in range(p.runs)]
     if "oracle" not in p.methods:
-        specs += [RunSpec("oracle", float(d), p.first_seed + k, float(p.duration_s), p.tunnel, p.series_step_s)
-                  for d in p.d_sensed for k in range(p.oracle_runs)]
+        specs += [RunSpec("oracle", float(d), p.first_seed + k, float(p.duration_s), p.tunnel, p.series_step_s,
+                          p.drift) for d in p.d_sensed for k in range(p.oracle_runs)]
     return specs
 
 
@@ -230,20 +231,21 @@ def collect(out_dir: Path, specs: list[RunSpec] | None = None) -> list[dict[str,
 
 
 def add_oracle_ratio(recs: list[dict[str, Any]]) -> None:
-    """``oracle_ratio`` = voxels_sensed / mean oracle voxels_sensed of the same scenario and duration;
-    ``oracle_ratio_true`` the same with ``voxels_sensed_true`` (the true-surface count, docs/metrics.md)."""
+    """``oracle_ratio`` = voxels_sensed / mean oracle voxels_sensed of the same scenario, duration, tunnel and
+    odometry (drifting or not); ``oracle_ratio_true`` the same with ``voxels_sensed_true`` (the true-surface
+    count, docs/metrics.md)."""
     for key, out in (("voxels_sensed", "oracle_ratio"), ("voxels_sensed_true", "oracle_ratio_true")):
-        ref: dict[tuple[float, float, str], list[int]] = {}
+        ref: dict[tuple[float, float, str, bool], list[int]] = {}
         for r in recs:
             if r["method"] == "oracle" and r.get(key) is not None:
-                ref.setdefault((r["d_sensed"], r["duration_s"], r["tunnel"]), []).append(r[key])
+                ref.setdefault((r["d_sensed"], r["duration_s"], r["tunnel"], r.get("drift", True)), []).append(r[key])
         for r in recs:
-            o = ref.get((r["d_sensed"], r["duration_s"], r["tunnel"]))
+            o = ref.get((r["d_sensed"], r["duration_s"], r["tunnel"], r.get("drift", True)))
             m = sum(o) / len(o) if o else 0
             r[out] = round(r[key] / m, 4) if m > 0 and r.get(key) is not None else None
 
 
-SCALAR_COLUMNS = ("method", "d_sensed", "seed", "duration_s", "tunnel", "flown_s", "voxels_sensed",
+SCALAR_COLUMNS = ("method", "d_sensed", "seed", "duration_s", "tunnel", "drift", "flown_s", "voxels_sensed",
                   "voxels_sensed_true", "oracle_ratio_true", "exploration_pct", "exploration_observed_pct",
                   "path_length_m", "oracle_ratio", "collisions",
                   "wall_sensed_pct_2_5", "wall_sensed_pct_3_0", "planner_iteration_ms_median",
@@ -254,7 +256,8 @@ def tables(recs: list[dict[str, Any]]):
     """(runs, series, distance) pandas frames: one row per run; per run and time; per run and bin."""
     import pandas as pd
 
-    runs = pd.DataFrame([{k: r.get(k) for k in SCALAR_COLUMNS} for r in recs], columns=list(SCALAR_COLUMNS))
+    runs = pd.DataFrame([{k: r.get(k, True if k == "drift" else None) for k in SCALAR_COLUMNS} for r in recs],
+                        columns=list(SCALAR_COLUMNS))
     srows, drows = [], []
     for r in recs:
         for t, v in zip(r["series_t_s"], r["series_voxels_sensed"], strict=True):

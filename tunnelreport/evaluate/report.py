@@ -112,17 +112,19 @@ def write_outputs(out_dir: Path, recs: list[dict[str, Any]], protocol: dict[str,
     _write_frame(dist, out_dir / "distance")
     t5 = table5(recs)
     text = format_table5(t5)
+    if protocol is not None and "drift" in protocol:
+        text = ("odometry: " + ("drifting (T265-like, sim/sensors.py)" if protocol["drift"] else
+                                "perfect (--no-drift)") + "\n" + text)
     with atomic_path(out_dir / "table5.txt") as tmp:
         tmp.write_text(text + "\n", encoding="utf-8")
     if plots and recs:
         figure7(recs, out_dir / "figure7.png")
     summary = {
         "protocol": protocol or {},
-        "runs": [{k: r.get(k) for k in ("method", "d_sensed", "seed", "duration_s", "voxels_sensed",
-                                         "voxels_sensed_true", "oracle_ratio_true", "exploration_pct",
-                                         "exploration_observed_pct", "path_length_m",
-                                         "oracle_ratio", "collisions", "flown_s", "wall_s",
-                                         "real_time_factor")} for r in recs],
+        "runs": [{k: r.get(k, True if k == "drift" else None) for k in (  # records before --no-drift: drift
+            "method", "d_sensed", "seed", "duration_s", "drift", "voxels_sensed", "voxels_sensed_true",
+            "oracle_ratio_true", "exploration_pct", "exploration_observed_pct", "path_length_m", "oracle_ratio",
+            "collisions", "flown_s", "wall_s", "real_time_factor")} for r in recs],
         "table5": t5,
         "failures": failures or [],
         "files": {"results": "results.parquet", "series": "series.parquet", "distance": "distance.parquet",

@@ -35,11 +35,13 @@ class RunSpec:
     duration_s: float
     tunnel: str = "rome-sim"
     series_step_s: float = 5.0
+    drift: bool = True  # False: perfect odometry (``evaluate --no-drift``)
 
     @property
     def key(self) -> str:
         """File-safe identity of the run (its result file is ``runs/<key>.json``)."""
-        return f"{self.method}__d{self.d_sensed:g}__s{self.seed}__t{self.duration_s:g}__{self.tunnel}"
+        k = f"{self.method}__d{self.d_sensed:g}__s{self.seed}__t{self.duration_s:g}__{self.tunnel}"
+        return k if self.drift else k + "__nodrift"
 
 
 class NullSink:
@@ -92,6 +94,12 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
     wall0 = time.perf_counter()
     cfg = SimConfig(tunnel=spec.tunnel, planner=spec.method, d_sensed_m=spec.d_sensed, duration_s=spec.duration_s,
                     seed=spec.seed, images=False)
+    if not spec.drift:
+        import dataclasses
+
+        from tunnelreport.sim.sensors import OdometryDrift
+
+        cfg = dataclasses.replace(cfg, drift=OdometryDrift(enabled=False))
     world = build_world(cfg)
     if log_path is None:
         result = run_flight(cfg, world, NullSink())
@@ -104,7 +112,7 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
     st = result.stats
     rec: dict[str, Any] = {
         "key": spec.key, "method": spec.method, "d_sensed": float(spec.d_sensed), "seed": int(spec.seed),
-        "duration_s": float(spec.duration_s), "tunnel": spec.tunnel,
+        "duration_s": float(spec.duration_s), "tunnel": spec.tunnel, "drift": bool(spec.drift),
         "flown_s": round(result.duration_s, 3),
         "voxels_sensed": int(metrics.get("voxels_sensed", 0)),
         "voxels_sensed_true": int(metrics.get("voxels_sensed_true", 0)),
@@ -113,6 +121,7 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
         "exploration_observed_pct": observed,
         "path_length_m": round(float(result.path_length_m), 3),
         "collisions": int(result.collisions),
+        "odometry_error_m_final": _num((metrics.get("odometry_error_m") or {}).get("final")),
         "wall_sensed_pct_2_5": float(metrics["wall_sensed_pct_within"]["2.5"]),
         "wall_sensed_pct_3_0": float(metrics["wall_sensed_pct_within"]["3.0"]),
         "planner_iteration_ms_median": _num(st.get("planner_iteration_ms_median")),
