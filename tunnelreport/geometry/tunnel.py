@@ -626,12 +626,15 @@ class Tunnel:
         q = o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
         return self._scene.compute_distance(q).numpy().astype(np.float64)
 
-    def closest_points(self, points: np.ndarray) -> np.ndarray:
-        """The closest surface point (N, 3) of each of ``points`` (N, 3) (lining, catenary, tags)."""
+    def closest_points(self, points: np.ndarray, normals: bool = False):
+        """The closest surface point (N, 3) of each of ``points`` (N, 3) (lining, catenary, tags); with
+        ``normals``, also the unit normal (N, 3) of the triangle it lies on (orientation as meshed)."""
         import open3d as o3d
 
         q = o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
-        return self._scene.compute_closest_points(q)["points"].numpy().astype(np.float64)
+        ans = self._scene.compute_closest_points(q)
+        c = ans["points"].numpy().astype(np.float64)
+        return (c, ans["primitive_normals"].numpy().astype(np.float64)) if normals else c
 
     def inside(self, points: np.ndarray) -> np.ndarray:
         """True where points lie inside the lining's cross-section (and between the portals)."""

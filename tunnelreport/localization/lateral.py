@@ -105,7 +105,7 @@ class LateralCorrector:
     stats: LateralStats = field(default_factory=LateralStats)
 
     def __post_init__(self) -> None:
-        self._acc: deque[np.ndarray] = deque(maxlen=self.params.window)
+        self._acc: deque[float] = deque(maxlen=self.params.window)
         self.offset = np.asarray(self.offset, float).reshape(3).copy()
 
     def lateral_axis(self, origin_map: np.ndarray) -> np.ndarray:
@@ -114,13 +114,12 @@ class LateralCorrector:
         _, _, n = self.tunnel.centreline.frame(s)
         return n[0]
 
-    def measure(self, points_map: np.ndarray, origin_map: np.ndarray,
-                start_m: float = 0.0) -> tuple[float | None, int, float]:
-        """One frame's lateral correction of the placement (m, along ``lateral_axis``; None if not observable),
-        the points on the model and the lateral information (points seen square-on). ``points_map`` are placed
-        with the pose to correct; ``start_m`` is where the solve starts (the current offset)."""
-        import open3d as o3d
-
+    def measure(self, points_map: np.ndarray, origin_map: np.ndarray, start_m: float = 0.0,
+                lat: np.ndarray | None = None) -> tuple[float | None, int, float]:
+        """One frame's lateral correction of the placement (m, along ``lat``, default ``lateral_axis``; None if
+        not observable), the points on the model and the lateral information (points seen square-on).
+        ``points_map`` are placed with the pose to correct; ``start_m`` is where the solve starts (the current
+        offset)."""
         p = self.params
         P = np.asarray(points_map, float).reshape(-1, 3)
         o = np.asarray(origin_map, float).reshape(3)
@@ -133,17 +132,15 @@ class LateralCorrector:
             P, r = P[idx], r[idx]
         if len(P) < p.min_points:
             return None, len(P), 0.0
-        lat = self.lateral_axis(o)
+        if lat is None:
+            lat = self.lateral_axis(o)
         B = np.column_stack([lat, (0.0, 0.0, 1.0)])  # (3, 2): lateral, vertical
-        scene = self.tunnel._scene
         delta = np.array([start_m, 0.0])
         w_range = 1.0 / np.maximum(r, 1.0) ** 2  # depth noise sigma ~ z^2: relative weights
         n_in, info = 0, 0.0
         for _ in range(p.iterations):
             Q = P + B @ delta
-            ans = scene.compute_closest_points(o3d.core.Tensor(Q.astype(np.float32)))
-            C = ans["points"].numpy().astype(np.float64)
-            N = ans["primitive_normals"].numpy().astype(np.float64)
+            C, N = self.tunnel.closest_points(Q, normals=True)
             res = np.einsum("ij,ij->i", Q - C, N)
             inside = np.abs(res) < p.gate_m
             n_in = int(inside.sum())
@@ -169,7 +166,7 @@ class LateralCorrector:
         offset (3,) to add to the estimated position."""
         lat = self.lateral_axis(origin_map)
         cur = float(self.offset @ lat)
-        d, _, _ = self.measure(points_map, origin_map, cur)
+        d, _, _ = self.measure(points_map, origin_map, cur, lat)
         if d is None:
             self.stats.frames_weak += 1
             return self.offset
