@@ -222,9 +222,11 @@ def collect(out_dir: Path, specs: list[RunSpec] | None = None) -> list[dict[str,
     for f in files:
         if f.is_file():
             try:
-                recs.append(json.loads(f.read_text(encoding="utf-8")))
+                rec = json.loads(f.read_text(encoding="utf-8"))
             except json.JSONDecodeError as e:
                 raise BadInput(f"{f}: corrupt result file ({e}); delete it to re-run that run") from None
+            rec.setdefault("drift", True)  # records from before --no-drift flew on drifting odometry
+            recs.append(rec)
     recs.sort(key=lambda r: (r["d_sensed"], r["method"], r["seed"], r["duration_s"]))
     add_oracle_ratio(recs)
     return recs
@@ -238,9 +240,9 @@ def add_oracle_ratio(recs: list[dict[str, Any]]) -> None:
         ref: dict[tuple[float, float, str, bool], list[int]] = {}
         for r in recs:
             if r["method"] == "oracle" and r.get(key) is not None:
-                ref.setdefault((r["d_sensed"], r["duration_s"], r["tunnel"], r.get("drift", True)), []).append(r[key])
+                ref.setdefault((r["d_sensed"], r["duration_s"], r["tunnel"], r["drift"]), []).append(r[key])
         for r in recs:
-            o = ref.get((r["d_sensed"], r["duration_s"], r["tunnel"], r.get("drift", True)))
+            o = ref.get((r["d_sensed"], r["duration_s"], r["tunnel"], r["drift"]))
             m = sum(o) / len(o) if o else 0
             r[out] = round(r[key] / m, 4) if m > 0 and r.get(key) is not None else None
 
@@ -256,8 +258,7 @@ def tables(recs: list[dict[str, Any]]):
     """(runs, series, distance) pandas frames: one row per run; per run and time; per run and bin."""
     import pandas as pd
 
-    runs = pd.DataFrame([{k: r.get(k, True if k == "drift" else None) for k in SCALAR_COLUMNS} for r in recs],
-                        columns=list(SCALAR_COLUMNS))
+    runs = pd.DataFrame([{k: r.get(k) for k in SCALAR_COLUMNS} for r in recs], columns=list(SCALAR_COLUMNS))
     srows, drows = [], []
     for r in recs:
         for t, v in zip(r["series_t_s"], r["series_voxels_sensed"], strict=True):

@@ -121,7 +121,7 @@ def write_outputs(out_dir: Path, recs: list[dict[str, Any]], protocol: dict[str,
         figure7(recs, out_dir / "figure7.png")
     summary = {
         "protocol": protocol or {},
-        "runs": [{k: r.get(k, True if k == "drift" else None) for k in (  # records before --no-drift: drift
+        "runs": [{k: r.get(k) for k in (
             "method", "d_sensed", "seed", "duration_s", "drift", "voxels_sensed", "voxels_sensed_true",
             "oracle_ratio_true", "exploration_pct", "exploration_observed_pct", "path_length_m", "oracle_ratio",
             "collisions", "flown_s", "wall_s", "real_time_factor")} for r in recs],

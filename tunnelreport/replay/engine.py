@@ -178,6 +178,12 @@ CLASS_NAMES = {0: "none", 1: "floor", 2: "wall", 3: "ceiling"}
 # Poses
 
 
+def _in_force(history: list[tuple], t: int) -> tuple | None:
+    """The last entry of a (stamp, values...) history sorted by stamp with stamp <= t (None before the first)."""
+    i = bisect.bisect_right(history, (t, math.inf)) - 1
+    return history[i] if i >= 0 else None
+
+
 def _T(p: np.ndarray, R: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R
@@ -649,18 +655,12 @@ class _Engine:
         return T
 
     def _offset_at(self, t: int) -> float:
-        zb = self._zbuf
-        if not zb:
-            return 0.0
-        i = bisect.bisect_right(zb, (t, math.inf)) - 1
-        return zb[i][1] if i >= 0 else 0.0
+        e = _in_force(self._zbuf, t)
+        return e[1] if e is not None else 0.0
 
     def _lateral_at(self, t: int) -> tuple[float, float]:
-        lb = self._lbuf
-        if not lb:
-            return 0.0, 0.0
-        i = bisect.bisect_right(lb, (t, math.inf, math.inf)) - 1
-        return (lb[i][1], lb[i][2]) if i >= 0 else (0.0, 0.0)
+        e = _in_force(self._lbuf, t)
+        return (e[1], e[2]) if e is not None else (0.0, 0.0)
 
     def true_pose(self, t: int) -> np.ndarray | None:
         pq = self.gt.at(t)
