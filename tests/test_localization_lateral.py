@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_localization_replay import write_level_flight
 
 from tunnelreport import messages as M
 from tunnelreport.errors import BadInput, LogError
 from tunnelreport.geometry.tunnel import Tunnel
 from tunnelreport.localization.lateral import LateralCorrectionParams, LateralCorrector
-from tunnelreport.replay import contract as C
 from tunnelreport.replay.engine import ReplayOptions, replay
-from tunnelreport.replay.writer import FlightLogWriter
 from tunnelreport.rig import load_rig
 
 NS = 1_000_000_000
@@ -114,21 +113,12 @@ def _drift_log(path, tunnel, rig, lateral_rate: float, with_depth: bool = True):
     p_true = np.column_stack([x, np.full(n, 0.7), np.full(n, 1.8)])
     p_est = p_true.copy()
     p_est[:, 1] += lateral_rate * (x - x[0])
-    q = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-    zero = np.zeros((n, 3))
-    K = rig.camera("right").K(0.05)
-    with FlightLogWriter(path, {"source": "test"}) as w:
-        for a in range(0, n, 200):
-            s = slice(a, a + 200)
-            w.write_odometry_batch(C.ODOMETRY, st[s], p_est[s], q[s], zero[s], zero[s])
-            w.write_odometry_batch(C.GROUND_TRUTH_ODOMETRY, st[s], p_true[s], q[s], zero[s], zero[s], "map",
-                                   "base_link")
-            for i in range(a + 19, a + 200, 20):
-                if with_depth:
-                    pts, _ = _depth_frame(tunnel, p_true[i], rig, step=1)
-                    w.write(M.PointCloud(int(st[i]), pts))
-            for i in range(a + 10, a + 200, 40):
-                w.write(M.CameraInfo(int(st[i]), "right", 205, 150, K, topic=C.camera_info_topic("right")))
+
+    def depth(w, i, stamp):
+        if with_depth:
+            w.write(M.PointCloud(stamp, _depth_frame(tunnel, p_true[i], rig, step=1)[0]))
+
+    write_level_flight(path, rig, p_true, p_est, depth)
 
 
 def test_replay_with_lateral_correction_follows_the_true_track(tmp_path, tunnel):
