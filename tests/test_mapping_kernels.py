@@ -9,10 +9,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from tunnelreport import mapping as M
+from tunnelreport.errors import BadInput
 from tunnelreport.mapping import kernels as K
 from tunnelreport.mapping import reference as ref
 
@@ -261,6 +263,45 @@ def test_yaw_rays_match_reference(seed, yaw):
     assert np.allclose(O, Or, atol=1e-12) and np.allclose(D, Dr, atol=1e-12)
 
 
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), d_sensed=st.sampled_from([1.5, 2.5]), near=st.sampled_from([0.2, 0.4, 0.6]))
+def test_drift_aware_gain_matches_reference(seed, d_sensed, near):
+    rng, vmap, rmap = _build_pair(seed, 0.2, 1, 3)
+    n = M.near_steps(vmap, near)
+    for _ in range(3):
+        o = rng.uniform(-1.5, 1.5, 3)
+        D = rng.normal(size=(120, 3))
+        g = M.mark_inspected(vmap, o, D, 5.0, d_sensed, 0, count_only=True, sensed_near_m=near)
+        assert g == rmap.mark_inspected(o, D, 5.0, d_sensed, 0, count_only=True, near_n=n)
+        assert g <= M.mark_inspected(vmap, o, D, 5.0, d_sensed, 0, count_only=True)
+        M.mark_inspected(vmap, o, D, 5.0, d_sensed, 0)  # sense: the next calls see sensed voxels
+        rmap.mark_inspected(o, D, 5.0, d_sensed, 0)
+
+
+def test_drift_aware_gain_on_a_wall_mapped_again_off_by_drift():
+    """A wall at x = 2 m is sensed; the same wall is then mapped again 0.2 / 0.4 m nearer (odometry drifted by
+    one or two voxels; occupied voxels stay occupied, so a copy beyond the first face stays hidden behind it)
+    and 0.6 m nearer. Eq. 6 gives the copy full gain; the drift-aware gain with 0.4 m gives none to the
+    copies within 0.4 m and full gain to the one beyond."""
+    rng = np.random.default_rng(1)
+    yz = rng.uniform(-1.5, 1.5, (6000, 2))
+    g1 = np.linspace(-0.5, 0.5, 41)  # 5 cm apart on the wall: every voxel of the footprint is hit
+    dirs = np.column_stack([np.ones(g1.size**2), np.repeat(g1, g1.size), np.tile(g1, g1.size)])
+    inner = dirs[np.all(np.abs(dirs[:, 1:]) < 0.4, axis=1)]  # inside the first footprint, rim excluded
+    for x_new, near, expect_zero in [(1.8, 0.4, True), (1.6, 0.4, True), (1.4, 0.4, False), (1.8, 0.0, False)]:
+        vm = M.VoxelMap(M.MapParams(voxel_size_m=0.2, min_hits=1))
+        M.integrate_cloud(vm, np.column_stack([np.full(len(yz), 2.0), yz]), np.zeros(3), 6.0)
+        first = M.mark_inspected(vm, np.zeros(3), dirs, 4.0, 3.0, 0)
+        assert first > 80  # the 2 x 2 m patch the rays cover: about 100 voxels
+        M.integrate_cloud(vm, np.column_stack([np.full(len(yz), x_new), yz]), np.zeros(3), 6.0)
+        g = M.mark_inspected(vm, np.zeros(3), inner, 4.0, 3.0, 0, count_only=True, sensed_near_m=near)
+        plain = M.mark_inspected(vm, np.zeros(3), inner, 4.0, 3.0, 0, count_only=True)
+        assert plain > 30  # Eq. 6: the copy is all new
+        assert g == (0 if expect_zero else plain), (x_new, near)
+    with pytest.raises(BadInput):
+        M.near_steps(vm, -0.1)
+
+
 def test_yawed_gain_equals_mark_inspected_count(seed=3):
     from tunnelreport.mapping.voxel_map import YawedGain
 
@@ -280,3 +321,75 @@ def test_yawed_gain_equals_mark_inspected_count(seed=3):
         want = M.mark_inspected(vm, ob @ R.T, db @ R.T, 2.7, 2.5, cam, count_only=True)
         assert g(vm, np.zeros(3), yaw) == want
     assert g(vm, np.zeros(3), 0.0) > 50  # the wall is there
+
+
+def _free_by_calls(vmap, a, b, robot, r, rc, mr, mm, ru, trust):
+    """The planner's edge check spelled out as is_free_segment calls (what SegmentChecker fuses)."""
+    if not M.is_free_segment(vmap, a, b, r, M.UnknownPolicy.FREE):
+        return False
+    start = a
+    if robot is not None:
+        d = b - a
+        L = float(np.linalg.norm(d))
+        if L > 1e-9:
+            f = a - robot
+            A, B, C = L * L, 2 * float(f @ d), float(f @ f) - rc**2
+            disc = B * B - 4 * A * C
+            if C <= 0 and disc >= 0:
+                t_exit = (-B + math.sqrt(disc)) / (2 * A)
+                if t_exit >= 1.0:
+                    return True
+                start = a + max(0.0, t_exit) * d
+    if mr > 0 and mm > 0 and not M.is_free_segment(vmap, start, b, r, M.UnknownPolicy.FREE, margin_per_m=mr,
+                                                    margin_max_m=mm):
+        return False
+    if ru >= 0.5 * math.sqrt(3.0) * vmap.voxel_size_m:
+        return M.is_free_segment(vmap, start, b, ru, M.UnknownPolicy.OCCUPIED, trust)
+    if not M.is_free_segment(vmap, start, b, 0.0, M.UnknownPolicy.CENTRELINE, trust):
+        return False
+    return ru <= 0 or M.is_free_segment(vmap, start, b, ru, M.UnknownPolicy.OCCUPIED, trust)
+
+
+def _checker_cases(seed, radius, clearance, margins, trust, with_robot):
+    """(SegmentChecker answer, is_free_segment sequence answer) for 30 random segments on a random map."""
+    from tunnelreport.mapping.voxel_map import SegmentChecker
+
+    rng = np.random.default_rng(seed)
+    vmap = M.VoxelMap(M.MapParams(voxel_size_m=0.2, min_hits=1))
+    for _ in range(4):  # frames from origins a few metres apart: blocks seen and hit at different odometers
+        o = rng.uniform(-2.0, 2.0, 3)
+        M.integrate_cloud(vmap, _points_cloud(rng, o, int(rng.integers(20, 250)), 3.0), o, 3.0)
+    chk = SegmentChecker(radius, 1.0, *margins, clearance, trust)
+    robot = rng.uniform(-1.5, 1.5, 3) if with_robot else None
+    out = []
+    for _ in range(30):
+        a = robot + rng.normal(size=3) * 0.5 if with_robot and rng.random() < 0.5 else rng.uniform(-2, 2, 3)
+        b = a + rng.normal(size=3) * rng.uniform(0, 2)
+        out.append((chk(vmap, a, b, robot), _free_by_calls(vmap, a, b, robot, radius, 1.0, *margins, clearance,
+                                                           trust)))
+    return out
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), radius=st.sampled_from([0.0, 0.3, 1.0]),
+       clearance=st.sampled_from([0.0, 0.1, 0.6]), margins=st.sampled_from([(0.0, 0.0), (0.05, 0.5)]),
+       trust=st.sampled_from([math.inf, 2.0]), with_robot=st.booleans())
+def test_segment_checker_matches_the_sequence_of_checks(seed, radius, clearance, margins, trust, with_robot):
+    for got, exp in _checker_cases(seed, radius, clearance, margins, trust, with_robot):
+        assert got == exp
+
+
+def test_segment_checker_cases_are_mixed():
+    """The equivalence above is not vacuous: the planner's settings give both free and blocked edges."""
+    answers = [exp for s in range(4) for _, exp in _checker_cases(s, 1.0, 0.6, (0.01, 0.5), 2.0, True)]
+    answers += [exp for s in range(4) for _, exp in _checker_cases(s, 0.3, 0.0, (0.0, 0.0), math.inf, False)]
+    assert 0 < sum(answers) < len(answers)
+
+
+def test_segment_checker_refuses_bad_parameters():
+    from tunnelreport.errors import BadInput
+    from tunnelreport.mapping.voxel_map import SegmentChecker
+
+    for args in [(-1.0, 1.0), (1.0, math.nan), (1.0, 1.0, 0.0, 0.0, 0.0, 0.0)]:
+        with pytest.raises(BadInput):
+            SegmentChecker(*args)

@@ -4,6 +4,7 @@ from tunnelreport.mapping.voxel_map import (
     IntegrationStats,
     MapParams,
     RaycastResult,
+    SegmentChecker,
     SurfaceClass,
     UnknownPolicy,
     VoxelFields,
@@ -20,6 +21,7 @@ from tunnelreport.mapping.voxel_map import (
     is_free_segment,
     maps_equal,
     mark_inspected,
+    near_steps,
     raycast,
     segments_free,
     states_at,
@@ -30,10 +32,9 @@ from tunnelreport.mapping.voxel_map import (
 )
 
 __all__ = [
-    "IntegrationStats", "MapParams", "RaycastResult", "SurfaceClass", "UnknownPolicy", "VoxelFields", "VoxelMap",
-    "VoxelState",
-    "WallEstimate", "WallParams", "detect_walls", "fov_ray_grid", "from_arrays", "integrate_cloud", "integrate_depth",
-    "integrate_sensor_cloud",
-    "is_free_segment", "maps_equal", "mark_inspected", "raycast", "segments_free", "states_at", "to_arrays",
+    "IntegrationStats", "MapParams", "RaycastResult", "SegmentChecker", "SurfaceClass", "UnknownPolicy",
+    "VoxelFields", "VoxelMap", "VoxelState", "WallEstimate", "WallParams", "detect_walls", "fov_ray_grid",
+    "from_arrays", "integrate_cloud", "integrate_depth", "integrate_sensor_cloud", "is_free_segment",
+    "maps_equal", "mark_inspected", "near_steps", "raycast", "segments_free", "states_at", "to_arrays",
     "voxel_centres", "voxel_fields", "voxel_index",
 ]

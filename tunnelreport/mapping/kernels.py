@@ -1086,9 +1086,23 @@ def _set_find_insert(skeys, sused, nused, key):
         h = (h + 1) & mask
 
 
+@njit(cache=True, inline="always")
+def _sensed_along(hkeys, hvals, min_mm, ox, oy, oz, dx, dy, dz, d, near_n, d_sensed_mm, vs, inv_vs):
+    """Was a voxel within ``near_n`` voxel steps of the hit (entered at ``d``) along the unit ray sensed?"""
+    for k in range(1, near_n + 1):
+        for sgn in (-1.0, 1.0):
+            t = d + 0.5 * vs + sgn * k * vs
+            if t <= 0.0:
+                continue
+            b = _base_of(hkeys, hvals, vidx(ox + t * dx, inv_vs), vidx(oy + t * dy, inv_vs), vidx(oz + t * dz, inv_vs))
+            if b >= 0 and min_mm[b] <= d_sensed_mm:
+                return True
+    return False
+
+
 @njit(cache=True)
 def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs, cam_idx, max_dist, d_sensed,
-                   count_only, vs, inv_vs, skeys, sused, out_ijk, out_dist):
+                   count_only, vs, inv_vs, skeys, sused, out_ijk, out_dist, near_n):
     """Gain (paper Eq. 5-6) of inspection rays, and optionally record the sensing in the map.
 
     Each ray (unit-normalised here) walks to its first occupied voxel within ``max_dist`` (unknown and
@@ -1144,6 +1158,9 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
         not_floor = ((f & CLASS_MASK) >> CLASS_SHIFT) != CLS_FLOOR
         if count_only:
             if d_mm <= d_sensed_mm and not_floor and min_mm[v] > d_sensed_mm:
+                if near_n > 0 and _sensed_along(hkeys, hvals, min_mm, ox, oy, oz, dx * inv, dy * inv, dz * inv, d,
+                                                near_n, d_sensed_mm, vs, inv_vs):
+                    continue
                 new, nused = _set_find_insert(skeys, sused, nused, v)
                 if new:
                     gain += 1
@@ -1181,6 +1198,100 @@ def _seg_d2(px, py, pz, ax, ay, az, ux, uy, uz, uu):
 
 
 @njit(cache=True)
+def _seg_free(hkeys, hvals, blk, flags, a, b, radius, unknown_mode, vs, inv_vs, bseen, stale_before, bhit, now,
+              margin_per_m, margin_max):
+    """One segment a -> b ((3,) each) of :func:`segments_free`; True = free."""
+    r2 = radius * radius
+    rmax = radius + max(0.0, margin_max)
+    half_diag = 0.5 * BLOCK_SIDE * vs * math.sqrt(3.0)
+    ax = a[0]
+    ay = a[1]
+    az = a[2]
+    ux = b[0] - ax
+    uy = b[1] - ay
+    uz = b[2] - az
+    uu = ux * ux + uy * uy + uz * uz
+    free = True
+    if unknown_mode == UNKNOWN_CENTRELINE:
+        path, _tt = dda_voxels(a, b, vs, inv_vs)
+        for q in range(path.shape[0]):
+            f = voxel_flags(hkeys, hvals, flags, path[q, 0], path[q, 1], path[q, 2])
+            if (f & (FREE | OCC)) == 0 or (f & OCC) != 0:
+                free = False
+                break
+            qs = get_slot(hkeys, hvals, path[q, 0] >> BLOCK_SHIFT, path[q, 1] >> BLOCK_SHIFT,
+                          path[q, 2] >> BLOCK_SHIFT)
+            if bseen[qs] < stale_before:
+                free = False
+                break
+    if free:
+        i0 = vidx(min(ax, ax + ux) - rmax, inv_vs)
+        i1 = vidx(max(ax, ax + ux) + rmax, inv_vs)
+        j0 = vidx(min(ay, ay + uy) - rmax, inv_vs)
+        j1 = vidx(max(ay, ay + uy) + rmax, inv_vs)
+        k0 = vidx(min(az, az + uz) - rmax, inv_vs)
+        k1 = vidx(max(az, az + uz) + rmax, inv_vs)
+        bsz = BLOCK_SIDE * vs
+        for bx in range(i0 >> BLOCK_SHIFT, (i1 >> BLOCK_SHIFT) + 1):
+            if not free:
+                break
+            for by in range(j0 >> BLOCK_SHIFT, (j1 >> BLOCK_SHIFT) + 1):
+                if not free:
+                    break
+                for bz in range(k0 >> BLOCK_SHIFT, (k1 >> BLOCK_SHIFT) + 1):
+                    cxb = (bx + 0.5) * bsz
+                    cyb = (by + 0.5) * bsz
+                    czb = (bz + 0.5) * bsz
+                    db = math.sqrt(_seg_d2(cxb, cyb, czb, ax, ay, az, ux, uy, uz, uu))
+                    if db > rmax + half_diag:
+                        continue
+                    slot = get_slot(hkeys, hvals, bx, by, bz)
+                    stale = slot >= 0 and unknown_mode == UNKNOWN_OCCUPIED and bseen[slot] < stale_before
+                    ro2 = r2  # occupied voxels of this block block within sqrt(ro2)
+                    if slot >= 0 and blk[slot, 3] > 0 and margin_per_m > 0.0:
+                        ro = radius + min(margin_max, margin_per_m * max(0.0, now - bhit[slot]))
+                        ro2 = ro * ro
+                    if db > math.sqrt(max(ro2, r2)) + half_diag:
+                        continue
+                    if slot < 0:
+                        if unknown_mode != UNKNOWN_OCCUPIED:
+                            continue
+                    elif blk[slot, 3] == 0 and (unknown_mode != UNKNOWN_OCCUPIED
+                                                or (blk[slot, 4] == BLOCK_VOXELS and not stale)):
+                        continue
+                    for i in range(max(i0, bx << BLOCK_SHIFT), min(i1, (bx << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                        for j in range(max(j0, by << BLOCK_SHIFT),
+                                       min(j1, (by << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                            for k in range(max(k0, bz << BLOCK_SHIFT),
+                                           min(k1, (bz << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                                vd2 = _seg_d2((i + 0.5) * vs, (j + 0.5) * vs, (k + 0.5) * vs, ax, ay, az,
+                                              ux, uy, uz, uu)
+                                if vd2 > r2 and vd2 > ro2:
+                                    continue
+                                if slot < 0:
+                                    if vd2 > r2:
+                                        continue
+                                    free = False
+                                    break
+                                f = flags[slot * BLOCK_VOXELS + local_index(i, j, k)]
+                                if (f & OCC) != 0:
+                                    if vd2 <= ro2:
+                                        free = False
+                                        break
+                                    continue
+                                if vd2 <= r2 and (stale or (unknown_mode == UNKNOWN_OCCUPIED and (f & FREE) == 0)):
+                                    free = False
+                                    break
+                            if not free:
+                                break
+                        if not free:
+                            break
+                    if not free:
+                        break
+    return free
+
+
+@njit(cache=True)
 def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_vs, bseen, stale_before, bhit, now,
                   margin_per_m, margin_max):
     """Collision check of segments A[s] -> B[s] (K, 3) against voxels whose centre lies within ``radius``.
@@ -1196,96 +1307,66 @@ def segments_free(hkeys, hvals, blk, flags, A, B, radius, unknown_mode, vs, inv_
     """
     K = A.shape[0]
     out = np.ones(K, np.bool_)
-    r2 = radius * radius
-    rmax = radius + max(0.0, margin_max)
-    half_diag = 0.5 * BLOCK_SIDE * vs * math.sqrt(3.0)
     for s in range(K):
-        ax = A[s, 0]
-        ay = A[s, 1]
-        az = A[s, 2]
-        ux = B[s, 0] - ax
-        uy = B[s, 1] - ay
-        uz = B[s, 2] - az
-        uu = ux * ux + uy * uy + uz * uz
-        free = True
-        if unknown_mode == UNKNOWN_CENTRELINE:
-            path, _tt = dda_voxels(A[s], B[s], vs, inv_vs)
-            for q in range(path.shape[0]):
-                f = voxel_flags(hkeys, hvals, flags, path[q, 0], path[q, 1], path[q, 2])
-                if (f & (FREE | OCC)) == 0 or (f & OCC) != 0:
-                    free = False
-                    break
-                qs = get_slot(hkeys, hvals, path[q, 0] >> BLOCK_SHIFT, path[q, 1] >> BLOCK_SHIFT,
-                              path[q, 2] >> BLOCK_SHIFT)
-                if bseen[qs] < stale_before:
-                    free = False
-                    break
-        if free:
-            i0 = vidx(min(ax, ax + ux) - rmax, inv_vs)
-            i1 = vidx(max(ax, ax + ux) + rmax, inv_vs)
-            j0 = vidx(min(ay, ay + uy) - rmax, inv_vs)
-            j1 = vidx(max(ay, ay + uy) + rmax, inv_vs)
-            k0 = vidx(min(az, az + uz) - rmax, inv_vs)
-            k1 = vidx(max(az, az + uz) + rmax, inv_vs)
-            bsz = BLOCK_SIDE * vs
-            for bx in range(i0 >> BLOCK_SHIFT, (i1 >> BLOCK_SHIFT) + 1):
-                if not free:
-                    break
-                for by in range(j0 >> BLOCK_SHIFT, (j1 >> BLOCK_SHIFT) + 1):
-                    if not free:
-                        break
-                    for bz in range(k0 >> BLOCK_SHIFT, (k1 >> BLOCK_SHIFT) + 1):
-                        cxb = (bx + 0.5) * bsz
-                        cyb = (by + 0.5) * bsz
-                        czb = (bz + 0.5) * bsz
-                        db = math.sqrt(_seg_d2(cxb, cyb, czb, ax, ay, az, ux, uy, uz, uu))
-                        if db > rmax + half_diag:
-                            continue
-                        slot = get_slot(hkeys, hvals, bx, by, bz)
-                        stale = slot >= 0 and unknown_mode == UNKNOWN_OCCUPIED and bseen[slot] < stale_before
-                        ro2 = r2  # occupied voxels of this block block within sqrt(ro2)
-                        if slot >= 0 and blk[slot, 3] > 0 and margin_per_m > 0.0:
-                            ro = radius + min(margin_max, margin_per_m * max(0.0, now - bhit[slot]))
-                            ro2 = ro * ro
-                        if db > math.sqrt(max(ro2, r2)) + half_diag:
-                            continue
-                        if slot < 0:
-                            if unknown_mode != UNKNOWN_OCCUPIED:
-                                continue
-                        elif blk[slot, 3] == 0 and (unknown_mode != UNKNOWN_OCCUPIED
-                                                    or (blk[slot, 4] == BLOCK_VOXELS and not stale)):
-                            continue
-                        for i in range(max(i0, bx << BLOCK_SHIFT), min(i1, (bx << BLOCK_SHIFT) + LOCAL_MASK) + 1):
-                            for j in range(max(j0, by << BLOCK_SHIFT),
-                                           min(j1, (by << BLOCK_SHIFT) + LOCAL_MASK) + 1):
-                                for k in range(max(k0, bz << BLOCK_SHIFT),
-                                               min(k1, (bz << BLOCK_SHIFT) + LOCAL_MASK) + 1):
-                                    vd2 = _seg_d2((i + 0.5) * vs, (j + 0.5) * vs, (k + 0.5) * vs, ax, ay, az,
-                                                  ux, uy, uz, uu)
-                                    if vd2 > r2 and vd2 > ro2:
-                                        continue
-                                    if slot < 0:
-                                        if vd2 > r2:
-                                            continue
-                                        free = False
-                                        break
-                                    f = flags[slot * BLOCK_VOXELS + local_index(i, j, k)]
-                                    if (f & OCC) != 0:
-                                        if vd2 <= ro2:
-                                            free = False
-                                            break
-                                        continue
-                                    if vd2 <= r2 and (stale or (unknown_mode == UNKNOWN_OCCUPIED and (f & FREE) == 0)):
-                                        free = False
-                                        break
-                                if not free:
-                                    break
-                            if not free:
-                                break
-                        if not free:
-                            break
-        out[s] = free
+        out[s] = _seg_free(hkeys, hvals, blk, flags, A[s], B[s], radius, unknown_mode, vs, inv_vs, bseen,
+                           stale_before, bhit, now, margin_per_m, margin_max)
     return out
+
+
+@njit(cache=True)
+def planner_segment_free(hkeys, hvals, blk, flags, a, b, robot, has_robot, radius, clearing_radius, margin_per_m,
+                         margin_max, clearance, stale_before, vs, inv_vs, bseen, bhit, now):
+    """The tree planners' edge check (``SegmentChecker``) in one call; True = free.
+
+    1. No occupied voxel centre within ``radius`` of a -> b (unknown passes).
+    2. Beyond the clearing sphere (``clearing_radius`` around ``robot``, where unknown counts as free: the
+       depth camera cannot see the vehicle's surroundings): with ``margin_per_m`` and ``margin_max`` > 0,
+       occupied voxels of blocks last hit ``x`` odometer metres ago block within radius + min(margin_max,
+       margin_per_m x) (drift since the surface was seen).
+    3. Beyond it too: no unknown voxel (nor free voxel of a block no ray passed since ``stale_before``)
+       within ``clearance``; when ``clearance`` is smaller than the voxel half-diagonal the centreline
+       must also run through observed free voxels.
+    """
+    if not _seg_free(hkeys, hvals, blk, flags, a, b, radius, UNKNOWN_FREE, vs, inv_vs, bseen, stale_before,
+                     bhit, now, 0.0, 0.0):
+        return False
+    start = a
+    if has_robot:
+        dx = b[0] - a[0]
+        dy = b[1] - a[1]
+        dz = b[2] - a[2]
+        L2 = dx * dx + dy * dy + dz * dz
+        if L2 > 1e-18:
+            # leave the clearing sphere: the largest t in [0, 1] with |a + t d - robot| <= R
+            fx = a[0] - robot[0]
+            fy = a[1] - robot[1]
+            fz = a[2] - robot[2]
+            Bq = 2.0 * (fx * dx + fy * dy + fz * dz)
+            Cq = fx * fx + fy * fy + fz * fz - clearing_radius * clearing_radius
+            disc = Bq * Bq - 4.0 * L2 * Cq
+            if Cq <= 0.0 and disc >= 0.0:
+                t_exit = (-Bq + math.sqrt(disc)) / (2.0 * L2)
+                if t_exit >= 1.0:
+                    return True
+                t = max(0.0, t_exit)
+                start = np.empty(3)
+                start[0] = a[0] + t * dx
+                start[1] = a[1] + t * dy
+                start[2] = a[2] + t * dz
+    if margin_per_m > 0.0 and margin_max > 0.0:
+        if not _seg_free(hkeys, hvals, blk, flags, start, b, radius, UNKNOWN_FREE, vs, inv_vs, bseen,
+                         stale_before, bhit, now, margin_per_m, margin_max):
+            return False
+    if clearance >= 0.5 * math.sqrt(3.0) * vs:
+        # every voxel the segment crosses has its centre within the clearance: this one check also requires
+        # the centreline to run through observed free voxels
+        return _seg_free(hkeys, hvals, blk, flags, start, b, clearance, UNKNOWN_OCCUPIED, vs, inv_vs, bseen,
+                         stale_before, bhit, now, 0.0, 0.0)
+    if not _seg_free(hkeys, hvals, blk, flags, start, b, 0.0, UNKNOWN_CENTRELINE, vs, inv_vs, bseen,
+                     stale_before, bhit, now, 0.0, 0.0):
+        return False
+    return clearance <= 0.0 or _seg_free(hkeys, hvals, blk, flags, start, b, clearance, UNKNOWN_OCCUPIED, vs,
+                                         inv_vs, bseen, stale_before, bhit, now, 0.0, 0.0)
 
 
 @njit(cache=True)

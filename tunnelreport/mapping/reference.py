@@ -202,7 +202,24 @@ class ReferenceMap:
                 return key, max(t, 0.0) * length
         return None
 
-    def mark_inspected(self, origins, dirs, max_dist, d_sensed, camera_idx, count_only=False) -> int:
+    def sensed_along(self, o, d, dist: float, near_n: int, ds_mm: int) -> bool:
+        """A voxel within ``near_n`` voxel steps of the hit (entered at ``dist``) along the ray was sensed."""
+        dx, dy, dz = (float(v) for v in d)
+        inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+        dx, dy, dz = dx * inv, dy * inv, dz * inv
+        vs = self.voxel_size_m
+        for k in range(1, near_n + 1):
+            for sgn in (-1.0, 1.0):
+                t = dist + 0.5 * vs + sgn * k * vs
+                if t <= 0.0:
+                    continue
+                key = (vidx(o[0] + t * dx, self.inv), vidx(o[1] + t * dy, self.inv), vidx(o[2] + t * dz, self.inv))
+                v = self.vox.get(key)
+                if v is not None and v.min_mm <= ds_mm:
+                    return True
+        return False
+
+    def mark_inspected(self, origins, dirs, max_dist, d_sensed, camera_idx, count_only=False, near_n=0) -> int:
         O = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         D = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
         C = np.asarray(camera_idx).reshape(-1)
@@ -219,6 +236,9 @@ class ReferenceMap:
             d_mm = int(d * 1000.0 + 0.5)
             new_gain = d_mm <= ds_mm and self.surface_class(key) != CLS_FLOOR and v.min_mm > ds_mm
             if count_only:
+                o = O[r if O.shape[0] > 1 else 0]
+                if new_gain and near_n > 0 and self.sensed_along([float(x) for x in o], D[r], d, near_n, ds_mm):
+                    continue
                 if new_gain and key not in seen:
                     gain += 1
                     seen.add(key)

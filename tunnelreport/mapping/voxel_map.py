@@ -411,6 +411,42 @@ def is_free_segment(vmap: VoxelMap, a: np.ndarray, b: np.ndarray, radius: float 
     return bool(segments_free(vmap, A, B, radius, unknown, trust_m, margin_per_m, margin_max_m)[0])
 
 
+class SegmentChecker:
+    """The tree planners' edge check, all of it in one kernel call (:func:`kernels.planner_segment_free`): the
+    planner's hot path (about 50 checks per planner call), so parameters are validated once here.
+
+    A segment a -> b is free when (1) no occupied voxel centre lies within ``radius_m``; beyond the
+    ``clearing_radius_m`` sphere around the vehicle (unknown counts as free inside it: the depth camera
+    cannot see the vehicle's own surroundings) (2) occupied voxels of blocks last hit by a ray ``x``
+    odometer metres ago block within ``radius_m + min(margin_max_m, margin_per_m * x)``, and (3) no unknown
+    voxel lies within ``clearance_m`` (free voxels of blocks no ray passed in the last ``trust_m`` metres
+    count as unknown; with a clearance below the voxel half-diagonal the centreline must also run through
+    observed free voxels). Same answers as the equivalent sequence of :func:`is_free_segment` calls.
+    """
+
+    def __init__(self, radius_m: float, clearing_radius_m: float, margin_per_m: float = 0.0,
+                 margin_max_m: float = 0.0, clearance_m: float = 0.0, trust_m: float = math.inf):
+        vals = {"radius_m": radius_m, "clearing_radius_m": clearing_radius_m, "margin_per_m": margin_per_m,
+                "margin_max_m": margin_max_m, "clearance_m": clearance_m}
+        for k, v in vals.items():
+            if not (math.isfinite(float(v)) and float(v) >= 0.0):
+                raise BadInput(f"SegmentChecker: {k} must be finite and >= 0, got {v!r}")
+        if not float(trust_m) > 0.0:
+            raise BadInput(f"SegmentChecker: trust_m must be > 0, got {trust_m!r}")
+        self.radius_m, self.clearing_radius_m = float(radius_m), float(clearing_radius_m)
+        self.margin_per_m, self.margin_max_m = float(margin_per_m), float(margin_max_m)
+        self.clearance_m, self.trust_m = float(clearance_m), float(trust_m)
+        self._no_robot = np.zeros(3)
+
+    def __call__(self, vmap: VoxelMap, a: np.ndarray, b: np.ndarray, robot: np.ndarray | None = None) -> bool:
+        """Is a -> b ((3,) float64, map frame) free, with the vehicle at ``robot`` (None: no clearing sphere)?"""
+        return bool(K.planner_segment_free(
+            vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, a, b, self._no_robot if robot is None else robot,
+            robot is not None, self.radius_m, self.clearing_radius_m, self.margin_per_m, self.margin_max_m,
+            self.clearance_m, vmap.odometer_m - self.trust_m, vmap.voxel_size_m, vmap.inv_voxel, vmap.bseen,
+            vmap.bhit, vmap.odometer_m))
+
+
 def _rays(origins: np.ndarray, dirs: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
     D = _points(dirs, f"{what}: dirs", allow_f32=False)
     O = np.asarray(origins, dtype=np.float64)
@@ -456,8 +492,8 @@ _NO_DIST = np.zeros(0)
 
 
 def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_dist: float, d_sensed: float,
-                   camera_idx: int | np.ndarray, count_only: bool = False, hits: bool = False
-                   ) -> int | tuple[int, RaycastResult]:
+                   camera_idx: int | np.ndarray, count_only: bool = False, hits: bool = False,
+                   sensed_near_m: float = 0.0) -> int | tuple[int, RaycastResult]:
     """Inspection gain of a set of camera rays (paper Eq. 5-6) and, unless ``count_only``, record it.
 
     Parameters
@@ -470,6 +506,9 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     count_only : evaluate without modifying the map (planner candidates).
     hits : also return what :func:`raycast` (same rays, ``max_dist``) returns, from the same walk; not
         with ``count_only`` (whose rays stop at d_sensed).
+    sensed_near_m : with ``count_only``, a hit voxel gives no gain either when a voxel within this distance
+        of it along the ray (rounded to whole voxels) was sensed: the same wall mapped again a little
+        off by drifting odometry (see :func:`near_steps`). 0: the paper's Eq. 6.
 
     Returns
     -------
@@ -485,12 +524,26 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     sk, su = vmap._scratch(D.shape[0])
     if hits and count_only:
         raise BadInput("mark_inspected: hits=True needs count_only=False (count-only rays stop at d_sensed)")
+    near = near_steps(vmap, sensed_near_m) if count_only else 0
     n = D.shape[0] if hits else 0
     ijk, dist = (np.full((n, 3), -1, np.int64), np.full(n, np.inf)) if hits else (_NO_IJK, _NO_DIST)
     gain = int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
                                 O, D, c, md, ds, bool(count_only), vmap.voxel_size_m, vmap.inv_voxel, sk, su, ijk,
-                                dist))
+                                dist, near))
     return (gain, RaycastResult(ijk, dist, np.isfinite(dist))) if hits else gain
+
+
+def near_steps(vmap: VoxelMap, sensed_near_m: float) -> int:
+    """Voxel steps along a ray within which a sensed voxel takes a hit's gain away (drift-aware gain).
+
+    With drifting odometry a wall met again after many metres is mapped a voxel or two off its first
+    copy, and Eq. 6 counts the copy as new: the planner re-inspects it (measured: scenario I with drift
+    reaches 68.6 % exploration, without 86.7 %). Looking ``round(sensed_near_m / voxel)`` voxels before and
+    behind the hit along the ray for a sensed voxel recognises the copy."""
+    r = float(sensed_near_m)
+    if not (math.isfinite(r) and 0.0 <= r <= 2.0):
+        raise BadInput(f"sensed_near_m must be in [0, 2] m, got {sensed_near_m!r}")
+    return int(round(r / vmap.voxel_size_m))
 
 
 def _camera_idx(camera_idx: int | np.ndarray, n_rays: int, what: str) -> np.ndarray:
@@ -507,7 +560,8 @@ class YawedGain:
     preallocated buffers and runs the ray walk (no per-call checks or allocations)."""
 
     def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray,
-                 max_dist: float, d_sensed: float):
+                 max_dist: float, d_sensed: float, near_n: int = 0):
+        """``near_n``: voxel steps of the drift-aware check (:func:`near_steps`; 0: Eq. 6 as in the paper)."""
         O, D = _rays(origins_base, dirs_base, "YawedGain")
         self.origins_base = np.ascontiguousarray(np.broadcast_to(O, D.shape), dtype=np.float64)
         self.dirs_base = D
@@ -516,6 +570,9 @@ class YawedGain:
         self.d_sensed = _positive(d_sensed, "YawedGain: d_sensed")
         self._O = np.empty_like(self.origins_base)
         self._D = np.empty_like(D)
+        self.near_n = int(near_n)
+        if not 0 <= self.near_n <= 20:
+            raise BadInput(f"YawedGain: near_n must be in [0, 20], got {near_n!r}")
 
     def __call__(self, vmap: VoxelMap, p: np.ndarray, yaw: float) -> int:
         """Voxels the rays would newly sense from base_link at ``p`` (3,) with ``yaw`` (rad), level."""
@@ -525,7 +582,8 @@ class YawedGain:
         sk, su = vmap._scratch(self._D.shape[0])
         return int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam,
                                     vmap.nviews, self._O, self._D, self.camera_idx, self.max_dist, self.d_sensed,
-                                    True, vmap.voxel_size_m, vmap.inv_voxel, sk, su, _NO_IJK, _NO_DIST))
+                                    True, vmap.voxel_size_m, vmap.inv_voxel, sk, su, _NO_IJK, _NO_DIST,
+                                    self.near_n))
 
 
 # --- walls ----------------------------------------------------------------------------------------------

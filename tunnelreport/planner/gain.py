@@ -79,8 +79,9 @@ def coverage_rays(cameras: tuple[CameraSpec, ...], d_sensed: float, voxel_size_m
 class InspectionGain:
     """Eq. 4-6 on a VoxelMap: ``viewpoint(p, yaw)`` and ``trajectory(a, b, yaw, n_points)``."""
 
-    def __init__(self, bundle: RayBundle, d_sensed: float, p_sensed: float = 1.0):
+    def __init__(self, bundle: RayBundle, d_sensed: float, p_sensed: float = 1.0, sensed_near_m: float = 0.0):
         self.bundle = bundle
+        self.sensed_near_m = sensed_near_m
         self.d_sensed = d_sensed
         self.p_sensed = p_sensed
         self.evaluations = 0
@@ -88,13 +89,14 @@ class InspectionGain:
 
     def viewpoint(self, vmap, p: np.ndarray, yaw: float) -> float:
         """Eq. 5-6 at base_link ``p`` with ``yaw`` (level): rays to d_sensed + one voxel, count only."""
-        from tunnelreport.mapping.voxel_map import YawedGain
+        from tunnelreport.mapping.voxel_map import YawedGain, near_steps
 
         fast = self._fast.get(vmap.voxel_size_m)
         if fast is None:
             fast = self._fast[vmap.voxel_size_m] = YawedGain(
                 self.bundle.origins_base, self.bundle.dirs_base, self.bundle.camera_idx,
-                self.d_sensed + vmap.voxel_size_m, self.d_sensed)
+                self.d_sensed + vmap.voxel_size_m, self.d_sensed,
+                near_steps(vmap, self.sensed_near_m))
         self.evaluations += 1
         return self.p_sensed * float(fast(vmap, p, yaw))
 

@@ -63,6 +63,7 @@ class InspectionParams:
     n_traj_points: int = 2  # N in Eq. 4
     rays_x: int = 16
     rays_y: int = 12
+    sensed_near_m: float = 0.0
     samples_per_plan: int = 4
     refresh_per_plan: int = 2
     max_nodes: int = 400
@@ -279,7 +280,8 @@ class InspectionPlanner:
         self.limits = limits or Limits()
         self.rng = np.random.default_rng(self.p.seed)
         self.bundle = make_bundle(rig.visual, self.p.rays_x, self.p.rays_y)
-        self.gain = gain or InspectionGain(self.bundle, self.p.d_sensed, self.p.p_sensed)
+        self.gain = gain or InspectionGain(self.bundle, self.p.d_sensed, self.p.p_sensed,
+                                                  self.p.sensed_near_m)
         self.sampler = GuidedSampler(self.p)
         self.tree = Tree(self.p.max_nodes + 64)
         self.axis = np.array([math.cos(axis_yaw), math.sin(axis_yaw), 0.0])
@@ -305,48 +307,28 @@ class InspectionPlanner:
         self._s_max = 0.0  # the farthest of it so far: the explored section's leading edge
         self._p_prev: np.ndarray | None = None
         self._fence_sign = 1.0
+        self._checker = None  # mapping.SegmentChecker, made at the first check (limits and params are final)
 
     # -- helpers ------------------------------------------------------------------------------
     def _free(self, vmap, a: np.ndarray, b: np.ndarray) -> bool:
         """Collision-free with the collision radius, and through observed free space — except within
         ``clearing_radius_m`` of the vehicle, where unknown counts as free (the depth camera cannot see
-        the vehicle's own surroundings; MA3P's ``clearing_radius`` does the same)."""
-        from tunnelreport.mapping.voxel_map import UnknownPolicy, is_free_segment
+        the vehicle's own surroundings; MA3P's ``clearing_radius`` does the same). Beyond it: a surface
+        last seen many metres ago was mapped in a frame the odometry has drifted from since (a revisit
+        after 100 m can be 1-2 m off), so keep a radius growing with that distance from it; and unknown
+        space near the path may be a surface the depth camera never saw (the arch above a level camera):
+        keep ``unknown_clearance_m`` from it too, counting free space no ray has passed in the last
+        ``map_trust_m`` metres as unknown. One kernel call (``mapping.SegmentChecker``)."""
+        chk = self._checker
+        if chk is None:
+            from tunnelreport.mapping.voxel_map import SegmentChecker
 
-        r = self.limits.collision_radius_m
-        if not is_free_segment(vmap, a, b, r, UnknownPolicy.FREE):
-            return False
-        start = a
-        if self._robot is not None:
-            d = b - a
-            L = float(np.linalg.norm(d))
-            if L > 1e-9:
-                # leave the clearing sphere: the largest t in [0, 1] with |a + t d - robot| <= R
-                f = a - self._robot
-                A, B, C = L * L, 2 * float(f @ d), float(f @ f) - self.p.clearing_radius_m**2
-                disc = B * B - 4 * A * C
-                if C <= 0 and disc >= 0:
-                    t_exit = (-B + math.sqrt(disc)) / (2 * A)
-                    if t_exit >= 1.0:
-                        return True
-                    start = a + max(0.0, t_exit) * d
-        # a surface last seen many metres ago was mapped in a frame the odometry has drifted from since (a
-        # revisit after 100 m can be 1-2 m off): beyond the clearing sphere keep a larger radius from it
-        mr, mm = self.p.drift_margin_per_m, self.p.drift_margin_max_m
-        if mr > 0 and mm > 0 and not is_free_segment(vmap, start, b, r, UnknownPolicy.FREE, margin_per_m=mr,
-                                                     margin_max_m=mm):
-            return False
-        # unknown space near the path may be a surface the depth camera never saw (the arch above a level
-        # camera): keep ``unknown_clearance_m`` from it too (the radius passes above see occupied voxels only);
-        # free space no ray has passed in the last ``map_trust_m`` metres counts as unknown
-        ru, tr = self.p.unknown_clearance_m, self.p.map_trust_m
-        if ru >= 0.5 * math.sqrt(3.0) * vmap.voxel_size_m:
-            # every voxel the segment crosses has its centre within ru of it: this one check also requires
-            # the centreline to run through observed free voxels
-            return is_free_segment(vmap, start, b, ru, UnknownPolicy.OCCUPIED, tr)
-        if not is_free_segment(vmap, start, b, 0.0, UnknownPolicy.CENTRELINE, tr):
-            return False
-        return ru <= 0 or is_free_segment(vmap, start, b, ru, UnknownPolicy.OCCUPIED, tr)
+            p = self.p
+            chk = self._checker = SegmentChecker(self.limits.collision_radius_m, p.clearing_radius_m,
+                                                 p.drift_margin_per_m, p.drift_margin_max_m,
+                                                 p.unknown_clearance_m, p.map_trust_m)
+        return chk(vmap, np.ascontiguousarray(a, dtype=np.float64), np.ascontiguousarray(b, dtype=np.float64),
+                   self._robot)
 
     def _in_fence(self, x: np.ndarray) -> bool:
         """Inside the survey section: from ``fence_behind_takeoff_m`` behind take-off to ``extent_m`` ahead,
