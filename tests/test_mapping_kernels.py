@@ -393,3 +393,19 @@ def test_segment_checker_refuses_bad_parameters():
     for args in [(-1.0, 1.0), (1.0, math.nan), (1.0, 1.0, 0.0, 0.0, 0.0, 0.0)]:
         with pytest.raises(BadInput):
             SegmentChecker(*args)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), radius=st.sampled_from([0.3, 1.0, 2.5]))
+def test_nearest_occupied_matches_brute_force(seed, radius):
+    rng, vmap, _ = _build_pair(seed, 0.2, 1, 3)
+    a = M.to_arrays(vmap)
+    occ = a["centre_m"][a["state"] == 2]
+    for p in rng.uniform(-3.0, 3.0, (10, 3)):
+        got = M.nearest_occupied(vmap, p, radius)
+        d = np.linalg.norm(occ - p, axis=1) if len(occ) else np.zeros(0)
+        if not np.any(d <= radius):
+            assert got is None
+        else:
+            assert got is not None and got[0] == pytest.approx(d.min(), abs=1e-9)
+            assert np.linalg.norm(got[1] - p) == pytest.approx(d.min(), abs=1e-9)

@@ -340,3 +340,62 @@ def dataclasses_replace(p, **kw):
     import dataclasses
 
     return dataclasses.replace(p, **kw)
+
+
+def _wall_map(x: float):
+    """A 4 x 4 m wall at x (m) seen from the origin, three frames (occupied, free space in front of it)."""
+    from tunnelreport.mapping.voxel_map import MapParams, VoxelMap, integrate_cloud
+
+    vmap = VoxelMap(MapParams(voxel_size_m=0.2))
+    g = np.linspace(-2.0, 2.0, 41)
+    yy, zz = np.meshgrid(g, g)
+    wall = np.column_stack([np.full(yy.size, x), yy.ravel(), zz.ravel() + 2.0])
+    for _ in range(3):
+        integrate_cloud(vmap, wall, np.array([0.0, 0.0, 2.0]), 10.0)
+    return vmap
+
+
+def test_guard_stops_when_the_edge_flown_runs_into_a_wall_mapped_since():
+    """The vehicle flies from (0, 0, 2) to the root at (4, 0, 2); a wall appears at x = 2 m across the edge.
+    Before: the guard leaves the tree alone. After: the root moves to the vehicle, the child beyond the wall
+    is dropped, the child beside the vehicle is kept, and with guard_fraction = 0 nothing happens."""
+    from tunnelreport.mapping.voxel_map import MapParams, VoxelMap
+
+    for fraction, stops in ((0.8, True), (0.0, False)):
+        pl = InspectionPlanner(load_rig(), InspectionParams(guard_fraction=fraction))
+        p = np.array([0.0, 0.0, 2.0])
+        pl._robot = p
+        tr = pl.tree
+        tr.add(np.array([4.0, 0.0, 2.0]), 0.0, -1, 0.0, 0.0, 0)
+        tr.add(np.array([6.0, 0.0, 2.0]), 0.0, 0, 30.0, 2.0, 0)
+        tr.add(np.array([-1.0, 0.5, 2.0]), 0.0, 0, 20.0, 5.0, 0)
+        assert pl._guard(VoxelMap(MapParams(voxel_size_m=0.2)), p, 0.0) is None  # empty map: nothing to fear
+        assert tr.n == 3 and np.array_equal(tr.pos[0], [4.0, 0.0, 2.0])
+        assert pl._guard(_wall_map(2.0), p, 0.0) is None
+        if stops:
+            assert pl.guard_stops == 1 and np.array_equal(tr.pos[0], p)
+            assert tr.n == 2 and np.allclose(tr.pos[1], [-1.0, 0.5, 2.0])
+            assert tr.seg_len[1] == pytest.approx(math.hypot(1.0, 0.5))
+            assert tr.cost_to_come[1] == pytest.approx(math.hypot(1.0, 0.5))
+        else:
+            assert pl.guard_stops == 0 and tr.n == 3 and np.array_equal(tr.pos[0], [4.0, 0.0, 2.0])
+
+
+def test_guard_backs_away_from_a_surface_too_close():
+    """0.5 m from the wall's face (guard radius 0.8 m): the set-point backs straight away from the nearest
+    voxel centre, to 0.1 m beyond the guard radius, and becomes the root."""
+    from tunnelreport.mapping.voxel_map import nearest_occupied
+
+    vmap = _wall_map(2.0)
+    pl = InspectionPlanner(load_rig(), InspectionParams())
+    pl.tree.add(np.array([1.6, 3.0, 2.0]), 0.0, -1, 0.0, 0.0, 0)
+    p = np.array([1.6, 0.0, 2.0])
+    pl._robot = p
+    d, q = nearest_occupied(vmap, p, 0.8)
+    assert d == pytest.approx(math.sqrt(0.5**2 + 2 * 0.1**2)) and q[0] == pytest.approx(2.1)  # a voxel centre
+    sp = pl._guard(vmap, p, 0.3)
+    assert sp is not None and sp.info["phase"] == "retreat" and sp.yaw == 0.3
+    assert np.linalg.norm(sp.position - q) == pytest.approx(0.9)  # straight away from it, to 0.8 + 0.1 m
+    assert sp.position[0] < 1.3 and abs(sp.position[1]) < 0.2
+    assert nearest_occupied(vmap, sp.position, 0.8) is None
+    assert np.array_equal(pl.tree.pos[0], sp.position) and pl.guard_retreats == 1

@@ -22,6 +22,7 @@ from tunnelreport.mapping.voxel_map import (
     maps_equal,
     mark_inspected,
     near_steps,
+    nearest_occupied,
     raycast,
     segments_free,
     states_at,
@@ -35,6 +36,7 @@ __all__ = [
     "IntegrationStats", "MapParams", "RaycastResult", "SegmentChecker", "SurfaceClass", "UnknownPolicy",
     "VoxelFields", "VoxelMap", "VoxelState", "WallEstimate", "WallParams", "detect_walls", "fov_ray_grid",
     "from_arrays", "integrate_cloud", "integrate_depth", "integrate_sensor_cloud", "is_free_segment",
-    "maps_equal", "mark_inspected", "near_steps", "raycast", "segments_free", "states_at", "to_arrays",
+    "maps_equal", "mark_inspected", "near_steps", "nearest_occupied", "raycast", "segments_free", "states_at",
+    "to_arrays",
     "voxel_centres", "voxel_fields", "voxel_index",
 ]

@@ -1370,6 +1370,44 @@ def planner_segment_free(hkeys, hvals, blk, flags, a, b, robot, has_robot, radiu
 
 
 @njit(cache=True)
+def nearest_occupied(hkeys, hvals, blk, flags, px, py, pz, radius, vs, inv_vs):
+    """(distance m, centre x, y, z) of the occupied voxel whose centre is nearest to p within ``radius``;
+    distance inf if there is none."""
+    best = np.inf
+    bx_ = 0.0
+    by_ = 0.0
+    bz_ = 0.0
+    i0 = vidx(px - radius, inv_vs)
+    i1 = vidx(px + radius, inv_vs)
+    j0 = vidx(py - radius, inv_vs)
+    j1 = vidx(py + radius, inv_vs)
+    k0 = vidx(pz - radius, inv_vs)
+    k1 = vidx(pz + radius, inv_vs)
+    r2 = radius * radius
+    for bx in range(i0 >> BLOCK_SHIFT, (i1 >> BLOCK_SHIFT) + 1):
+        for by in range(j0 >> BLOCK_SHIFT, (j1 >> BLOCK_SHIFT) + 1):
+            for bz in range(k0 >> BLOCK_SHIFT, (k1 >> BLOCK_SHIFT) + 1):
+                slot = get_slot(hkeys, hvals, bx, by, bz)
+                if slot < 0 or blk[slot, 3] == 0:
+                    continue
+                for i in range(max(i0, bx << BLOCK_SHIFT), min(i1, (bx << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                    for j in range(max(j0, by << BLOCK_SHIFT), min(j1, (by << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                        for k in range(max(k0, bz << BLOCK_SHIFT), min(k1, (bz << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                            if (flags[slot * BLOCK_VOXELS + local_index(i, j, k)] & OCC) == 0:
+                                continue
+                            cx = (i + 0.5) * vs
+                            cy = (j + 0.5) * vs
+                            cz = (k + 0.5) * vs
+                            d2 = (cx - px) ** 2 + (cy - py) ** 2 + (cz - pz) ** 2
+                            if d2 <= r2 and d2 < best:
+                                best = d2
+                                bx_ = cx
+                                by_ = cy
+                                bz_ = cz
+    return math.sqrt(best), bx_, by_, bz_
+
+
+@njit(cache=True)
 def gather_surface(hkeys, hvals, blk, flags, lo, hi):
     """Occupied voxels with lo <= ijk <= hi (inclusive, (3,) int64): ijk (K,3), free-side normals (K,3),
     surface class (K,) uint8."""

@@ -447,6 +447,16 @@ class SegmentChecker:
             vmap.bhit, vmap.odometer_m))
 
 
+def nearest_occupied(vmap: VoxelMap, point: np.ndarray, radius_m: float) -> tuple[float, np.ndarray] | None:
+    """(distance m, centre (3,)) of the occupied voxel whose centre is nearest to ``point`` within
+    ``radius_m``, or None if there is none."""
+    p = _vec3(point, "nearest_occupied: point")
+    r = _positive(radius_m, "nearest_occupied: radius_m")
+    d, x, y, z = K.nearest_occupied(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, p[0], p[1], p[2], r,
+                                    vmap.voxel_size_m, vmap.inv_voxel)
+    return None if not math.isfinite(d) else (float(d), np.array([x, y, z]))
+
+
 def _rays(origins: np.ndarray, dirs: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
     D = _points(dirs, f"{what}: dirs", allow_f32=False)
     O = np.asarray(origins, dtype=np.float64)

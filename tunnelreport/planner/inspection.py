@@ -30,6 +30,13 @@ occupied voxels last hit by a depth ray ``a`` metres flown ago keep ``min(drift_
 drift_margin_per_m * a)`` more than the collision radius, and free space that no depth ray has passed
 in the last ``map_trust_m`` metres counts as unknown (the map's per-block odometers).
 
+An edge is checked when it is added, against the map as it was then; the guard (``_guard``, ours,
+``guard_fraction``) re-checks the one being flown at every call against the map as it is now. A wall met
+again after many metres is mapped again where the drifted estimate now puts it, nearer than the old
+copy the edge was checked against (a 1.2 m lateral error brought a vehicle within 0.45 m of the lining at
+302 s, 0.5 m from voxels its depth camera had just mapped). Blocked, the vehicle stops where it is and the
+tree is re-rooted there; already too close, it first backs straight away from the nearest surface.
+
 The parts (sampler, gain, cost, value, selector) are small classes so the reconstruction-gain
 baseline shares the tree and the harness with only another gain.
 """
@@ -82,6 +89,7 @@ class InspectionParams:
     map_trust_m: float = 40.0  # ours: free space no ray passed in the last 40 m flown counts as unknown (inf: off)
     drift_margin_per_m: float = 0.01  # ours: + 1 cm of collision radius per metre flown since a surface was seen
     drift_margin_max_m: float = 0.5  # ... at most this much (0: off)
+    guard_fraction: float = 0.8  # ours: re-check the edge flown with this x the collision radius (0: off)
     takeoff_height_m: float = 2.5
     min_node_spacing_m: float = 0.5
     walls_every: int = 5  # wall detection every this many planner calls (2 Hz at 10 Hz; it costs ~1.4 ms)
@@ -308,6 +316,8 @@ class InspectionPlanner:
         self._p_prev: np.ndarray | None = None
         self._fence_sign = 1.0
         self._checker = None  # mapping.SegmentChecker, made at the first check (limits and params are final)
+        self.guard_stops = 0  # the edge flown ran into the map as it is now: stopped and re-rooted (_guard)
+        self.guard_retreats = 0  # the vehicle was within the guard radius of a surface: backed away
 
     # -- helpers ------------------------------------------------------------------------------
     def _free(self, vmap, a: np.ndarray, b: np.ndarray) -> bool:
@@ -370,6 +380,57 @@ class InspectionPlanner:
         shift = float((p - sp.centre) @ np.array([-self.axis[1], self.axis[0], 0.0]))
         lo, hi = getattr(sp, "lateral_lo_m", 0.0) - shift, getattr(sp, "lateral_hi_m", 0.0) - shift
         sp.set_volume(p, self.axis, lo, max(hi, lo + 0.2), sp.z_lo_m, sp.z_hi_m)
+
+    def _guard(self, vmap, p: np.ndarray, yaw: float) -> Setpoint | None:
+        """Re-check the edge being flown (vehicle -> root) against the map as it is now (see the module
+        docstring). Within ``guard_fraction`` x the collision radius of an occupied voxel, the vehicle backs
+        straight away from the nearest one to 0.1 m beyond that radius, and the root moves there (the
+        returned set-point); else if occupied voxels lie that close to the straight line to the root, the
+        root moves to the vehicle (it stops, and the next calls plan from there). Children of a moved root
+        whose edges from it are not free are dropped with their subtrees."""
+        from tunnelreport.mapping.voxel_map import UnknownPolicy, is_free_segment, nearest_occupied
+
+        rg = self.p.guard_fraction * self.limits.collision_radius_m
+        tr = self.tree
+        if rg <= 0 or tr.n == 0:
+            return None
+        near = nearest_occupied(vmap, p, rg)
+        if near is not None:
+            d, q = near
+            away = p - q
+            n = float(np.linalg.norm(away))
+            away = away / n if n > 1e-9 else np.array([-self.axis[1], self.axis[0], 0.0])
+            target = p + away * (rg - d + 0.1)
+            target[2] = min(max(target[2], self.p.min_height_m), self.limits.max_height_m)
+            self.guard_retreats += 1
+            self._move_root(vmap, target)
+            return Setpoint(target, np.zeros(3), yaw, info={"phase": "retreat"})
+        goal = tr.pos[0]
+        if float(np.linalg.norm(goal - p)) > self.p.goal_reached_m and not is_free_segment(
+                vmap, p, goal, rg, UnknownPolicy.FREE):
+            self.guard_stops += 1
+            self._move_root(vmap, p.copy())
+        return None
+
+    def _move_root(self, vmap, x: np.ndarray) -> None:
+        """Put the root at ``x``; keep the children whose edges from there are free (with their subtrees)."""
+        tr = self.tree
+        tr.pos[0] = x
+        keep = np.ones(tr.n, dtype=bool)
+        for c in np.flatnonzero(tr.parent[: tr.n] == 0):
+            c = int(c)
+            if not self._free(vmap, x, tr.pos[c]):
+                keep[c] = False
+                continue
+            tr.seg_len[c] = float(np.linalg.norm(tr.pos[c] - x))
+            if self.yaw_follows_motion:
+                yaw = self._yaw_for(x, tr.pos[c])
+                if yaw != tr.yaw[c]:
+                    tr.yaw[c] = yaw
+                    tr.gain_iter[c] = -1  # stale: re-evaluated before the branch is chosen
+        tr.keep(keep)
+        tr.recompute_costs()
+        self._recompute_progress()
 
     # -- tree operations ----------------------------------------------------------------------
     def _expand(self, vmap) -> None:
@@ -654,6 +715,9 @@ class InspectionPlanner:
         if tr.n == 0:
             tr.add(p, inp.yaw, -1, 0.0, 0.0, 0)
         self.iteration += 1
+        guard = self._guard(vmap, p, inp.yaw)
+        if guard is not None:
+            return guard
         if self.walls is None or self.iteration % self.p.walls_every == 1 or self.p.walls_every <= 1:
             self._update_volume(vmap, p)
         else:  # between wall checks the volume follows the vehicle
@@ -697,7 +761,8 @@ class InspectionPlanner:
         return {"planner_iteration_ms_median": float(np.median(it) * 1e3) if it.size else None,
                 "gain_eval_us_median": float(np.median(gt) * 1e6) if gt.size else None,
                 "sampler_resets": int(self.sampler.resets), "tree_nodes": int(self.tree.n),
-                "backtrack_steps": int(self.backtracks), "turnbacks": int(self.turnbacks)}
+                "backtrack_steps": int(self.backtracks), "turnbacks": int(self.turnbacks),
+                "guard_stops": int(self.guard_stops), "guard_retreats": int(self.guard_retreats)}
 
 
 @register("ours")
