@@ -382,8 +382,9 @@ def test_guard_stops_when_the_edge_flown_runs_into_a_wall_mapped_since():
 
 
 def test_guard_backs_away_from_a_surface_too_close():
-    """0.5 m from the wall's face (guard radius 0.8 m): the set-point backs straight away from the nearest
-    voxel centre, to 0.1 m beyond the guard radius, and becomes the root."""
+    """0.5 m from the wall's face (collision radius 1 m): the set-point backs straight away from the nearest
+    voxel centre, to 0.1 m beyond the collision radius, and becomes the root; from there the tree can grow
+    again along the wall."""
     from tunnelreport.mapping.voxel_map import nearest_occupied
 
     vmap = _wall_map(2.0)
@@ -391,11 +392,14 @@ def test_guard_backs_away_from_a_surface_too_close():
     pl.tree.add(np.array([1.6, 3.0, 2.0]), 0.0, -1, 0.0, 0.0, 0)
     p = np.array([1.6, 0.0, 2.0])
     pl._robot = p
-    d, q = nearest_occupied(vmap, p, 0.8)
+    d, q = nearest_occupied(vmap, p, 1.0)
     assert d == pytest.approx(math.sqrt(0.5**2 + 2 * 0.1**2)) and q[0] == pytest.approx(2.1)  # a voxel centre
     sp = pl._guard(vmap, p, 0.3)
     assert sp is not None and sp.info["phase"] == "retreat" and sp.yaw == 0.3
-    assert np.linalg.norm(sp.position - q) == pytest.approx(0.9)  # straight away from it, to 0.8 + 0.1 m
-    assert sp.position[0] < 1.3 and abs(sp.position[1]) < 0.2
-    assert nearest_occupied(vmap, sp.position, 0.8) is None
+    assert np.linalg.norm(sp.position - q) == pytest.approx(1.1)  # straight away from it, to 1 + 0.1 m
+    assert sp.position[0] < 1.1 and abs(sp.position[1]) < 0.2
+    assert nearest_occupied(vmap, sp.position, 1.0) is None
+    pl._robot = sp.position
+    along = sp.position + np.array([0.0, 1.0, 0.0])  # within the clearing sphere: only the radius check
+    assert pl._free(vmap, sp.position, along)
     assert np.array_equal(pl.tree.pos[0], sp.position) and pl.guard_retreats == 1

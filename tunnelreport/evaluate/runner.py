@@ -126,6 +126,7 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
         "wall_sensed_pct_3_0": float(metrics["wall_sensed_pct_within"]["3.0"]),
         "planner_iteration_ms_median": _num(st.get("planner_iteration_ms_median")),
         "gain_eval_us_median": _num(st.get("gain_eval_us_median")),
+        "guard_stops": _num(st.get("guard_stops")), "guard_retreats": _num(st.get("guard_retreats")),
         "wall_s": round(wall, 3),
         "real_time_factor": round(result.duration_s / wall, 3) if wall > 0 else None,
         "series_t_s": t, "series_voxels_sensed": cum,

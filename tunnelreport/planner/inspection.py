@@ -35,7 +35,7 @@ An edge is checked when it is added, against the map as it was then; the guard (
 again after many metres is mapped again where the drifted estimate now puts it, nearer than the old
 copy the edge was checked against (a 1.2 m lateral error brought a vehicle within 0.45 m of the lining at
 302 s, 0.5 m from voxels its depth camera had just mapped). Blocked, the vehicle stops where it is and the
-tree is re-rooted there; already too close, it first backs straight away from the nearest surface.
+tree is re-rooted there; inside the collision radius, it first backs straight away from the nearest surface.
 
 The parts (sampler, gain, cost, value, selector) are small classes so the reconstruction-gain
 baseline shares the tree and the harness with only another gain.
@@ -317,7 +317,7 @@ class InspectionPlanner:
         self._fence_sign = 1.0
         self._checker = None  # mapping.SegmentChecker, made at the first check (limits and params are final)
         self.guard_stops = 0  # the edge flown ran into the map as it is now: stopped and re-rooted (_guard)
-        self.guard_retreats = 0  # the vehicle was within the guard radius of a surface: backed away
+        self.guard_retreats = 0  # the vehicle was within the collision radius of a surface: backed away
 
     # -- helpers ------------------------------------------------------------------------------
     def _free(self, vmap, a: np.ndarray, b: np.ndarray) -> bool:
@@ -383,24 +383,26 @@ class InspectionPlanner:
 
     def _guard(self, vmap, p: np.ndarray, yaw: float) -> Setpoint | None:
         """Re-check the edge being flown (vehicle -> root) against the map as it is now (see the module
-        docstring). Within ``guard_fraction`` x the collision radius of an occupied voxel, the vehicle backs
-        straight away from the nearest one to 0.1 m beyond that radius, and the root moves there (the
-        returned set-point); else if occupied voxels lie that close to the straight line to the root, the
-        root moves to the vehicle (it stops, and the next calls plan from there). Children of a moved root
-        whose edges from it are not free are dropped with their subtrees."""
+        docstring). Within the collision radius of an occupied voxel, the vehicle backs straight away from
+        the nearest one to 0.1 m beyond the radius, and the root moves there (the returned set-point; every
+        edge from a root inside the radius would fail the check, and the tree could not grow again). Else if
+        occupied voxels lie within ``guard_fraction`` x the radius of the straight line to the root, the root
+        moves to the vehicle: it stops, and the next calls plan from there. Children of a moved root whose
+        edges from it are not free are dropped with their subtrees."""
         from tunnelreport.mapping.voxel_map import UnknownPolicy, is_free_segment, nearest_occupied
 
-        rg = self.p.guard_fraction * self.limits.collision_radius_m
+        r = self.limits.collision_radius_m
+        rg = self.p.guard_fraction * r
         tr = self.tree
         if rg <= 0 or tr.n == 0:
             return None
-        near = nearest_occupied(vmap, p, rg)
+        near = nearest_occupied(vmap, p, r)
         if near is not None:
             d, q = near
             away = p - q
             n = float(np.linalg.norm(away))
             away = away / n if n > 1e-9 else np.array([-self.axis[1], self.axis[0], 0.0])
-            target = p + away * (rg - d + 0.1)
+            target = q + away * (r + 0.1)
             target[2] = min(max(target[2], self.p.min_height_m), self.limits.max_height_m)
             self.guard_retreats += 1
             self._move_root(vmap, target)
