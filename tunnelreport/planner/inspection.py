@@ -70,7 +70,7 @@ class InspectionParams:
     n_traj_points: int = 2  # N in Eq. 4
     rays_x: int = 16
     rays_y: int = 12
-    sensed_near_m: float = 0.0
+    sensed_near_m: float = 0.6  # ours: drift-aware gain (mapping.near_steps; 0: Eq. 6 as in the paper)
     samples_per_plan: int = 4
     refresh_per_plan: int = 2
     max_nodes: int = 400
