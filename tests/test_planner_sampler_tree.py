@@ -403,3 +403,12 @@ def test_guard_backs_away_from_a_surface_too_close():
     along = sp.position + np.array([0.0, 1.0, 0.0])  # within the clearing sphere: only the radius check
     assert pl._free(vmap, sp.position, along)
     assert np.array_equal(pl.tree.pos[0], sp.position) and pl.guard_retreats == 1
+
+
+def test_guard_and_drift_aware_gain_parameters_are_checked():
+    from tunnelreport.errors import ConfigError
+
+    for bad in ({"guard_fraction": 1.5}, {"guard_fraction": -0.1}, {"sensed_near_m": -0.2}, {"sensed_near_m": 5.0}):
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            InspectionParams(**bad)
+    assert InspectionParams(guard_fraction=0.0, sensed_near_m=0.0).gain_floor > 0  # both off is valid

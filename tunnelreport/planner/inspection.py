@@ -113,6 +113,14 @@ class InspectionParams:
     goal_fence_margin_m: float = 1.0  # goal-return: the geofence ends this far beyond the goal
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        from tunnelreport.errors import ConfigError
+
+        if not 0.0 <= self.guard_fraction <= 1.0:
+            raise ConfigError(f"inspection.guard_fraction must be in [0, 1] (0: off), got {self.guard_fraction}")
+        if not 0.0 <= self.sensed_near_m <= 2.0:
+            raise ConfigError(f"inspection.sensed_near_m must be in [0, 2] m (0: Eq. 6), got {self.sensed_near_m}")
+
     @property
     def gain_floor(self) -> float:
         """Gains below this count as none: max(min_gain, min_gain_per_d2 * d_sensed^2) voxels."""
@@ -288,8 +296,7 @@ class InspectionPlanner:
         self.limits = limits or Limits()
         self.rng = np.random.default_rng(self.p.seed)
         self.bundle = make_bundle(rig.visual, self.p.rays_x, self.p.rays_y)
-        self.gain = gain or InspectionGain(self.bundle, self.p.d_sensed, self.p.p_sensed,
-                                                  self.p.sensed_near_m)
+        self.gain = gain or InspectionGain(self.bundle, self.p.d_sensed, self.p.p_sensed, self.p.sensed_near_m)
         self.sampler = GuidedSampler(self.p)
         self.tree = Tree(self.p.max_nodes + 64)
         self.axis = np.array([math.cos(axis_yaw), math.sin(axis_yaw), 0.0])
