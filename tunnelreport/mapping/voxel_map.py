@@ -543,6 +543,9 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     return (gain, RaycastResult(ijk, dist, np.isfinite(dist))) if hits else gain
 
 
+SENSED_NEAR_MAX_M = 2.0  # the drift-aware gain looks at most this far along a ray (10 voxels at 0.2 m)
+
+
 def near_steps(vmap: VoxelMap, sensed_near_m: float) -> int:
     """Voxel steps along a ray within which a sensed voxel takes a hit's gain away (drift-aware gain).
 
@@ -551,8 +554,8 @@ def near_steps(vmap: VoxelMap, sensed_near_m: float) -> int:
     reaches 68.6 % exploration, without 86.7 %). Looking ``round(sensed_near_m / voxel)`` voxels before and
     behind the hit along the ray for a sensed voxel recognises the copy."""
     r = float(sensed_near_m)
-    if not (math.isfinite(r) and 0.0 <= r <= 2.0):
-        raise BadInput(f"sensed_near_m must be in [0, 2] m, got {sensed_near_m!r}")
+    if not (math.isfinite(r) and 0.0 <= r <= SENSED_NEAR_MAX_M):
+        raise BadInput(f"sensed_near_m must be in [0, {SENSED_NEAR_MAX_M:g}] m, got {sensed_near_m!r}")
     return int(round(r / vmap.voxel_size_m))
 
 

@@ -118,8 +118,11 @@ class InspectionParams:
 
         if not 0.0 <= self.guard_fraction <= 1.0:
             raise ConfigError(f"inspection.guard_fraction must be in [0, 1] (0: off), got {self.guard_fraction}")
-        if not 0.0 <= self.sensed_near_m <= 2.0:
-            raise ConfigError(f"inspection.sensed_near_m must be in [0, 2] m (0: Eq. 6), got {self.sensed_near_m}")
+        from tunnelreport.mapping.voxel_map import SENSED_NEAR_MAX_M
+
+        if not 0.0 <= self.sensed_near_m <= SENSED_NEAR_MAX_M:
+            raise ConfigError(f"inspection.sensed_near_m must be in [0, {SENSED_NEAR_MAX_M:g}] m (0: Eq. 6), "
+                              f"got {self.sensed_near_m}")
 
     @property
     def gain_floor(self) -> float:
@@ -421,6 +424,17 @@ class InspectionPlanner:
             self._move_root(vmap, p.copy())
         return None
 
+    def _reyaw(self, c: int, parent_pos: np.ndarray) -> None:
+        """Node ``c`` has a new parent edge: with yaw following the motion its yaw may flip, and its gain, of
+        the old yaw, is then marked stale (re-evaluated before its branch is chosen)."""
+        if not self.yaw_follows_motion:
+            return
+        tr = self.tree
+        yaw = self._yaw_for(parent_pos, tr.pos[c])
+        if yaw != tr.yaw[c]:
+            tr.yaw[c] = yaw
+            tr.gain_iter[c] = -1
+
     def _move_root(self, vmap, x: np.ndarray) -> None:
         """Put the root at ``x``; keep the children whose edges from there are free (with their subtrees)."""
         tr = self.tree
@@ -432,11 +446,7 @@ class InspectionPlanner:
                 keep[c] = False
                 continue
             tr.seg_len[c] = float(np.linalg.norm(tr.pos[c] - x))
-            if self.yaw_follows_motion:
-                yaw = self._yaw_for(x, tr.pos[c])
-                if yaw != tr.yaw[c]:
-                    tr.yaw[c] = yaw
-                    tr.gain_iter[c] = -1  # stale: re-evaluated before the branch is chosen
+            self._reyaw(c, x)
         tr.keep(keep)
         tr.recompute_costs()
         self._recompute_progress()
@@ -590,11 +600,7 @@ class InspectionPlanner:
                     stack.extend(children[k])
                 tr.parent[c], tr.seg_len[c] = x, float(d[c])
                 tr.goal_progress[c] = self._progress(pos[x], pos[c])
-                if self.yaw_follows_motion:
-                    yaw = self._yaw_for(pos[x], pos[c])
-                    if yaw != tr.yaw[c]:
-                        tr.yaw[c] = yaw
-                        tr.gain_iter[c] = -1
+                self._reyaw(c, pos[x])
                 changed += 1
             queue.extend(children[x])
         return changed
