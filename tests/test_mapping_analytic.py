@@ -305,6 +305,39 @@ def test_detect_walls_one_wall_seen():
     assert not (empty.seen_left or empty.seen_right) and np.allclose(empty.axis_dir, [0, 1, 0])
 
 
+def transverse_face_map() -> M.VoxelMap:
+    """Only a face across the x axis (the plane x = 3, seen from the origin): a portal or a recess, no walls."""
+    vmap = M.VoxelMap()
+    o = np.array([0.0, 0.0, 2.0])
+    yy, zz = np.meshgrid(np.linspace(-2.5, 2.5, 60), np.linspace(0.5, 3.5, 40))
+    pts = np.column_stack([np.full(yy.size, 3.0), yy.ravel(), zz.ravel()])
+    for _ in range(2):
+        M.integrate_cloud(vmap, pts, o, 8.0)
+    return vmap
+
+
+def test_detect_walls_keeps_the_hint_when_the_faces_are_across_it():
+    # the faces' normals all point along x, so their "axis" is y: 90 deg from the hint. A tunnel does not turn
+    # 90 deg between two checks; the hint is kept (ours 1.5 m seed 10 took the estimate, flipped its axis
+    # and its geofence with it, and flew out of the portal at 16 s)
+    vmap = transverse_face_map()
+    pos = np.array([0.0, 0.0, 2.0])
+    hint = np.array([1.0, 0.0, 0.0])
+    w = M.detect_walls(vmap, pos, hint)
+    assert w.axis_rejected and np.allclose(w.axis_dir, hint)
+    free = M.detect_walls(vmap, pos, hint, M.WallParams(max_axis_turn_deg=90.0))  # gate off: the y axis
+    assert not free.axis_rejected and abs(free.axis_dir[1]) > 0.99
+
+
+@pytest.mark.parametrize("theta_deg", [20.0, -25.0])
+def test_detect_walls_follows_a_turn_within_the_gate(theta_deg):
+    vmap, R = box_tunnel_map(math.radians(theta_deg))
+    w = M.detect_walls(vmap, R @ np.array([0.0, 0.4, 2.0]), np.array([1.0, 0.0, 0.0]))
+    assert not w.axis_rejected and float(w.axis_dir @ R[:, 0]) > math.cos(math.radians(3.0))
+    with pytest.raises(BadInput):
+        M.detect_walls(vmap, np.zeros(3), np.array([1.0, 0.0, 0.0]), M.WallParams(max_axis_turn_deg=0.0))
+
+
 def test_snapshot_round_trip_and_replay_equality():
     vmap = plane_map()
     M.mark_inspected(vmap, np.zeros(3), pinhole_dirs(60, 45, 24, 18), 8.0, 5.5, 1)

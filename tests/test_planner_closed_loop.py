@@ -103,3 +103,21 @@ def test_goal_return_reaches_the_goal_and_comes_back(straight):
     assert r.duration_s < 300.0
     assert s.max() >= s[0] + 8.0 - 1.5  # within 1.5 m of the goal (the planner's switching radius)
     assert abs(s[-1] - s[0]) < 1.5  # back at take-off
+
+
+def test_a_face_across_the_tunnel_does_not_turn_the_axis_round():
+    """rome-sim, ours at 1.5 m, seed 10: the first wall check after take-off (2 m inside the portal) saw faces
+    across the tunnel and took their axis (88.6 deg off, then reversed), which reversed the geofence; the
+    vehicle flew out of the portal at 16 s. detect_walls now keeps the axis for such estimates."""
+    from tunnelreport.evaluate.runner import _load_planners
+
+    _load_planners()
+    cfg = SimConfig(planner="ours", d_sensed_m=1.5, duration_s=25.0, images=False, seed=10)
+    w = build_world(cfg)
+    r = run_flight(cfg, w, _Null())
+    s, _, _ = w.tunnel.local_coordinates(r.true_positions)
+    assert r.collisions == 0 and r.duration_s == pytest.approx(25.0)
+    assert s.min() > 0.9  # the geofence: take-off at s = 2 m, nodes at most 1 m behind it
+    assert r.stats["axis_rejects"] >= 1
+    ax = w.planner.axis
+    assert ax[0] > 0.99  # still along the tunnel (rome-sim starts along +x), not reversed

@@ -127,6 +127,7 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
         "planner_iteration_ms_median": _num(st.get("planner_iteration_ms_median")),
         "gain_eval_us_median": _num(st.get("gain_eval_us_median")),
         "guard_stops": _num(st.get("guard_stops")), "guard_retreats": _num(st.get("guard_retreats")),
+        "axis_rejects": _num(st.get("axis_rejects")),
         "wall_s": round(wall, 3),
         "real_time_factor": round(result.duration_s / wall, 3) if wall > 0 else None,
         "series_t_s": t, "series_voxels_sensed": cum,

@@ -609,6 +609,9 @@ class WallParams:
     z_below_m, z_above_m : vertical band (m) around the position height.
     max_normal_z : |free-side normal z| below which a voxel counts as a wall face.
     min_voxels : voxels needed to call a wall seen (and to trust the axis estimate).
+    max_axis_turn_deg : an axis estimate more than this from the hint is not taken (the hint is kept and
+        ``WallEstimate.axis_rejected`` set): a tunnel does not turn that much between two checks, so such
+        faces are something else (a portal, a recess, a niche). In (0, 90]; 90 takes every estimate.
     """
 
     search_half_m: float = 8.0
@@ -617,6 +620,7 @@ class WallParams:
     z_above_m: float = 3.0
     max_normal_z: float = 0.5
     min_voxels: int = 12
+    max_axis_turn_deg: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -636,6 +640,7 @@ class WallEstimate:
     seen_right: bool
     n_left: int = 0
     n_right: int = 0
+    axis_rejected: bool = False  # the faces gave an axis beyond ``WallParams.max_axis_turn_deg``: the hint kept
 
 
 def detect_walls(vmap: VoxelMap, position: np.ndarray, axis_hint: np.ndarray,
@@ -643,11 +648,14 @@ def detect_walls(vmap: VoxelMap, position: np.ndarray, axis_hint: np.ndarray,
     """Estimate the local tunnel axis and both wall positions from occupied voxels around ``position``.
 
     The axis is the horizontal direction most perpendicular to the wall faces' free-side normals (smallest
-    eigenvector of their 2x2 scatter), signed like ``axis_hint``; with too few wall voxels it is the hint.
+    eigenvector of their 2x2 scatter), signed like ``axis_hint``; with too few wall voxels, or farther than
+    ``max_axis_turn_deg`` from the hint, it is the hint.
     Each offset is the median lateral coordinate of the wall-face voxel centres on that side (faces whose
     normal points back towards the position) within ``along_half_m`` along the axis.
     """
     wp = params or WallParams()
+    if not 0.0 < wp.max_axis_turn_deg <= 90.0:
+        raise BadInput(f"detect_walls: max_axis_turn_deg must be in (0, 90], got {wp.max_axis_turn_deg!r}")
     pos = _vec3(position, "detect_walls: position")
     hint = _vec3(axis_hint, "detect_walls: axis_hint")
     h = np.array([hint[0], hint[1], 0.0])
@@ -663,6 +671,7 @@ def detect_walls(vmap: VoxelMap, position: np.ndarray, axis_hint: np.ndarray,
     c = voxel_centres(vmap, ijk[sel])
     n2 = nrm[sel, :2] / nh[sel, None]
     axis = h
+    rejected = False
     if n2.shape[0] >= wp.min_voxels:
         S = n2.T @ n2
         w, V = np.linalg.eigh(S)
@@ -670,6 +679,8 @@ def detect_walls(vmap: VoxelMap, position: np.ndarray, axis_hint: np.ndarray,
         axis = np.array([a2[0], a2[1], 0.0])
         if axis @ h < 0:
             axis = -axis
+        if float(axis @ h) < math.cos(math.radians(wp.max_axis_turn_deg)) - 1e-12:
+            axis, rejected = h, True
     left = np.array([-axis[1], axis[0], 0.0])
     rel = c - pos
     t = rel @ axis
@@ -683,7 +694,7 @@ def detect_walls(vmap: VoxelMap, position: np.ndarray, axis_hint: np.ndarray,
     lo_m = float(np.median(s[on_left])) if seen_l else math.nan
     ro_m = float(np.median(-s[on_right])) if seen_r else math.nan
     width = lo_m + ro_m if (seen_l and seen_r) else math.nan
-    return WallEstimate(axis, lo_m, ro_m, width, seen_l, seen_r, nl, nr)
+    return WallEstimate(axis, lo_m, ro_m, width, seen_l, seen_r, nl, nr, rejected)
 
 
 # --- snapshots -------------------------------------------------------------------------------------------

@@ -328,6 +328,7 @@ class InspectionPlanner:
         self._checker = None  # mapping.SegmentChecker, made at the first check (limits and params are final)
         self.guard_stops = 0  # the edge flown ran into the map as it is now: stopped and re-rooted (_guard)
         self.guard_retreats = 0  # the vehicle was within the collision radius of a surface: backed away
+        self.axis_rejects = 0  # wall checks whose axis estimate turned too far from the axis (kept; detect_walls)
 
     # -- helpers ------------------------------------------------------------------------------
     def _free(self, vmap, a: np.ndarray, b: np.ndarray) -> bool:
@@ -373,6 +374,7 @@ class InspectionPlanner:
 
         w = detect_walls(vmap, p, self.axis)
         self.walls = w
+        self.axis_rejects += int(w.axis_rejected)
         if w.seen_left or w.seen_right:
             self.axis = w.axis_dir / np.linalg.norm(w.axis_dir)
         margin = self.limits.collision_radius_m
@@ -777,7 +779,8 @@ class InspectionPlanner:
                 "gain_eval_us_median": float(np.median(gt) * 1e6) if gt.size else None,
                 "sampler_resets": int(self.sampler.resets), "tree_nodes": int(self.tree.n),
                 "backtrack_steps": int(self.backtracks), "turnbacks": int(self.turnbacks),
-                "guard_stops": int(self.guard_stops), "guard_retreats": int(self.guard_retreats)}
+                "guard_stops": int(self.guard_stops), "guard_retreats": int(self.guard_retreats),
+                "axis_rejects": int(self.axis_rejects)}
 
 
 @register("ours")
