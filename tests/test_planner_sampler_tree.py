@@ -226,13 +226,28 @@ def test_lazy_reevaluation_drops_a_stale_branch():
 
 
 def test_geofence_rejects_samples_behind_take_off_and_beyond_the_section():
-    pl = InspectionPlanner(load_rig(), InspectionParams(fence_behind_takeoff_m=1.0), extent_m=20.0)
+    pl = InspectionPlanner(load_rig(), InspectionParams(fence_behind_takeoff_m=1.0, fence_drift_per_sqrt_m=0.0,
+                                                        fence_drift_scale=0.0), extent_m=20.0)
     pl._robot = np.array([5.0, 0.0, 2.0])
     pl._s_est = 3.0  # the vehicle has flown 3 m along the axis (+x) from take-off
     assert pl._in_fence(np.array([2.5, 0.0, 2.0]))  # 0.5 m ahead of take-off
     assert pl._in_fence(np.array([1.1, 3.0, 5.0]))  # 0.9 m behind: inside the 1 m margin
     assert not pl._in_fence(np.array([0.5, 0.0, 2.0]))  # 1.5 m behind take-off
     assert pl._in_fence(np.array([21.9, 0.0, 2.0])) and not pl._in_fence(np.array([22.5, 0.0, 2.0]))
+
+
+def test_geofence_drift_allowance_pulls_both_ends_in():
+    pl = InspectionPlanner(load_rig(), InspectionParams(fence_behind_takeoff_m=1.0, fence_drift_per_sqrt_m=0.08,
+                                                        fence_drift_scale=0.01), extent_m=20.0)
+    pl._robot = np.array([5.0, 0.0, 2.0])
+    pl._s_est = 3.0
+    pl._flown = 100.0  # allowance 0.8 m + 1 % of the distance from take-off
+    assert pl.fence_allowance(-1.0) == pytest.approx(0.81) and pl.fence_allowance(19.0) == pytest.approx(0.99)
+    assert pl._in_fence(np.array([1.9, 0.0, 2.0]))  # 0.1 m behind take-off: -1 + 0.801 = -0.199 <= -0.1
+    assert not pl._in_fence(np.array([1.7, 0.0, 2.0]))  # 0.3 m behind
+    assert pl._in_fence(np.array([20.9, 0.0, 2.0])) and not pl._in_fence(np.array([21.3, 0.0, 2.0]))  # 18.8 m ok
+    pl._flown = 0.0
+    assert pl._in_fence(np.array([1.1, 0.0, 2.0]))  # at take-off nothing has drifted yet: 0.9 m behind is in
 
 
 def test_visited_nodes_and_crumbs_carry_no_gain():

@@ -110,12 +110,19 @@ class InspectionParams:
     # geofence along the tunnel (the operator's survey section, as the wall follower's): no node more than
     # this far behind the take-off point (the take-off is near the portal; beyond it is open air)
     fence_behind_takeoff_m: float = 1.0
+    # ours: the geofence is measured on the drifting odometry, so it is pulled in at both ends by
+    # fence_drift_per_sqrt_m x sqrt(m flown) + fence_drift_scale x (m from take-off along the axis); 0, 0: off
+    fence_drift_per_sqrt_m: float = 0.08
+    fence_drift_scale: float = 0.01
     goal_fence_margin_m: float = 1.0  # goal-return: the geofence ends this far beyond the goal
     seed: int = 0
 
     def __post_init__(self) -> None:
         from tunnelreport.errors import ConfigError
 
+        if not (self.fence_drift_per_sqrt_m >= 0.0 and self.fence_drift_scale >= 0.0):
+            raise ConfigError(f"inspection.fence_drift_per_sqrt_m and fence_drift_scale must be >= 0 (0: off), got "
+                              f"{self.fence_drift_per_sqrt_m}, {self.fence_drift_scale}")
         if not 0.0 <= self.guard_fraction <= 1.0:
             raise ConfigError(f"inspection.guard_fraction must be in [0, 1] (0: off), got {self.guard_fraction}")
         from tunnelreport.mapping.voxel_map import SENSED_NEAR_MAX_M
@@ -324,6 +331,7 @@ class InspectionPlanner:
         self._s_est = 0.0  # distance flown along the tunnel axis from take-off (m), for the geofence
         self._s_max = 0.0  # the farthest of it so far: the explored section's leading edge
         self._p_prev: np.ndarray | None = None
+        self._flown = 0.0  # distance flown (m, estimated), for the geofence's drift allowance
         self._fence_sign = 1.0
         self._checker = None  # mapping.SegmentChecker, made at the first check (limits and params are final)
         self.guard_stops = 0  # the edge flown ran into the map as it is now: stopped and re-rooted (_guard)
@@ -353,11 +361,21 @@ class InspectionPlanner:
 
     def _in_fence(self, x: np.ndarray) -> bool:
         """Inside the survey section: from ``fence_behind_takeoff_m`` behind take-off to ``extent_m`` ahead,
-        measured along the tunnel axis from the vehicle's own along-axis distance flown."""
+        measured along the tunnel axis from the vehicle's own along-axis distance flown, less a drift
+        allowance at both ends (:meth:`fence_allowance`)."""
         if self._robot is None:
             return True
         s = self._s_est + float((x - self._robot) @ self.axis) * self._fence_sign
-        return -self.p.fence_behind_takeoff_m <= s <= self.extent_m
+        a = self.fence_allowance(s)
+        return -self.p.fence_behind_takeoff_m + a <= s <= self.extent_m - a
+
+    def fence_allowance(self, s: float) -> float:
+        """How far (m) the geofence is pulled in at along-axis distance ``s`` from take-off: the odometry's
+        along-axis error is bounded by nothing the planner sees (no relocalisation), and grows like a random
+        walk with the distance flown plus a scale error with the distance from take-off (T265 class: ~1 %).
+        ours 2.5 m in a 4.5 m sewer with a 40 m bend (seed 0) had its estimate 1.5 m off along the axis after
+        278 m of flight and flew out of the portal it took off 2 m inside of; 0.08 x sqrt(278) = 1.3 m."""
+        return self.p.fence_drift_per_sqrt_m * math.sqrt(self._flown) + self.p.fence_drift_scale * abs(s)
 
     def _yaw_for(self, a: np.ndarray, b: np.ndarray) -> float:
         """Face along the tunnel axis in the direction of motion (so the depth camera looks ahead)."""
@@ -720,6 +738,7 @@ class InspectionPlanner:
                 self.sampler.behind_m = self.p.mission_behind_m
         if self._p_prev is not None:
             self._s_est += float((p - self._p_prev) @ self.axis) * self._fence_sign
+            self._flown += float(np.linalg.norm(p - self._p_prev))
             self._s_max = max(self._s_max, self._s_est)
         self._p_prev = p.copy()
         self._robot = p
