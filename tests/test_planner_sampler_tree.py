@@ -236,7 +236,7 @@ def test_geofence_rejects_samples_behind_take_off_and_beyond_the_section():
     assert pl._in_fence(np.array([21.9, 0.0, 2.0])) and not pl._in_fence(np.array([22.5, 0.0, 2.0]))
 
 
-def test_geofence_drift_allowance_pulls_both_ends_in():
+def test_geofence_drift_allowance_pulls_the_take_off_end_in():
     pl = InspectionPlanner(load_rig(), InspectionParams(fence_behind_takeoff_m=1.0, fence_drift_per_sqrt_m=0.08,
                                                         fence_drift_scale=0.01), extent_m=20.0)
     pl._robot = np.array([5.0, 0.0, 2.0])
@@ -245,7 +245,8 @@ def test_geofence_drift_allowance_pulls_both_ends_in():
     assert pl.fence_allowance(-1.0) == pytest.approx(0.81) and pl.fence_allowance(19.0) == pytest.approx(0.99)
     assert pl._in_fence(np.array([1.9, 0.0, 2.0]))  # 0.1 m behind take-off: -1 + 0.801 = -0.199 <= -0.1
     assert not pl._in_fence(np.array([1.7, 0.0, 2.0]))  # 0.3 m behind
-    assert pl._in_fence(np.array([20.9, 0.0, 2.0])) and not pl._in_fence(np.array([21.3, 0.0, 2.0]))  # 18.8 m ok
+    # the far end (inside the tunnel) keeps the section's extent: 19.9 m ahead is in, 20.1 m is out
+    assert pl._in_fence(np.array([21.9, 0.0, 2.0])) and not pl._in_fence(np.array([22.1, 0.0, 2.0]))
     pl._flown = 0.0
     assert pl._in_fence(np.array([1.1, 0.0, 2.0]))  # at take-off nothing has drifted yet: 0.9 m behind is in
 

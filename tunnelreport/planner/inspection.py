@@ -110,7 +110,7 @@ class InspectionParams:
     # geofence along the tunnel (the operator's survey section, as the wall follower's): no node more than
     # this far behind the take-off point (the take-off is near the portal; beyond it is open air)
     fence_behind_takeoff_m: float = 1.0
-    # ours: the geofence is measured on the drifting odometry, so it is pulled in at both ends by
+    # ours: the geofence is measured on the drifting odometry, so its take-off (portal) end is pulled in by
     # fence_drift_per_sqrt_m x sqrt(m flown) + fence_drift_scale x (m from take-off along the axis); 0, 0: off
     fence_drift_per_sqrt_m: float = 0.08
     fence_drift_scale: float = 0.01
@@ -361,13 +361,15 @@ class InspectionPlanner:
 
     def _in_fence(self, x: np.ndarray) -> bool:
         """Inside the survey section: from ``fence_behind_takeoff_m`` behind take-off to ``extent_m`` ahead,
-        measured along the tunnel axis from the vehicle's own along-axis distance flown, less a drift
-        allowance at both ends (:meth:`fence_allowance`)."""
+        measured along the tunnel axis from the vehicle's own along-axis distance flown, the take-off end
+        pulled in by a drift allowance (:meth:`fence_allowance`). Only that end: take-off is near a portal,
+        with open air a metre or two behind the fence, while the far end is where the survey stops inside the
+        tunnel (rome-sim: 8 m before the far portal). At both ends the allowance cost scenario I 7 points
+        (68.5 +- 4.3 % against 75.5 +- 3.6 over the protocol's 10 seeds): the section it leaves is shorter."""
         if self._robot is None:
             return True
         s = self._s_est + float((x - self._robot) @ self.axis) * self._fence_sign
-        a = self.fence_allowance(s)
-        return -self.p.fence_behind_takeoff_m + a <= s <= self.extent_m - a
+        return -self.p.fence_behind_takeoff_m + self.fence_allowance(s) <= s <= self.extent_m
 
     def fence_allowance(self, s: float) -> float:
         """How far (m) the geofence is pulled in at along-axis distance ``s`` from take-off: the odometry's
