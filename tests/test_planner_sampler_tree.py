@@ -249,6 +249,8 @@ def test_geofence_drift_allowance_pulls_the_take_off_end_in():
     assert pl._in_fence(np.array([21.9, 0.0, 2.0])) and not pl._in_fence(np.array([22.1, 0.0, 2.0]))
     pl._flown = 0.0
     assert pl._in_fence(np.array([1.1, 0.0, 2.0]))  # at take-off nothing has drifted yet: 0.9 m behind is in
+    pl._flown = 10000.0  # 8 m of allowance: capped at the take-off point itself
+    assert pl._in_fence(np.array([2.05, 0.0, 2.0])) and not pl._in_fence(np.array([1.95, 0.0, 2.0]))
 
 
 def test_visited_nodes_and_crumbs_carry_no_gain():

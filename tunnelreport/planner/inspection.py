@@ -364,12 +364,14 @@ class InspectionPlanner:
         measured along the tunnel axis from the vehicle's own along-axis distance flown, the take-off end
         pulled in by a drift allowance (:meth:`fence_allowance`). Only that end: take-off is near a portal,
         with open air a metre or two behind the fence, while the far end is where the survey stops inside the
-        tunnel (rome-sim: 8 m before the far portal). At both ends the allowance cost scenario I 7 points
-        (68.5 +- 4.3 % against 75.5 +- 3.6 over the protocol's 10 seeds): the section it leaves is shorter."""
+        tunnel (rome-sim: 8 m before the far portal). And at most up to the take-off point itself: at both
+        ends and uncapped the allowance cost scenario I 7 points, at the take-off end uncapped 6 (68.5 +- 4.3
+        and 69.4 +- 5.0 % against 75.5 +- 3.6 over the protocol's 10 seeds)."""
         if self._robot is None:
             return True
         s = self._s_est + float((x - self._robot) @ self.axis) * self._fence_sign
-        return -self.p.fence_behind_takeoff_m + self.fence_allowance(s) <= s <= self.extent_m
+        behind = self.p.fence_behind_takeoff_m
+        return -behind + min(behind, self.fence_allowance(s)) <= s <= self.extent_m
 
     def fence_allowance(self, s: float) -> float:
         """How far (m) the geofence is pulled in at along-axis distance ``s`` from take-off: the odometry's
