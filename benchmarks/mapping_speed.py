@@ -5,7 +5,8 @@ Protocol (after /work/shared/notes/mapping.md section 4): a straight tunnel (cyl
 mm-quantised, 6 m range (farther hits invalid); 12 poses along the axis, 1 m off-centre, yaw +-55 deg,
 pitch -10..0 deg. Each repetition builds fresh maps for every method and feeds the 12 frames with the
 methods interleaved frame by frame in rotating order; the figure of merit is the median of same-frame
-ratios. Single thread (OMP_NUM_THREADS = NUMBA_NUM_THREADS = 1, set before the imports).
+ratios. One core: OMP_NUM_THREADS = NUMBA_NUM_THREADS = 1, set before the imports, and the process pinned to
+one CPU (``TR_BENCH_ALL_CORES=1`` leaves it free, and Open3D then uses a second thread).
 
 Methods: ``ours_depth`` = ``integrate_depth`` (back-projection fused into the bundling pass, full
 free-space carving, hit counts and weights); ``ours_cloud`` = ``integrate_sensor_cloud`` of the
@@ -28,6 +29,10 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+# one core for everything: Open3D's VoxelBlockGrid ignores OMP_NUM_THREADS and runs a second worker thread
+# when it can (1.0 ms per 640 x 480 frame unpinned on this 2-core machine, 1.9 ms pinned to one core)
+if hasattr(os, "sched_setaffinity") and os.environ.get("TR_BENCH_ALL_CORES") != "1":
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
 import argparse  # noqa: E402
 import json  # noqa: E402
@@ -253,7 +258,8 @@ def main() -> None:
     load1 = os.getloadavg()
     env = {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
            "loadavg_before": load0, "loadavg_after": load1, "numpy": np.__version__, "numba": numba.__version__,
-           "open3d": o3d.__version__, "threads": os.environ.get("NUMBA_NUM_THREADS")}
+           "open3d": o3d.__version__, "threads": os.environ.get("NUMBA_NUM_THREADS"),
+           "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None}
     print("environment:", env)
     for name, r in (("640x480", big), ("64x48", small)):
         print(f"--- {name}: {r['valid_px']} valid px/frame; ours last frame: {r['last_frame_stats']}")

@@ -16,7 +16,8 @@ Protocol (issue 3, "Speed, one core"):
 3. ``integrate_640x480_ms`` / ``open3d_640x480_ms`` / ``integrate_ratio_vs_open3d``: the mapping benchmark's
    interleaved same-frame protocol (benchmarks/mapping_speed.py, reused), 640 x 480 frames at 0.2 m.
 
-Single thread (OMP/NUMBA threads = 1). The machine is shared: the load average is printed with the figures.
+One core (OMP/NUMBA threads = 1, the process pinned to one CPU; ``TR_BENCH_ALL_CORES=1`` leaves it free, and
+Open3D then uses a second thread). The machine is shared: the load average is printed with the figures.
 Usage: ``.venv/bin/python benchmarks/planner_speed.py [--duration 120] [--reps 5]``; the last line is JSON.
 """
 
@@ -26,6 +27,10 @@ import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+# one core for everything: Open3D's VoxelBlockGrid ignores OMP_NUM_THREADS and runs a second worker thread
+# when it can (1.0 ms per 640 x 480 frame unpinned on this 2-core machine, 1.9 ms pinned to one core)
+if hasattr(os, "sched_setaffinity") and os.environ.get("TR_BENCH_ALL_CORES") != "1":
+    os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
 import argparse  # noqa: E402
 import importlib.util  # noqa: E402
