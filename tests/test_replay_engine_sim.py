@@ -98,3 +98,28 @@ def test_range_z_correction_reduces_drift(sim_log):
     assert after["rms"] < before["rms"]
     zc = r.poses.corrected_position[:, 2] - r.poses.raw_position[:, 2]
     assert np.ptp(zc) > 0.02  # the correction was applied to the poses the replay used
+
+
+def test_replay_reproduces_a_map_matched_flight_and_its_shadow(tmp_path):
+    """Online map matching (x, y against the onboard map): the replay recomputes the same corrections from the
+    logged clouds (map_matching "auto" = as recorded) and so the same map, bit for bit; the planner and MPC
+    shadow run on the corrected poses. Ours at 1.5 m hugs a wall, so the matcher works from the start."""
+    import dataclasses
+
+    cfg = dataclasses.replace(EXACT, planner="ours", d_sensed_m=1.5, duration_s=10.0, map_matching="on")
+    p = tmp_path / "mm.mcap"
+    world, res = simulate_with_world(cfg, p)
+    st = res.stats["map_matching"]
+    assert st["updates"] > 20 and (st["x_m"], st["y_m"]) != (0.0, 0.0)
+    r = replay(p, ReplayOptions(shadow_planner_every_s=2.0, shadow_mpc_every_s=4.0, shadow_mpc_window_s=1.5))
+    assert maps_equal(r.map, world.onboard_map)
+    assert [n for _, n in r.sensed_series] == [n for _, n in res.sensed_series]
+    mm = r.summary["map_matching"]
+    assert mm["updates"] == st["updates"] and mm["skipped"] == st["skipped"]
+    assert mm["x_m"] == round(st["x_m"], 4) and mm["y_m"] == round(st["y_m"], 4)
+    # the MPC shadow starts from the corrected state: commands agree as closely as without matching
+    assert r.shadow["mpc"]["error"] is None and max(r.shadow["mpc"]["command_rms_diff"].values()) < 0.1
+    assert r.shadow["planner"]["error"] is None and r.shadow["planner"]["n"] >= 3
+    # replaying without matching gives another map: the option matters
+    r_off = replay(p, ReplayOptions(map_matching="off", shadow=False))
+    assert r_off.summary["map_matching"] is None and not maps_equal(r_off.map, world.onboard_map)

@@ -50,6 +50,11 @@ def evaluate(
                                         "(default), or perfect odometry: the paper's simulation section names no "
                                         "localisation error. Runs are kept apart by their key (__nodrift).")]
     = True,
+    map_matching: Annotated[bool, typer.Option("--map-matching/--no-map-matching", help="Fly every method but the "
+                                               "oracle with the onboard scan-to-map drift correction (each depth "
+                                               "cloud matched against the map corrects x and y; "
+                                               "localization/mapmatch.py). Runs are kept apart by their key (__mm).")]
+    = False,
     plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Draw figure7.png.")] = True,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
@@ -65,7 +70,8 @@ def evaluate(
         raise BadInput("--workers and --scheduler are exclusive: --workers starts a local cluster")
     proto = Protocol(methods=tuple(m.strip() for m in methods.split(",") if m.strip()),
                      d_sensed=_floats(d_sensed, "--d-sensed"), runs=runs, duration_s=duration, first_seed=seed,
-                     tunnel=tunnel, oracle_runs=oracle_runs, drift=drift)
+                     tunnel=tunnel, oracle_runs=oracle_runs, drift=drift,
+                     map_matching=map_matching)
     specs = plan_runs(proto)
     todo = pending(specs, out)
     if scheduler is not None:  # fail early (exit 2) before anything is started

@@ -30,6 +30,9 @@ def replay_cmd(
     lateral_correction: Annotated[str, typer.Option(help="Drift correction across the tunnel: off, or model "
                                                     "(each depth frame fitted to the tunnel model, --tunnel or "
                                                     "the log's; only as good as the model).")] = "off",
+    map_matching: Annotated[str, typer.Option(help="Drift correction in x / y by matching each depth cloud "
+                                              "against the map built so far: auto (what the simulator ran, as "
+                                              "recorded in the log; else off), on or off.")] = "auto",
     allow_partial: Annotated[bool, typer.Option("--allow-partial", help="A damaged log is not an error "
                                                 "(outputs cover what was readable).")] = False,
     no_shadow: Annotated[bool, typer.Option("--no-shadow", help="Skip the planner / MPC shadow re-runs.")]
@@ -57,6 +60,7 @@ def replay_cmd(
                          poses_file=str(poses) if poses is not None else None,
                          z_correction=z_correction,  # type: ignore[arg-type]
                          lateral_correction=lateral_correction,  # type: ignore[arg-type]
+                         map_matching=map_matching,  # type: ignore[arg-type]
                          allow_partial=allow_partial, shadow=not no_shadow)
     with progress() as bar:
         task = bar.add_task(f"replay {flight.name}", total=1.0)

@@ -65,6 +65,9 @@ def simulate(
     = True,
     z_correction: Annotated[str, typer.Option(help="Online z correction: off, or range (downward rangefinder over "
                                               "flat floor; map -> odom on /tf).")] = "range",
+    map_matching: Annotated[str, typer.Option(help="Online x / y drift correction: on (each depth cloud matched "
+                                              "against the onboard map before it is integrated; map -> odom on "
+                                              "/tf) or off. Needs a planner with an onboard map.")] = "off",
     planner_config: Annotated[str, typer.Option(help="Tree planner parameters: a planner preset name (ours) or a "
                                                 "TOML file with an [inspection] table (see presets/planner/ours.toml)."
                                                 )] = "ours",
@@ -94,6 +97,8 @@ def simulate(
         raise BadInput(f"--image-rate must be in (0, 30] Hz, got {image_rate}")
     if d_sensed <= 0:
         raise BadInput(f"--d-sensed must be positive, got {d_sensed}")
+    if map_matching not in ("on", "off"):
+        raise BadInput(f"--map-matching must be on or off, got '{map_matching}'")
     if z_correction not in ("off", "range"):
         raise BadInput(f"--z-correction for simulate must be off or range, got '{z_correction}' (AprilTag "
                        "correction runs offline: replay --z-correction apriltag on a log with /apriltags)")
@@ -117,7 +122,8 @@ def simulate(
                     limits=Limits(v_max_m_s=max_speed, max_height_m=max_height, collision_radius_m=safety_distance,
                                   safety_distance_m=safety_distance),
                     drift=dataclasses.replace(OdometryDrift(), enabled=drift), initial_turn=initial_turn,
-                    goal_distance_m=goal_distance, z_correction=z_correction, planner_preset=planner_config)
+                    goal_distance_m=goal_distance, z_correction=z_correction, planner_preset=planner_config,
+                    map_matching=map_matching)
     from tunnelreport.sim.run import simulate_to_log
 
     with progress() as bar:

@@ -47,6 +47,7 @@ class Protocol:
     oracle_runs: int = 1
     series_step_s: float = field(default=5.0)
     drift: bool = True  # the simulator's T265-like odometry drift; False: perfect odometry
+    map_matching: bool = False  # onboard scan-to-map x / y correction (localization/mapmatch.py); not the oracle's
 
 
 def validate(methods: Iterable[str], d_sensed: Iterable[float]) -> None:
@@ -71,7 +72,8 @@ def plan_runs(p: Protocol) -> list[RunSpec]:
         raise BadInput(f"--runs must be >= 1, got {p.runs}")
     if not p.duration_s > 0:
         raise BadInput(f"--duration must be > 0 s, got {p.duration_s}")
-    specs = [RunSpec(m, float(d), p.first_seed + k, float(p.duration_s), p.tunnel, p.series_step_s, p.drift)
+    specs = [RunSpec(m, float(d), p.first_seed + k, float(p.duration_s), p.tunnel, p.series_step_s, p.drift,
+                     p.map_matching and m != "oracle")
              for d in p.d_sensed for m in p.methods for k in range(p.runs)]
     if "oracle" not in p.methods:
         specs += [RunSpec("oracle", float(d), p.first_seed + k, float(p.duration_s), p.tunnel, p.series_step_s,
@@ -226,6 +228,7 @@ def collect(out_dir: Path, specs: list[RunSpec] | None = None) -> list[dict[str,
             except json.JSONDecodeError as e:
                 raise BadInput(f"{f}: corrupt result file ({e}); delete it to re-run that run") from None
             rec.setdefault("drift", True)  # records from before --no-drift flew on drifting odometry
+            rec.setdefault("map_matching", False)  # and those from before --map-matching without it
             recs.append(rec)
     recs.sort(key=lambda r: (r["d_sensed"], r["method"], r["seed"], r["duration_s"]))
     add_oracle_ratio(recs)
@@ -247,7 +250,8 @@ def add_oracle_ratio(recs: list[dict[str, Any]]) -> None:
             r[out] = round(r[key] / m, 4) if m > 0 and r.get(key) is not None else None
 
 
-SCALAR_COLUMNS = ("method", "d_sensed", "seed", "duration_s", "tunnel", "drift", "flown_s", "voxels_sensed",
+SCALAR_COLUMNS = ("method", "d_sensed", "seed", "duration_s", "tunnel", "drift", "map_matching", "flown_s",
+                  "voxels_sensed",
                   "voxels_sensed_true", "oracle_ratio_true", "exploration_pct", "exploration_observed_pct",
                   "path_length_m", "oracle_ratio", "collisions",
                   "wall_sensed_pct_2_5", "wall_sensed_pct_3_0", "planner_iteration_ms_median",

@@ -36,12 +36,14 @@ class RunSpec:
     tunnel: str = "rome-sim"
     series_step_s: float = 5.0
     drift: bool = True  # False: perfect odometry (``evaluate --no-drift``)
+    map_matching: bool = False  # True: onboard scan-to-map drift correction (``evaluate --map-matching``)
 
     @property
     def key(self) -> str:
         """File-safe identity of the run (its result file is ``runs/<key>.json``)."""
         k = f"{self.method}__d{self.d_sensed:g}__s{self.seed}__t{self.duration_s:g}__{self.tunnel}"
-        return k if self.drift else k + "__nodrift"
+        k = k if self.drift else k + "__nodrift"
+        return k + "__mm" if self.map_matching else k
 
 
 class NullSink:
@@ -93,7 +95,7 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
     _load_planners()
     wall0 = time.perf_counter()
     cfg = SimConfig(tunnel=spec.tunnel, planner=spec.method, d_sensed_m=spec.d_sensed, duration_s=spec.duration_s,
-                    seed=spec.seed, images=False)
+                    seed=spec.seed, images=False, map_matching="on" if spec.map_matching else "off")
     if not spec.drift:
         import dataclasses
 
@@ -113,6 +115,7 @@ def run_one(spec: RunSpec, log_path: str | None = None) -> dict[str, Any]:
     rec: dict[str, Any] = {
         "key": spec.key, "method": spec.method, "d_sensed": float(spec.d_sensed), "seed": int(spec.seed),
         "duration_s": float(spec.duration_s), "tunnel": spec.tunnel, "drift": bool(spec.drift),
+        "map_matching": bool(spec.map_matching),
         "flown_s": round(result.duration_s, 3),
         "voxels_sensed": int(metrics.get("voxels_sensed", 0)),
         "voxels_sensed_true": int(metrics.get("voxels_sensed_true", 0)),

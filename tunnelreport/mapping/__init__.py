@@ -26,6 +26,7 @@ from tunnelreport.mapping.voxel_map import (
     raycast,
     segments_free,
     states_at,
+    surface_planes,
     to_arrays,
     voxel_centres,
     voxel_fields,
@@ -37,6 +38,6 @@ __all__ = [
     "VoxelFields", "VoxelMap", "VoxelState", "WallEstimate", "WallParams", "detect_walls", "fov_ray_grid",
     "from_arrays", "integrate_cloud", "integrate_depth", "integrate_sensor_cloud", "is_free_segment",
     "maps_equal", "mark_inspected", "near_steps", "nearest_occupied", "raycast", "segments_free", "states_at",
-    "to_arrays",
+    "surface_planes", "to_arrays",
     "voxel_centres", "voxel_fields", "voxel_index",
 ]

@@ -1408,6 +1408,107 @@ def nearest_occupied(hkeys, hvals, blk, flags, px, py, pz, radius, vs, inv_vs):
 
 
 @njit(cache=True)
+def surface_planes(hkeys, hvals, blk, flags, hits, pts, half, min_hits, max_flat, vs, inv_vs, c_out, n_out):
+    """Local plane of the map at each point (P, 3): the occupied voxels with ``hits >= min_hits`` in the
+    (2 half + 1)^3 voxels around the point's voxel; their centroid into ``c_out`` and the unit eigenvector of
+    the smallest eigenvalue of their scatter (the plane normal, sign towards the point) into ``n_out``.
+    Returns found (P,) bool: at least 6 voxels and a flat scatter (middle eigenvalue >= 0.05 voxel^2, smallest /
+    middle <= ``max_flat``)."""
+    P = pts.shape[0]
+    found = np.zeros(P, np.bool_)
+    S = np.empty((3, 3), np.float64)
+    for u in range(P):
+        px = pts[u, 0]
+        py = pts[u, 1]
+        pz = pts[u, 2]
+        ic = vidx(px, inv_vs)
+        jc = vidx(py, inv_vs)
+        kc = vidx(pz, inv_vs)
+        i0 = ic - half
+        i1 = ic + half
+        j0 = jc - half
+        j1 = jc + half
+        k0 = kc - half
+        k1 = kc + half
+        n = 0
+        # sums relative to the point's voxel centre (small numbers: no cancellation)
+        ox = (ic + 0.5) * vs
+        oy = (jc + 0.5) * vs
+        oz = (kc + 0.5) * vs
+        sx = 0.0
+        sy = 0.0
+        sz = 0.0
+        sxx = 0.0
+        sxy = 0.0
+        sxz = 0.0
+        syy = 0.0
+        syz = 0.0
+        szz = 0.0
+        for bx in range(i0 >> BLOCK_SHIFT, (i1 >> BLOCK_SHIFT) + 1):
+            for by in range(j0 >> BLOCK_SHIFT, (j1 >> BLOCK_SHIFT) + 1):
+                for bz in range(k0 >> BLOCK_SHIFT, (k1 >> BLOCK_SHIFT) + 1):
+                    slot = get_slot(hkeys, hvals, bx, by, bz)
+                    if slot < 0 or blk[slot, 3] == 0:
+                        continue
+                    for i in range(max(i0, bx << BLOCK_SHIFT), min(i1, (bx << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                        for j in range(max(j0, by << BLOCK_SHIFT), min(j1, (by << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                            for k in range(max(k0, bz << BLOCK_SHIFT),
+                                           min(k1, (bz << BLOCK_SHIFT) + LOCAL_MASK) + 1):
+                                v = slot * BLOCK_VOXELS + local_index(i, j, k)
+                                if (flags[v] & OCC) == 0 or hits[v] < min_hits:
+                                    continue
+                                x = (i - ic) * vs
+                                y = (j - jc) * vs
+                                z = (k - kc) * vs
+                                n += 1
+                                sx += x
+                                sy += y
+                                sz += z
+                                sxx += x * x
+                                sxy += x * y
+                                sxz += x * z
+                                syy += y * y
+                                syz += y * z
+                                szz += z * z
+        if n < 6:
+            continue
+        mx = sx / n
+        my = sy / n
+        mz = sz / n
+        S[0, 0] = sxx / n - mx * mx
+        S[0, 1] = sxy / n - mx * my
+        S[0, 2] = sxz / n - mx * mz
+        S[1, 1] = syy / n - my * my
+        S[1, 2] = syz / n - my * mz
+        S[2, 2] = szz / n - mz * mz
+        S[1, 0] = S[0, 1]
+        S[2, 0] = S[0, 2]
+        S[2, 1] = S[1, 2]
+        w, V = np.linalg.eigh(S)
+        # a plane needs spread in two directions (a line of voxels has none in the second)
+        if not (w[1] >= 0.05 * vs * vs and w[0] <= max_flat * w[1]):
+            continue
+        cx = ox + mx
+        cy = oy + my
+        cz = oz + mz
+        nx = V[0, 0]
+        ny = V[1, 0]
+        nz = V[2, 0]
+        if nx * (px - cx) + ny * (py - cy) + nz * (pz - cz) < 0.0:
+            nx = -nx
+            ny = -ny
+            nz = -nz
+        c_out[u, 0] = cx
+        c_out[u, 1] = cy
+        c_out[u, 2] = cz
+        n_out[u, 0] = nx
+        n_out[u, 1] = ny
+        n_out[u, 2] = nz
+        found[u] = True
+    return found
+
+
+@njit(cache=True)
 def gather_surface(hkeys, hvals, blk, flags, lo, hi):
     """Occupied voxels with lo <= ijk <= hi (inclusive, (3,) int64): ijk (K,3), free-side normals (K,3),
     surface class (K,) uint8."""

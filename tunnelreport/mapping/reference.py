@@ -305,3 +305,31 @@ def yaw_rays(origins_base: np.ndarray, dirs_base: np.ndarray, p: np.ndarray, yaw
     c, s = math.cos(yaw), math.sin(yaw)
     R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return origins_base @ R.T + p, dirs_base @ R.T
+
+
+def surface_planes_ref(ijk: np.ndarray, occupied: np.ndarray, hits: np.ndarray, pts: np.ndarray, half: int,
+                       min_hits: int, max_flat: float, vs: float):
+    """Twin of ``kernels.surface_planes`` over a voxel snapshot (``to_arrays``: ijk, occupied mask, hits)."""
+    sel = occupied & (hits >= min_hits)
+    cand = ijk[sel].astype(np.int64)
+    P = len(pts)
+    found = np.zeros(P, bool)
+    c_out = np.full((P, 3), np.nan)
+    n_out = np.full((P, 3), np.nan)
+    for u, p in enumerate(pts):
+        v = np.floor(p * (1.0 / vs)).astype(np.int64)  # the kernels' vidx convention
+        near = cand[np.all(np.abs(cand - v) <= half, axis=1)]
+        if len(near) < 6:
+            continue
+        x = (near - v) * vs
+        m = x.mean(axis=0)
+        S = (x - m).T @ (x - m) / len(x)
+        w, V = np.linalg.eigh(S)
+        if not (w[1] >= 0.05 * vs * vs and w[0] <= max_flat * w[1]):
+            continue
+        c = (v + 0.5) * vs + m
+        n = V[:, 0]
+        if n @ (p - c) < 0:
+            n = -n
+        found[u], c_out[u], n_out[u] = True, c, n
+    return found, c_out, n_out

@@ -457,6 +457,34 @@ def nearest_occupied(vmap: VoxelMap, point: np.ndarray, radius_m: float) -> tupl
     return None if not math.isfinite(d) else (float(d), np.array([x, y, z]))
 
 
+def surface_planes(vmap: VoxelMap, points_world: np.ndarray, half: int = 2, min_hits: int = 1,
+                   max_flat: float = 0.3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The map's local plane at each point: (found (P,) bool, centroid (P, 3), unit normal (P, 3) pointing to
+    the point's side); NaN rows where not found. The plane is fitted to the centres of the occupied voxels
+    with at least ``min_hits`` hits in the (2 half + 1)^3 voxels around the point's voxel, and is found if
+    there are >= 6 of them and their scatter is flat (smallest / middle eigenvalue <= ``max_flat``).
+    Scan matching's query (``localization/mapmatch.py``)."""
+    P = np.ascontiguousarray(_points(points_world, "surface_planes: points", allow_f32=False))
+    if not (isinstance(half, int | np.integer) and 1 <= half <= 8):
+        raise BadInput(f"surface_planes: half must be an integer in [1, 8], got {half!r}")
+    if not 1 <= int(min_hits) <= 255:
+        raise BadInput(f"surface_planes: min_hits must be in [1, 255], got {min_hits!r}")
+    mf = _positive(max_flat, "surface_planes: max_flat")
+    ok = np.isfinite(P).all(axis=1)  # non-finite rows are not found
+    Pk = P if ok.all() else np.ascontiguousarray(P[ok])
+    c = np.full((len(Pk), 3), np.nan)
+    n = np.full((len(Pk), 3), np.nan)
+    f = K.surface_planes(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.hits, Pk, int(half), int(min_hits), mf,
+                         vmap.voxel_size_m, vmap.inv_voxel, c, n)
+    if Pk is P:
+        return f, c, n
+    found = np.zeros(len(P), bool)
+    ca = np.full((len(P), 3), np.nan)
+    na = np.full((len(P), 3), np.nan)
+    found[ok], ca[ok], na[ok] = f, c, n
+    return found, ca, na
+
+
 def _rays(origins: np.ndarray, dirs: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
     D = _points(dirs, f"{what}: dirs", allow_f32=False)
     O = np.asarray(origins, dtype=np.float64)

@@ -70,6 +70,8 @@ class ReplayOptions:
     z_correction : ``off`` | ``range`` | ``apriltag`` [--z-correction].
     lateral_correction : ``off`` | ``model``: each depth frame against the tunnel model pins the estimate
         across the tunnel (localization/lateral.py) [--lateral-correction].
+    map_matching : ``auto`` (as the log's simulator ran, else off) | ``on`` | ``off``: each depth cloud
+        matched against the map built so far corrects x, y and yaw (localization/mapmatch.py) [--map-matching].
     allow_partial : on log damage keep going (warning) instead of raising after the outputs [--allow-partial].
     triggers : ``auto`` (the rig grid for simulated logs, else logged), ``logged``, ``rig``.
     voxel_size_m, coverage_rays_x, coverage_rays_y : mapping / coverage parameters.
@@ -87,6 +89,7 @@ class ReplayOptions:
     poses_file: str | None = None
     z_correction: Literal["auto", "off", "range", "apriltag"] = "auto"  # auto: as the log's simulator ran, else off
     lateral_correction: Literal["off", "model"] = "off"
+    map_matching: Literal["auto", "on", "off"] = "auto"
     allow_partial: bool = False
     triggers: Literal["auto", "logged", "rig"] = "auto"
     voxel_size_m: float | None = None
@@ -106,6 +109,8 @@ class ReplayOptions:
         if self.lateral_correction not in LATERAL_MODES:
             raise BadInput(f"--lateral-correction must be one of {', '.join(LATERAL_MODES)}, "
                            f"got {self.lateral_correction!r}")
+        if self.map_matching not in ("auto", "on", "off"):
+            raise BadInput(f"--map-matching must be auto, on or off, got {self.map_matching!r}")
         if self.triggers not in ("auto", "logged", "rig"):
             raise BadInput(f"triggers must be auto, logged or rig, got {self.triggers!r}")
         if self.d_sensed_m is not None and not (math.isfinite(self.d_sensed_m) and self.d_sensed_m > 0):
@@ -532,6 +537,8 @@ def replay(log_path: str | Path, options: ReplayOptions | None = None,
         if opt.z_correction == "auto":  # the onboard correction the simulator ran (recorded config), else off
             rec = ctx.cfg.get("z_correction", "off")
             opt = dataclasses.replace(opt, z_correction=rec if rec in Z_MODES else "off")
+        if opt.map_matching == "auto":
+            opt = dataclasses.replace(opt, map_matching="on" if ctx.cfg.get("map_matching") == "on" else "off")
         if not has_depth and ctx.tunnel is None:
             raise LogError(f"{log_path}: no {C.DEPTH_POINTS} and no tunnel model: give --tunnel for coverage "
                            f"on the model; present: {', '.join(sorted(topics)) or 'none'}")
@@ -598,6 +605,13 @@ class _Engine:
             from tunnelreport.localization.lateral import LateralCorrector
 
             self.lc = LateralCorrector(ctx.tunnel)
+        self.mm = None
+        self._mbuf_t: list[int] = []  # stamps of the clouds matched, and map_from_odom after each
+        self._mbuf_T: list[np.ndarray] = []
+        if opt.map_matching == "on" and self.vmap is not None:
+            from tunnelreport.localization.mapmatch import MapMatcher
+
+            self.mm = MapMatcher()
         # event queue: (stamp, order, seq, kind, payload)
         self.events: list = []
         self.seq = 0
@@ -648,11 +662,20 @@ class _Engine:
         T = _T(p, R)
         if self.zc is not None:
             T[2, 3] += self._offset_at(t)
+        if self.mm is not None:
+            Tm = self.match_T(t)
+            if Tm is not None:
+                T = Tm @ T
         if self.lc is not None:
             ox, oy = self._lateral_at(t)
             T[0, 3] += ox
             T[1, 3] += oy
         return T
+
+    def match_T(self, t: int) -> np.ndarray | None:
+        """The map matcher's map_from_odom in force at t (after the clouds stamped <= t), None before any."""
+        i = bisect.bisect_right(self._mbuf_t, t) - 1
+        return self._mbuf_T[i] if i >= 0 else None
 
     def _offset_at(self, t: int) -> float:
         e = _in_force(self._zbuf, t)
@@ -782,6 +805,12 @@ class _Engine:
             else:
                 pc, qc = p, msg.quat_xyzw
             pc = np.array(pc, float, copy=True)
+            if self.mm is not None and self._mbuf_T:
+                Tm = self._mbuf_T[-1]
+                pc = Tm[:3, :3] @ pc + Tm[:3, 3]
+                from tunnelreport.geometry.se3 import matrix_to_quat_xyzw
+
+                qc = matrix_to_quat_xyzw(Tm[:3, :3] @ _quat_to_R(np.asarray(qc, float)))
             pc[2] += off
             self.poses_kept.append((t, p, msg.quat_xyzw, pc, qc))
 
@@ -813,6 +842,12 @@ class _Engine:
             self.missing_pose["cloud"] += 1
             return
         T_est = T @ self.T_base_from_depth
+        if self.mm is not None:  # as the simulator: match with the correction so far, then map with the new one
+            self.mm.update(self.vmap, pts, T_est)
+            self._mbuf_t.append(t)
+            self._mbuf_T.append(self.mm.T.copy())
+            T = self.pose(t)
+            T_est = T @ self.T_base_from_depth
         pts_odom = pts.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
         if self.lc is not None:  # measured against the model without the current offset, then applied
             ox, oy = self._lateral_at(t)
@@ -936,6 +971,7 @@ class _Engine:
             "images": dict(sorted(self.per_camera_images.items())),
             "z_correction": z,
             "lateral_correction": self._lateral_summary(poses),
+            "map_matching": self._mapmatch_summary(poses),
             "shadow": _shadow_summary(shadow),
             "input": {
                 "kind": self.log.kind,
@@ -970,6 +1006,19 @@ class _Engine:
         return ReplayResult(self.vmap, cov_cols, poses, sorted(self.captures, key=lambda c: (c.stamp_ns, c.camera)),
                             shadow, summary, names, ctx.tunnel, ctx.rig, ctx.cfg,
                             summary["warnings"], self.damage, self.sensed_series)
+
+    def _mapmatch_summary(self, poses: PoseTable) -> dict[str, Any] | None:
+        if self.mm is None:
+            return None
+        out: dict[str, Any] = {"mode": "on", **{k: (round(v, 4) if isinstance(v, float) else v)
+                                                for k, v in self.mm.stats().items()}}
+        tp = poses.true_position
+        ok = np.isfinite(tp[:, 0]) if tp is not None else np.zeros(0, bool)
+        if ok.any():  # horizontal error against /ground_truth/odometry (simulation)
+            out["xy_error_before_m"] = _err_stats(np.linalg.norm(poses.raw_position[ok, :2] - tp[ok, :2], axis=1))
+            out["xy_error_after_m"] = _err_stats(
+                np.linalg.norm(poses.corrected_position[ok, :2] - tp[ok, :2], axis=1))
+        return out
 
     def _lateral_summary(self, poses: PoseTable) -> dict[str, Any] | None:
         if self.lc is None:
@@ -1329,11 +1378,24 @@ class _Shadow:
         self._mpc_step(msg)
 
     def _onboard_p(self, msg: M.Odometry) -> np.ndarray:
-        """The position the onboard MPC used: the logged odometry plus the z correction at its stamp."""
+        """The position the onboard MPC used: the logged odometry, the map matcher's correction and the z
+        correction at its stamp."""
         eng = self.eng
+        p = np.asarray(msg.position, float)
+        Tm = self._match_T(msg.stamp_ns)
+        if Tm is not None:
+            p = Tm[:3, :3] @ p + Tm[:3, 3]
         if eng.zc is None:
-            return np.asarray(msg.position, float)
-        return np.asarray(msg.position, float) + (0.0, 0.0, eng._offset_at(msg.stamp_ns))
+            return p
+        return p + (0.0, 0.0, eng._offset_at(msg.stamp_ns))
+
+    def _onboard_R(self, msg: M.Odometry) -> np.ndarray:
+        R = _quat_to_R(msg.quat_xyzw)
+        Tm = self._match_T(msg.stamp_ns)
+        return R if Tm is None else Tm[:3, :3] @ R
+
+    def _match_T(self, t: int) -> np.ndarray | None:
+        return None if self.eng.mm is None else self.eng.match_T(t)
 
     def _reset_mpc(self, msg: M.Odometry) -> None:
         if self.mpc_error is not None:
@@ -1354,7 +1416,7 @@ class _Shadow:
                 self._vehicle = vehicle
             from tunnelreport.geometry.se3 import matrix_to_rpy
 
-            R = _quat_to_R(msg.quat_xyzw)
+            R = self._onboard_R(msg)
             rpy = matrix_to_rpy(R)
             st = self._vehicle.hover_state(self._onboard_p(msg), float(rpy[2]))
             st[3:6] = R @ msg.linear_velocity
@@ -1377,7 +1439,7 @@ class _Shadow:
             return
         from tunnelreport.geometry.se3 import matrix_to_rpy
 
-        R = _quat_to_R(msg.quat_xyzw)
+        R = self._onboard_R(msg)
         rpy = matrix_to_rpy(R)
         v_w = R @ msg.linear_velocity
         r = self.ref

@@ -76,6 +76,7 @@ class FlightResult:
     trigger_T_true: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
     trigger_T_est: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))  # z-corrected if enabled
     trigger_z_offset: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    trigger_p_raw: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))  # the odometry's own position
 
 
 def _quat_batch(roll, pitch, yaw) -> np.ndarray:
@@ -145,6 +146,12 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
 
         zc = ZCorrector.for_rig(rig, ZCorrectionParams(mode=cfg.z_correction), tunnel)
     z_off = 0.0
+    vmap = getattr(world, "onboard_map", None)
+    mm = None
+    if cfg.map_matching == "on" and vmap is not None:  # online x, y, yaw correction against the onboard map
+        from tunnelreport.localization.mapmatch import MapMatcher
+
+        mm = MapMatcher()
     rangefinder = Rangefinder(rig.rangefinder)
     odo = DriftingOdometry(cfg.drift, rng_odom)
 
@@ -169,9 +176,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     # images on every img_every-th trigger (--image-rate divides the rig's 15 Hz)
     img_every = max(1, round(rig.trigger_rate_hz / cfg.image_rate_hz)) if cfg.images and cfg.image_rate_hz > 0 else 0
     n_trig = 0
-    vmap = getattr(world, "onboard_map", None)
     sensed_series: list[tuple[int, int]] = []
-    trig_log: list[tuple[int, np.ndarray, np.ndarray, float]] = []  # (stamp, T true, T estimated, z offset)
+    trig_log: list[tuple] = []  # (stamp, T true, T estimated, z offset, raw odometry position)
     from tunnelreport.mapping.voxel_map import integrate_cloud
     win_ticks = max(1, int(round(cfg.window_s / dt)))
 
@@ -208,10 +214,19 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             T_true = _T_from(state[:3], _R_batch(state[6], state[7], state[8]))
             pts_opt = depth_cam.capture(tunnel, T_true, rng_depth)
             other.append(M.PointCloud(t_ns, pts_opt, frame_id="depth_optical_frame"))
-            T_est = _T_from(est_p + (0.0, 0.0, z_off), _R_batch(*est_att)) @ depth_cam.T_base_from_optical
-            if zc is not None:
-                other.append(M.TFMessage((M.Transform(t_ns, "map", "odom", np.array([0.0, 0.0, z_off]),
-                                                      np.array([0.0, 0.0, 0.0, 1.0])),), static=False))
+            if mm is None:
+                T_est = _T_from(est_p + (0.0, 0.0, z_off), _R_batch(*est_att)) @ depth_cam.T_base_from_optical
+            else:
+                # the attitude exactly as /odometry carries it (quaternion), so that replay matches bit for bit
+                T_odom = _T_from(est_p + (0.0, 0.0, z_off), quat_xyzw_to_matrix(rpy_to_quat_xyzw(*est_att)))
+                mm.update(vmap, pts_opt, (mm.T @ T_odom) @ depth_cam.T_base_from_optical)
+                T_est = (mm.T @ T_odom) @ depth_cam.T_base_from_optical
+            if zc is not None or mm is not None:
+                Tc = mm.T if mm is not None else np.eye(4)
+                q_c = np.array([0.0, 0.0, math.sin(0.5 * mm.yaw), math.cos(0.5 * mm.yaw)]) if mm is not None \
+                    else np.array([0.0, 0.0, 0.0, 1.0])
+                other.append(M.TFMessage((M.Transform(t_ns, "map", "odom", Tc[:3, 3] + (0.0, 0.0, z_off), q_c),),
+                                         static=False))
             pts_odom = pts_opt.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
             # the planner sees returns only; far-clip points (no return) just clear the map
             pending_pts.append(pts_odom[pts_opt[:, 2] <= rig.depth.max_range_m])
@@ -221,6 +236,12 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                 integrate_cloud(vmap, pts_odom, T_est[:3, 3], rig.depth.max_range_m)
                 stats["map_s"].append(time.perf_counter() - tic)
         est_v = _yaw_rotate(state[3:6], dyaw) * odo.scale
+        # the onboard estimate: odometry, z offset, and the map matcher's x, y, yaw correction
+        nav_p = est_p + (0.0, 0.0, z_off)
+        nav_yaw, nav_v, nav_att = est_yaw, est_v, est_att
+        if mm is not None:
+            nav_p = mm.T[:3, :3] @ est_p + mm.T[:3, 3] + (0.0, 0.0, z_off)
+            nav_yaw, nav_v = est_yaw + mm.yaw, mm.T[:3, :3] @ est_v
         if k % plan_every == 0 or setpoint is None:
             tic = time.perf_counter()
             from tunnelreport.planner.base import PlannerInput
@@ -228,7 +249,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             pts = np.vstack(pending_pts) if pending_pts else None
             pending_pts = []
             truth = getattr(world.planner, "uses_ground_truth", False)
-            setpoint = world.planner.plan(PlannerInput(t_ns, est_p + (0.0, 0.0, z_off), est_yaw, est_v, pts,
+            setpoint = world.planner.plan(PlannerInput(t_ns, nav_p, nav_yaw, nav_v, pts,
                                                        onboard_map=vmap,
                                                        true_position=state[:3].copy() if truth else None,
                                                        true_yaw=float(state[8]) if truth else None))
@@ -246,7 +267,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         if override is not None:
             cmd = np.asarray(override, float)
         else:
-            cmd = world.controller.step(est_p + (0.0, 0.0, z_off), est_v, float(est_att[0]), float(est_att[1]), est_yaw,
+            cmd = world.controller.step(nav_p, nav_v, float(nav_att[0]), float(nav_att[1]), nav_yaw,
                                         setpoint.position, setpoint.velocity, float(setpoint.yaw))
         stats["mpc_step_s"].append(time.perf_counter() - tic)
         buf["cs"].append(t_ns)
@@ -288,7 +309,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         seg = np.linalg.norm(np.diff(np.vstack([true_log[k], sub_states[:, :3]]), axis=0), axis=1).sum()
         path_len += float(seg)
         true_log[k + 1] = state[:3]
-        est_log[k + 1] = est_p
+        est_log[k + 1] = est_p if mm is None else mm.T[:3, :3] @ est_p + mm.T[:3, 3]
         # ---- inspection triggers, stamped on the odometry grid (the rig's hardware trigger is
         # sampled by the 200 Hz clock; jitter <= half an odometry period), so each capture uses the
         # exact state at its stamp: marking what the cameras sense (estimated pose), and images ----
@@ -303,7 +324,9 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             T_true_j = _T_from(st_j[:3], R_j)
             z_j = next(z for t_z, z in reversed(z_hist) if t_z <= ts_i) if ts_i >= z_hist[0][0] else z_hist[0][1]
             T_est_j = _T_from(ep_j + (0.0, 0.0, z_j), _R_batch(*ea_j))
-            trig_log.append((ts_i, T_true_j, T_est_j, z_j))
+            if mm is not None:
+                T_est_j = mm.T @ _T_from(ep_j + (0.0, 0.0, z_j), quat_xyzw_to_matrix(rpy_to_quat_xyzw(*ea_j)))
+            trig_log.append((ts_i, T_true_j, T_est_j, z_j, ep_j.copy()))
             if vmap is not None and world.inspection_gain is not None:
                 tic = time.perf_counter()
                 sensed_series.append((ts_i, world.inspection_gain.mark(vmap, T_est_j)))
@@ -347,13 +370,16 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     st = _summarise_stats(stats)
     if hasattr(world.planner, "stats"):
         st.update(world.planner.stats())
+    if mm is not None:
+        st["map_matching"] = mm.stats()
     t_end = int(round(duration * 1e9))
     trig_log = [x for x in trig_log if x[0] <= t_end]
     return FlightResult(duration, wall, path_len, int(crashed), events, counts, true_log, est_log, st, sensed_series,
                         np.array([x[0] for x in trig_log], dtype=np.int64),
                         np.array([x[1] for x in trig_log]).reshape(-1, 4, 4),
                         np.array([x[2] for x in trig_log]).reshape(-1, 4, 4),
-                        np.array([x[3] for x in trig_log], dtype=float))
+                        np.array([x[3] for x in trig_log], dtype=float),
+                        np.array([x[4] for x in trig_log], dtype=float).reshape(-1, 3))
 
 
 def _yaw_rotate(v: np.ndarray, a: float) -> np.ndarray:
