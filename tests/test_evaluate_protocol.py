@@ -133,3 +133,19 @@ def test_no_drift_runs_are_kept_apart_and_fly_on_perfect_odometry(tmp_path: Path
     s = write_outputs(tmp_path, [b], {"drift": False}, plots=False)
     assert s["runs"][0]["drift"] is False
     assert (tmp_path / "table5.txt").read_text().startswith("odometry: perfect")
+
+
+def test_map_matching_runs_are_kept_apart_and_the_oracle_flies_without(tmp_path: Path):
+    import dataclasses
+
+    base = dataclasses.replace(TINY, methods=("ours",), runs=1, duration_s=12.0, d_sensed=(1.5,), oracle_runs=1)
+    plain, matched = plan_runs(base), plan_runs(dataclasses.replace(base, map_matching=True))
+    ours_p = next(s for s in plain if s.method == "ours")
+    ours_m = next(s for s in matched if s.method == "ours")
+    oracle_m = next(s for s in matched if s.method == "oracle")
+    assert ours_p.key + "__mm" == ours_m.key and ours_m.map_matching
+    assert not oracle_m.map_matching and "__mm" not in oracle_m.key  # the ceiling is the same oracle
+    assert execute([ours_p, ours_m], tmp_path, processes=2) == []
+    a, b = collect(tmp_path, [ours_p])[0], collect(tmp_path, [ours_m])[0]
+    assert a["map_matching"] is False and b["map_matching"] is True
+    assert a["voxels_sensed"] != b["voxels_sensed"] or a["path_length_m"] != b["path_length_m"]
