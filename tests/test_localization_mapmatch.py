@@ -132,7 +132,7 @@ def test_params_are_checked():
 
 def test_online_matching_keeps_the_estimate_across_the_tunnel():
     """Closed loop, drifting odometry (ours at 1.5 m, seed 8, 150 s): the estimate the onboard stack uses stays
-    on the walls, the odometry's own position drifts across the tunnel; along the tunnel nothing changes."""
+    on the walls, the odometry's own position drifts across the tunnel."""
     from tunnelreport.evaluate.runner import NullSink, _load_planners
     from tunnelreport.sim.closed_loop import run_flight
     from tunnelreport.sim.world import SimConfig, build_world
@@ -152,5 +152,30 @@ def test_online_matching_keeps_the_estimate_across_the_tunnel():
     assert rms(lat_c) < 0.4 * rms(lat_r)
     ax_c = np.einsum("ij,ij->i", res.trigger_T_est[:, :3, 3] - tt, tv)
     ax_r = np.einsum("ij,ij->i", res.trigger_p_raw - tt, tv)
-    assert rms(ax_c - ax_r) < 0.05  # the axis is left to the odometry
+    # along the tunnel the walls say nothing: the error there stays the odometry's, up to what the yaw
+    # correction re-projects (a few tenths of a degree of yaw over the metres flown)
+    assert rms(ax_c) < rms(ax_r) + 0.25
     assert res.stats["map_matching"]["updates"] > 1000
+
+
+def test_matcher_recovers_a_yaw_error_from_both_walls():
+    """Seen along the corridor (both walls, metres of lever), a 1.5 deg yaw error of the estimate is taken out
+    a fifth at a time (yaw_gain 0.2); with yaw off it stays."""
+    from tunnelreport.localization.mapmatch import _rz
+
+    vmap, pts = _corridor_map()
+    o_true = np.array([4.0, 0.0, 1.2])
+    sel = (np.linalg.norm(pts - o_true, axis=1) <= 5.5) & (pts[:, 0] > o_true[0] + 0.3)
+    cloud_sensor = pts[sel] - o_true  # the sensor frame is level and along +x
+    T_est = np.eye(4)
+    T_est[:3, :3] = _rz(math.radians(1.5))
+    T_est[:3, 3] = o_true
+    for yaw_on, expect in ((True, 0.0), (False, 1.5)):
+        mm = MapMatcher(MapMatchParams(estimate_yaw=yaw_on))
+        steps = [mm.update(vmap, cloud_sensor, mm.correct(T_est)).step[2] for _ in range(40)]
+        Tc = mm.correct(T_est)
+        yaw = math.degrees(math.atan2(Tc[1, 0], Tc[0, 0]))
+        assert yaw == pytest.approx(expect, abs=0.15), (yaw_on, yaw)
+        if yaw_on:
+            assert abs(math.degrees(steps[0])) <= 0.3 + 1e-12 and steps[0] < 0  # one clipped, low-passed step
+            assert abs(Tc[1, 3] - o_true[1]) < 0.05  # and the position stays on the walls

@@ -52,7 +52,7 @@ def evaluate(
     = True,
     map_matching: Annotated[bool, typer.Option("--map-matching/--no-map-matching", help="Fly every method but the "
                                                "oracle with the onboard scan-to-map drift correction (each depth "
-                                               "cloud matched against the map corrects x and y; "
+                                               "cloud matched against the map corrects x, y and yaw; "
                                                "localization/mapmatch.py). Runs are kept apart by their key (__mm).")]
     = False,
     plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Draw figure7.png.")] = True,

@@ -30,7 +30,7 @@ def replay_cmd(
     lateral_correction: Annotated[str, typer.Option(help="Drift correction across the tunnel: off, or model "
                                                     "(each depth frame fitted to the tunnel model, --tunnel or "
                                                     "the log's; only as good as the model).")] = "off",
-    map_matching: Annotated[str, typer.Option(help="Drift correction in x / y by matching each depth cloud "
+    map_matching: Annotated[str, typer.Option(help="Drift correction in x, y and yaw by matching each depth cloud "
                                               "against the map built so far: auto (what the simulator ran, as "
                                               "recorded in the log; else off), on or off.")] = "auto",
     allow_partial: Annotated[bool, typer.Option("--allow-partial", help="A damaged log is not an error "

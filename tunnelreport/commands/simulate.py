@@ -65,7 +65,7 @@ def simulate(
     = True,
     z_correction: Annotated[str, typer.Option(help="Online z correction: off, or range (downward rangefinder over "
                                               "flat floor; map -> odom on /tf).")] = "range",
-    map_matching: Annotated[str, typer.Option(help="Online x / y drift correction: on (each depth cloud matched "
+    map_matching: Annotated[str, typer.Option(help="Online x, y and yaw drift correction: on (each depth cloud matched "
                                               "against the onboard map before it is integrated; map -> odom on "
                                               "/tf) or off. Needs a planner with an onboard map.")] = "off",
     planner_config: Annotated[str, typer.Option(help="Tree planner parameters: a planner preset name (ours) or a "

@@ -7,16 +7,21 @@ keeps the estimate on the map instead. Before a depth cloud is integrated, up to
 points (moved into the map with the current estimate) are paired with the map's local plane there: the
 centroid and normal of the occupied voxels with at least ``min_hits`` hits in the 5 x 5 x 5 voxels around
 the point (``mapping.surface_planes``). One robust (Huber) Gauss-Newton step of point-to-plane alignment in
-x and y gives the correction, which is composed into the map <- odom transform (REP 105's ``map -> odom``)
-and applied to the cloud and to every pose after it, until the next cloud.
+x, y and yaw (about the sensor) gives the correction, which is composed into the map <- odom transform
+(REP 105's ``map -> odom``) and applied to the cloud and to every pose after it, until the next cloud.
 
-- Only directions the clouds constrain are corrected: the step is solved in the eigenbasis of the normal
-  matrix and components whose eigenvalue is below ``degenerate_ratio`` of the largest are dropped. In a
-  straight tunnel the walls say nothing about the position along the axis, so that component stays with
+- Only directions the clouds constrain are corrected: translation is solved along the eigen-directions
+  of the normal matrix's x / y block whose eigenvalue is at least ``degenerate_ratio`` of the largest. In
+  a straight tunnel the walls say nothing about the position along the axis, so that component stays with
   the odometry instead of following the map's quantisation.
-- z is left to ``zcorrect.py`` (the rangefinder); roll and pitch come from the IMU. Yaw can be estimated
-  too (``estimate_yaw``) but is off: flying 1.5 m from one wall, the points give yaw little lever, and in
-  a 200 s flight (ours, seed 8) the estimated yaw wandered by +-1 deg and then ran away to -38 deg.
+- z is left to ``zcorrect.py`` (the rangefinder); roll and pitch come from the IMU.
+- Yaw matters most: a yaw error turns every metre flown along the tunnel into sideways drift (5 deg: 9 cm
+  per metre), and a wall patch in front of the camera hardly constrains it. So a yaw step is taken only
+  when the cloud carries yaw information of its own (the Schur complement of yaw in the normal matrix, per
+  pair, in ``lever_m`` units, >= ``yaw_min_info``), and only ``yaw_gain`` of it (a low-pass over clouds).
+  Taken in full at every cloud, the estimated yaw wandered by +-2 deg in seed 8's first 300 s; not
+  estimated at all, seed 0 (raw yaw error 5 deg) drifted 1.1 m sideways while flying 15 m along the arch
+  with no wall in view and hit it at 607 s.
 - ``min_hits`` keeps the matcher from following a layer it is itself building: a voxel needs hits from
   three clouds before it is a target.
 - New surface has no plane within ``radius_m`` and gives no pair; a step is taken only with ``min_pairs``
@@ -54,7 +59,9 @@ class MapMatchParams:
     lever_m : length that converts yaw (rad) to metres in the degeneracy test and the damping.
     damping : Levenberg damping, as a fraction of the largest eigenvalue.
     max_step_m, max_step_deg : clip of one step.
-    estimate_yaw : also correct yaw (off, see the module doc).
+    estimate_yaw : also correct yaw (see the module doc).
+    yaw_gain, yaw_min_info : fraction of the yaw step taken, and the yaw information (Schur complement per
+        wall pair, lever units) below which yaw is left alone.
     plane_half, min_hits, max_flat : the local plane (``mapping.surface_planes``): (2 half + 1)^3 voxels, hits
         per voxel, flatness (smallest / middle eigenvalue of the voxel scatter).
     """
@@ -70,7 +77,9 @@ class MapMatchParams:
     damping: float = 0.01
     max_step_m: float = 0.05
     max_step_deg: float = 0.3
-    estimate_yaw: bool = False
+    estimate_yaw: bool = True
+    yaw_gain: float = 0.2
+    yaw_min_info: float = 0.1
     plane_half: int = 2
     min_hits: int = 3
     max_flat: float = 0.3
@@ -165,14 +174,27 @@ class MapMatcher:
         w = np.minimum(1.0, p.huber_m / np.maximum(np.abs(r), 1e-12))
         H = (J * w[:, None]).T @ J
         g = (J * w[:, None]).T @ r
-        ev, V = np.linalg.eigh(H)
-        lam_max = float(ev[-1])
-        if not lam_max > 0.0:
+        # translation: only the directions the walls constrain (eigen-directions of the x / y block above
+        # degenerate_ratio of the largest); along a straight tunnel's axis there is none
+        evt, Vt = np.linalg.eigh(H[:2, :2])
+        lam = float(evt[-1])
+        if not lam > 0.0:
             return MatchStep((0.0, 0.0, 0.0), k, "degenerate")
-        keep = (ev >= p.degenerate_ratio * lam_max) & (ev > 0.0)
-        c = -(V.T @ g) / (ev + p.damping * lam_max)
-        d = V @ np.where(keep, c, 0.0)
-        dx, dy, dyaw = float(d[0]), float(d[1]), float(d[2]) / p.lever_m
+        cols = [np.array([Vt[0, i], Vt[1, i], 0.0]) for i in range(2) if evt[i] >= p.degenerate_ratio * lam]
+        use_yaw = False
+        if p.estimate_yaw:
+            # yaw only with enough information of its own (Schur complement, per wall pair, lever units): a
+            # cloud of a wall patch in front of the camera hardly sees yaw
+            Htt = H[:2, :2] + p.damping * lam * np.eye(2)
+            info = float(H[2, 2] - H[2, :2] @ np.linalg.solve(Htt, H[:2, 2])) / k
+            use_yaw = info >= p.yaw_min_info
+            if use_yaw:
+                cols.append(np.array([0.0, 0.0, 1.0]))
+        B = np.column_stack(cols)
+        c = -np.linalg.solve(B.T @ H @ B + p.damping * lam * np.eye(B.shape[1]), B.T @ g)
+        d = B @ c
+        dx, dy = float(d[0]), float(d[1])
+        dyaw = float(d[2]) / p.lever_m * p.yaw_gain if use_yaw else 0.0  # low-passed over clouds
         t = math.hypot(dx, dy)
         if t > p.max_step_m:
             dx, dy = dx * p.max_step_m / t, dy * p.max_step_m / t
