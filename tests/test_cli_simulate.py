@@ -46,6 +46,19 @@ def test_log_passes_the_shared_contract_checker(tiny_flight):
     assert r.stdout.startswith("log ok")
 
 
+def test_map_matching_flight_reports_its_correction_and_passes_the_checker(tmp_path):
+    out = tmp_path / "mm.mcap"
+    s = json.loads(run("simulate", "--planner", "ours", "--d-sensed", "1.5", "--duration", "8", "--image-scale",
+                       "0.05", "--image-rate", "1", "--map-matching", "on", "--json", "-o", str(out)).stdout)
+    assert s["map_matching"]["updates"] > 10
+    xy = s["xy_error_m"]
+    assert xy["map_matching"] == "on" and xy["corrected_rms"] >= 0 and xy["raw_rms"] >= 0
+    assert s["topics"]["/tf"] == s["topics"]["/depth/points"]  # map -> odom with every cloud
+    if CHECKER.exists():
+        r = subprocess.run([sys.executable, str(CHECKER), str(out)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout + r.stderr
+
+
 def test_same_seed_same_summary(tiny_flight, tmp_path):
     out, s = tiny_flight
     again = tmp_path / "again.mcap"
@@ -64,6 +77,7 @@ def test_same_seed_same_summary(tiny_flight, tmp_path):
     (["--depth-resolution", "abc"], "--depth-resolution"),
     (["--image-scale", "0"], "--image-scale"),
     (["--cameras", "front,nope"], "unknown camera 'nope'"),
+    (["--map-matching", "maybe"], "--map-matching must be on or off"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, msg):
     out = tmp_path / "bad.mcap"

@@ -112,4 +112,13 @@ def flight_metrics(cfg: SimConfig, world, result) -> dict[str, Any]:
         out["z_error_m"] = {"mode": cfg.z_correction, "raw_rms": rms(z_raw - z_true), "raw_final": round(
             float(z_raw[-1] - z_true[-1]), 4), "corrected_rms": rms(z_corr - z_true),
             "corrected_final": round(float(z_corr[-1] - z_true[-1]), 4)}
+        if len(result.trigger_p_raw) == len(result.trigger_T_true):  # horizontal: the odometry's vs the onboard
+            e_raw = np.linalg.norm(result.trigger_p_raw[:, :2] - result.trigger_T_true[:, :2, 3], axis=1)
+            e_cor = np.linalg.norm(result.trigger_T_est[:, :2, 3] - result.trigger_T_true[:, :2, 3], axis=1)
+            out["xy_error_m"] = {"map_matching": cfg.map_matching, "raw_rms": rms(e_raw),
+                                 "raw_final": round(float(e_raw[-1]), 4), "corrected_rms": rms(e_cor),
+                                 "corrected_final": round(float(e_cor[-1]), 4)}
+    if "map_matching" in result.stats:
+        out["map_matching"] = {k: (round(v, 4) if isinstance(v, float) else v)
+                               for k, v in result.stats["map_matching"].items()}
     return out
