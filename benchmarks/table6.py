@@ -13,7 +13,8 @@ projected with the true pose (the inspector's clicks). Methods:
 - paper: Equation 1 with d_sensed along the optical axis, estimated pose, map from the same poses;
 - 3D: ends back-projected on the mapped surface, with ground-truth poses (``gt``), drifting poses
   (``est``), the replay engine's range z correction (``zcorr``), and z plus its lateral correction
-  against the tunnel model (``zlat``, localization/lateral.py).
+  against the tunnel model (``zlat``, localization/lateral.py), and z plus the scan-to-map x / y / yaw
+  correction (``zmm``, localization/mapmatch.py: no model, only the flight's own map).
 
 Besides the chosen image, every right-camera image that sees the whole element with a true axis
 distance within 2.52 +- 0.15 m is measured too (mean and max |error| per method).
@@ -51,15 +52,17 @@ def simulate(out: Path, seed: int) -> None:
                    stdout=subprocess.DEVNULL)
 
 
-def corrected(flight: Path, lateral: str = "off"):
+def corrected(flight: Path, lateral: str = "off", map_matching: str = "off"):
     """Poses after the replay engine's range z correction (and, with ``lateral="model"``, its lateral
-    correction against the tunnel model), with the engine's correction summary."""
+    correction against the tunnel model; with ``map_matching="on"``, its scan-to-map x / y / yaw correction),
+    with the engine's correction summary."""
     from tunnelreport.replay.engine import ReplayOptions, replay
 
     res = replay(flight, ReplayOptions(z_correction="range", lateral_correction=lateral, shadow=False,
-                                       pose_table_rate_hz=200.0))
+                                       map_matching=map_matching, pose_table_rate_hz=200.0))
     P = res.poses
-    info = {"z": res.summary.get("z_correction") or {}, "lateral": res.summary.get("lateral_correction")}
+    info = {"z": res.summary.get("z_correction") or {}, "lateral": res.summary.get("lateral_correction"),
+            "map_matching": res.summary.get("map_matching")}
     return (np.asarray(P.stamp_ns, np.int64), np.asarray(P.corrected_position, float),
             np.asarray(P.corrected_quat_xyzw, float)), info
 
@@ -96,8 +99,10 @@ def main() -> None:
     model = ModelSurface(tunnel)
     zposes, zinfo = corrected(flight)
     lposes, linfo = corrected(flight, "model")
+    mposes, minfo = corrected(flight, map_matching="on")
     sources = {"gt": dataclasses.replace(fc, est=fc.gt), "est": fc,
-               "zcorr": dataclasses.replace(fc, est=zposes), "zlat": dataclasses.replace(fc, est=lposes)}
+               "zcorr": dataclasses.replace(fc, est=zposes), "zlat": dataclasses.replace(fc, est=lposes),
+               "zmm": dataclasses.replace(fc, est=mposes)}
     if args.poses is not None:
         sources["sfm"] = dataclasses.replace(fc, est=load_flight(flight, args.poses).est)
     pin = fc.cameras["right"]
@@ -145,6 +150,7 @@ def main() -> None:
     print(f"flight: {flight}  (simulate {' '.join(SIM_ARGS)} --seed S)")
     print(f"z correction: {json.dumps(zinfo['z'])}")
     print(f"lateral correction (zlat rows: z + lateral against the tunnel model): {json.dumps(linfo['lateral'])}")
+    print(f"map matching (zmm rows: z + scan-to-map x / y / yaw, no model): {json.dumps(minfo['map_matching'])}")
     print()
     print("Table 6 (paper: Basler image, d_sensed 2.52 m, GSD 1.084 mm; element 1: 1.5 m, 2.0 %; "
           "element 2: 0.8 m, 1.65 %)")
@@ -163,7 +169,7 @@ def main() -> None:
         print(f"  {k:>9}: {v['images']:2d} images; Eq.1 |err| mean {v['gsd_mean_abs_pct']} % max "
               f"{v['gsd_max_abs_pct']} %; 3D |err| mean {v['3d_mean_abs_pct']} % max {v['3d_max_abs_pct']} %")
     out = {"paper": PAPER, "chosen": chosen, "rows": rows, "band_stats": stats,
-           "z_correction": zinfo["z"], "lateral_correction": linfo["lateral"],
+           "z_correction": zinfo["z"], "lateral_correction": linfo["lateral"], "map_matching": minfo["map_matching"],
            "wall_s": round(time.perf_counter() - t0, 1), "flight": str(flight)}
     for name in ("1", "2"):
         by = {r["poses"]: r for r in rows if r["element"] == name}

@@ -144,11 +144,11 @@ class MapMatcher:
         n = len(pts)
         if n == 0:
             return np.zeros((0, 3))
-        stride = max(1, n // self.p.max_points)
-        s = pts[::stride].astype(np.float64)
+        # the points in range first (far-clip / no-return points are often most of a frame), then an even stride
+        s = pts.astype(np.float64)
         r2 = np.einsum("ij,ij->i", s, s)
-        keep = np.isfinite(r2) & (r2 >= self.p.min_range_m ** 2) & (r2 <= self.p.max_range_m ** 2)
-        return s[keep]
+        s = s[np.isfinite(r2) & (r2 >= self.p.min_range_m ** 2) & (r2 <= self.p.max_range_m ** 2)]
+        return s[:: max(1, len(s) // self.p.max_points)]
 
     def solve(self, vmap, points_world: np.ndarray, origin: np.ndarray) -> MatchStep:
         """The step (not applied) for world points of one cloud taken from ``origin``."""
