@@ -135,10 +135,11 @@ class Reference:
     """A position/velocity/yaw reference for the MPC (logged as nav_msgs/Odometry on /control/reference)."""
 
     stamp_ns: int
-    position: np.ndarray  # (3,) in odom
-    velocity: np.ndarray  # (3,) in odom
+    position: np.ndarray  # (3,) in frame_id
+    velocity: np.ndarray  # (3,) in frame_id
     yaw_rad: float
     topic: str = "/control/reference"
+    frame_id: str = "odom"  # "map" when the onboard stack corrects the odometry (map -> odom on /tf)
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,11 +147,12 @@ class PlannerGoal:
     """The planner's chosen next waypoint (geometry_msgs/PoseStamped on /planner/goal)."""
 
     stamp_ns: int
-    position: np.ndarray  # (3,) in odom
+    position: np.ndarray  # (3,) in frame_id
     yaw_rad: float
     gain: float = 0.0
     cost: float = 0.0
     topic: str = "/planner/goal"
+    frame_id: str = "odom"  # "map" when the onboard stack corrects the odometry (map -> odom on /tf)
 
 
 Message = (

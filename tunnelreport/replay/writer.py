@@ -346,7 +346,7 @@ class FlightLogWriter:
             # expressed in odom (header.frame_id), not in the child frame (documented deviation).
             self.write_odometry_batch(msg.topic, [msg.stamp_ns], np.reshape(msg.position, (1, 3)),
                                       _yaw_quat_xyzw(msg.yaw_rad)[None], np.reshape(msg.velocity, (1, 3)),
-                                      np.zeros((1, 3)), "odom", "reference", log_times_ns=lg)
+                                      np.zeros((1, 3)), msg.frame_id, "reference", log_times_ns=lg)
         elif isinstance(msg, m.PointCloud):
             self._write_cloud(msg, lg)
         elif isinstance(msg, m.Image):
@@ -360,7 +360,7 @@ class FlightLogWriter:
         elif isinstance(msg, m.PlannerGoal):
             T = self._ts.types
             q = _yaw_quat_xyzw(msg.yaw_rad)
-            obj = T["geometry_msgs/msg/PoseStamped"](header=self._header(msg.stamp_ns, "odom"), pose=self._pose(
+            obj = T["geometry_msgs/msg/PoseStamped"](header=self._header(msg.stamp_ns, msg.frame_id), pose=self._pose(
                 msg.position, q))
             self._serialize(msg.topic, C.T_POSE_STAMPED, obj, lg[0] if lg else msg.stamp_ns)
         else:

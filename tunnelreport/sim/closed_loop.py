@@ -254,8 +254,11 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                                                        true_position=state[:3].copy() if truth else None,
                                                        true_yaw=float(state[8]) if truth else None))
             stats["planner_s"].append(time.perf_counter() - tic)
-            other.append(M.PlannerGoal(t_ns, setpoint.position.copy(), float(setpoint.yaw)))
-            other.append(M.Reference(t_ns, setpoint.position.copy(), setpoint.velocity.copy(), float(setpoint.yaw)))
+            # in the frame of the estimate the planner used: map when z correction or map matching corrects it
+            fr = "map" if (zc is not None or mm is not None) else "odom"
+            other.append(M.PlannerGoal(t_ns, setpoint.position.copy(), float(setpoint.yaw), frame_id=fr))
+            other.append(M.Reference(t_ns, setpoint.position.copy(), setpoint.velocity.copy(), float(setpoint.yaw),
+                                     frame_id=fr))
             if setpoint.done and done_at is None:
                 done_at = k
                 events.append(Event(t_ns, "mission-complete", "the planner reports the mission complete"))
