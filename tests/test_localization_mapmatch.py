@@ -161,14 +161,14 @@ def test_online_matching_keeps_the_estimate_across_the_tunnel():
 def test_matcher_recovers_a_yaw_error_from_both_walls():
     """Seen along the corridor (both walls, metres of lever), a 1.5 deg yaw error of the estimate is taken out
     a fifth at a time (yaw_gain 0.2); with yaw off it stays."""
-    from tunnelreport.localization.mapmatch import _rz
+    from tunnelreport.geometry.se3 import rot_z
 
     vmap, pts = _corridor_map()
     o_true = np.array([4.0, 0.0, 1.2])
     sel = (np.linalg.norm(pts - o_true, axis=1) <= 5.5) & (pts[:, 0] > o_true[0] + 0.3)
     cloud_sensor = pts[sel] - o_true  # the sensor frame is level and along +x
     T_est = np.eye(4)
-    T_est[:3, :3] = _rz(math.radians(1.5))
+    T_est[:3, :3] = rot_z(math.radians(1.5))
     T_est[:3, 3] = o_true
     for yaw_on, expect in ((True, 0.0), (False, 1.5)):
         mm = MapMatcher(MapMatchParams(estimate_yaw=yaw_on))

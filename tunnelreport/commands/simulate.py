@@ -97,8 +97,10 @@ def simulate(
         raise BadInput(f"--image-rate must be in (0, 30] Hz, got {image_rate}")
     if d_sensed <= 0:
         raise BadInput(f"--d-sensed must be positive, got {d_sensed}")
-    if map_matching not in ("on", "off"):
-        raise BadInput(f"--map-matching must be on or off, got '{map_matching}'")
+    from tunnelreport.localization.mapmatch import MAPMATCH_MODES
+
+    if map_matching not in MAPMATCH_MODES:
+        raise BadInput(f"--map-matching must be {' or '.join(MAPMATCH_MODES)}, got '{map_matching}'")
     if z_correction not in ("off", "range"):
         raise BadInput(f"--z-correction for simulate must be off or range, got '{z_correction}' (AprilTag "
                        "correction runs offline: replay --z-correction apriltag on a log with /apriltags)")

@@ -3,12 +3,13 @@
 Visual-inertial odometry drifts sideways (sim/sensors.py: 2 cm per sqrt(m) plus the yaw error's share). A
 flight that comes back to a wall it mapped earlier then maps it again as a second, offset layer: the
 planner takes that layer for new surface and inspects it again (docs/metrics.md, "odometry"). ``MapMatcher``
-keeps the estimate on the map instead. Before a depth cloud is integrated, up to ``max_points`` of its
-points (moved into the map with the current estimate) are paired with the map's local plane there: the
-centroid and normal of the occupied voxels with at least ``min_hits`` hits in the 5 x 5 x 5 voxels around
-the point (``mapping.surface_planes``). One robust (Huber) Gauss-Newton step of point-to-plane alignment in
-x, y and yaw (about the sensor) gives the correction, which is composed into the map <- odom transform
-(REP 105's ``map -> odom``) and applied to the cloud and to every pose after it, until the next cloud.
+keeps the estimate on the map instead. Before a depth cloud is integrated, an even stride of its points
+in range (``max_points`` to twice that), moved into the map with the current estimate, is paired with
+the map's local plane at each point: the centroid and normal of the occupied voxels with at least
+``min_hits`` hits in the 5 x 5 x 5 voxels around the point (``mapping.surface_planes``). One robust
+(Huber) Gauss-Newton step of point-to-plane alignment in x, y and yaw (about the sensor) gives the
+correction. It is composed into the map <- odom transform (REP 105's ``map -> odom``) and applied to the
+cloud and to every pose after it, until the next cloud.
 
 - Only directions the clouds constrain are corrected: translation is solved along the eigen-directions
   of the normal matrix's x / y block whose eigenvalue is at least ``degenerate_ratio`` of the largest. In
@@ -41,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tunnelreport.errors import BadInput
+from tunnelreport.geometry.se3 import rot_z
 
 MAPMATCH_MODES = ("on", "off")
 
@@ -49,14 +51,15 @@ MAPMATCH_MODES = ("on", "off")
 class MapMatchParams:
     """Scan-to-map matching parameters (lengths in m).
 
-    max_points : points of a cloud used (an even stride through the cloud).
+    max_points : the stride through a cloud's points in range is len // max_points, which leaves between
+        max_points and twice that (all of them when there are fewer).
     min_range_m, max_range_m : points nearer or farther than this from the sensor are not used.
-    radius_m : a point pairs with the nearest occupied voxel centre within this distance.
+    radius_m : a point pairs with the map's local plane only if it is at most this far from it.
     huber_m : Huber threshold of the point-to-plane residual.
     min_pairs : wall pairs (normal within 60 deg of horizontal) needed for a step.
-    degenerate_ratio : step components along eigenvectors of the normal matrix whose eigenvalue is below this
-        fraction of the largest are dropped (yaw is scaled by ``lever_m`` to compare with metres).
-    lever_m : length that converts yaw (rad) to metres in the degeneracy test and the damping.
+    degenerate_ratio : translation moves only along eigenvectors of the normal matrix's x / y block whose
+        eigenvalue is at least this fraction of the largest.
+    lever_m : length that converts yaw (rad) to metres in the yaw information and the damping.
     damping : Levenberg damping, as a fraction of the largest eigenvalue.
     max_step_m, max_step_deg : clip of one step.
     estimate_yaw : also correct yaw (see the module doc).
@@ -97,11 +100,6 @@ class MapMatchParams:
             raise BadInput("MapMatchParams: max_points and min_pairs must be >= 3")
         if not (0.0 <= self.degenerate_ratio < 1.0 and 0.0 <= self.damping < 1.0):
             raise BadInput("MapMatchParams: degenerate_ratio and damping must be in [0, 1)")
-
-
-def _rz(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 @dataclass
@@ -158,19 +156,15 @@ class MapMatcher:
         if len(points_world) == 0:
             return MatchStep((0.0, 0.0, 0.0), 0, "no points")
         found, q, n = surface_planes(vmap, points_world, p.plane_half, p.min_hits, p.max_flat)
-        r_all = np.einsum("ij,ij->i", np.where(found[:, None], n, 0.0), np.where(found[:, None], points_world - q, 0.0))
-        found &= np.abs(r_all) <= p.radius_m
-        wall = found.copy()
-        wall[found] = np.hypot(n[found, 0], n[found, 1]) >= 0.5
-        k = int(wall.sum())
+        P, Q, N = points_world[found], q[found], n[found]
+        r = np.einsum("ij,ij->i", N, P - Q)  # signed point-to-plane distances
+        near = np.abs(r) <= p.radius_m
+        P, Q, N, r = P[near], Q[near], N[near], r[near]
+        k = int((np.hypot(N[:, 0], N[:, 1]) >= 0.5).sum())  # wall pairs
         if k < p.min_pairs:
             return MatchStep((0.0, 0.0, 0.0), k, "too few wall pairs")
-        P, Q, N = points_world[found], q[found], n[found]
-        r = np.einsum("ij,ij->i", N, P - Q)
         a = P - np.asarray(origin, float)
         J = np.column_stack([N[:, 0], N[:, 1], (N[:, 1] * a[:, 0] - N[:, 0] * a[:, 1]) / p.lever_m])
-        if not p.estimate_yaw:
-            J[:, 2] = 0.0
         w = np.minimum(1.0, p.huber_m / np.maximum(np.abs(r), 1e-12))
         H = (J * w[:, None]).T @ J
         g = (J * w[:, None]).T @ r
@@ -214,9 +208,8 @@ class MapMatcher:
         dx, dy, dyaw = st.step
         o = T[:3, 3]
         D = np.eye(4)
-        D[:3, :3] = _rz(dyaw)
-        D[:3, 3] = o - D[:3, :3] @ o + (dx, dy, 0.0)
-        D[2, 3] = 0.0
+        D[:3, :3] = rot_z(dyaw)
+        D[:3, 3] = o - D[:3, :3] @ o + (dx, dy, 0.0)  # z: o_z - o_z = 0 exactly
         self.T = D @ self.T
         self.yaw += dyaw
         self.updates += 1

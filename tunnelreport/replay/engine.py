@@ -47,8 +47,10 @@ import numpy as np
 from tunnelreport import messages as M
 from tunnelreport.arrays import union_sorted, unique_sorted
 from tunnelreport.errors import BadInput, LogError
+from tunnelreport.geometry.se3 import matrix_to_quat_xyzw
 from tunnelreport.geometry.se3 import quat_xyzw_to_matrix_one as _quat_to_R
 from tunnelreport.localization.lateral import LATERAL_MODES
+from tunnelreport.localization.mapmatch import MAPMATCH_MODES
 from tunnelreport.replay import contract as C
 
 _NS = 1_000_000_000
@@ -109,8 +111,8 @@ class ReplayOptions:
         if self.lateral_correction not in LATERAL_MODES:
             raise BadInput(f"--lateral-correction must be one of {', '.join(LATERAL_MODES)}, "
                            f"got {self.lateral_correction!r}")
-        if self.map_matching not in ("auto", "on", "off"):
-            raise BadInput(f"--map-matching must be auto, on or off, got {self.map_matching!r}")
+        if self.map_matching not in ("auto", *MAPMATCH_MODES):
+            raise BadInput(f"--map-matching must be auto, {' or '.join(MAPMATCH_MODES)}, got {self.map_matching!r}")
         if self.triggers not in ("auto", "logged", "rig"):
             raise BadInput(f"triggers must be auto, logged or rig, got {self.triggers!r}")
         if self.d_sensed_m is not None and not (math.isfinite(self.d_sensed_m) and self.d_sensed_m > 0):
@@ -577,8 +579,6 @@ class _Engine:
         self.est = PoseBuffer()
         self.gt = PoseBuffer()
         if ctx.takeoff is not None:
-            from tunnelreport.geometry.se3 import matrix_to_quat_xyzw
-
             p0, R0 = ctx.takeoff
             self.takeoff_R = R0
             self.est.before_first = (p0, matrix_to_quat_xyzw(R0))
@@ -808,8 +808,6 @@ class _Engine:
             if self.mm is not None and self._mbuf_T:
                 Tm = self._mbuf_T[-1]
                 pc = Tm[:3, :3] @ pc + Tm[:3, 3]
-                from tunnelreport.geometry.se3 import matrix_to_quat_xyzw
-
                 qc = matrix_to_quat_xyzw(Tm[:3, :3] @ _quat_to_R(np.asarray(qc, float)))
             pc[2] += off
             self.poses_kept.append((t, p, msg.quat_xyzw, pc, qc))
@@ -1382,7 +1380,7 @@ class _Shadow:
         correction at its stamp."""
         eng = self.eng
         p = np.asarray(msg.position, float)
-        Tm = self._match_T(msg.stamp_ns)
+        Tm = eng.match_T(msg.stamp_ns)
         if Tm is not None:
             p = Tm[:3, :3] @ p + Tm[:3, 3]
         if eng.zc is None:
@@ -1391,11 +1389,8 @@ class _Shadow:
 
     def _onboard_R(self, msg: M.Odometry) -> np.ndarray:
         R = _quat_to_R(msg.quat_xyzw)
-        Tm = self._match_T(msg.stamp_ns)
+        Tm = self.eng.match_T(msg.stamp_ns)
         return R if Tm is None else Tm[:3, :3] @ R
-
-    def _match_T(self, t: int) -> np.ndarray | None:
-        return None if self.eng.mm is None else self.eng.match_T(t)
 
     def _reset_mpc(self, msg: M.Odometry) -> None:
         if self.mpc_error is not None:

@@ -23,7 +23,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from tunnelreport import messages as M
-from tunnelreport.geometry.se3 import R_LINK_FROM_OPTICAL, quat_xyzw_to_matrix, rpy_to_quat_xyzw
+from tunnelreport.geometry.se3 import R_LINK_FROM_OPTICAL, quat_xyzw_to_matrix, rpy_to_quat_xyzw, yaw_to_quat_xyzw
 from tunnelreport.sim.sensors import DepthCamera, DriftingOdometry, Rangefinder
 from tunnelreport.sim.world import SimConfig
 
@@ -222,11 +222,9 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                 mm.update(vmap, pts_opt, (mm.T @ T_odom) @ depth_cam.T_base_from_optical)
                 T_est = (mm.T @ T_odom) @ depth_cam.T_base_from_optical
             if zc is not None or mm is not None:
-                Tc = mm.T if mm is not None else np.eye(4)
-                q_c = np.array([0.0, 0.0, math.sin(0.5 * mm.yaw), math.cos(0.5 * mm.yaw)]) if mm is not None \
-                    else np.array([0.0, 0.0, 0.0, 1.0])
-                other.append(M.TFMessage((M.Transform(t_ns, "map", "odom", Tc[:3, 3] + (0.0, 0.0, z_off), q_c),),
-                                         static=False))
+                t_c = (mm.T[:3, 3] if mm is not None else np.zeros(3)) + (0.0, 0.0, z_off)
+                q_c = yaw_to_quat_xyzw(mm.yaw if mm is not None else 0.0)
+                other.append(M.TFMessage((M.Transform(t_ns, "map", "odom", t_c, q_c),), static=False))
             pts_odom = pts_opt.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
             # the planner sees returns only; far-clip points (no return) just clear the map
             pending_pts.append(pts_odom[pts_opt[:, 2] <= rig.depth.max_range_m])
@@ -240,8 +238,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         nav_p = est_p + (0.0, 0.0, z_off)
         nav_yaw, nav_v, nav_att = est_yaw, est_v, est_att
         if mm is not None:
-            nav_p = mm.T[:3, :3] @ est_p + mm.T[:3, 3] + (0.0, 0.0, z_off)
-            nav_yaw, nav_v = est_yaw + mm.yaw, mm.T[:3, :3] @ est_v
+            nav_p = mm.correct_point(est_p) + (0.0, 0.0, z_off)
+            nav_yaw, nav_v = est_yaw + mm.yaw, mm.correct_vector(est_v)
         if k % plan_every == 0 or setpoint is None:
             tic = time.perf_counter()
             from tunnelreport.planner.base import PlannerInput
@@ -312,7 +310,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         seg = np.linalg.norm(np.diff(np.vstack([true_log[k], sub_states[:, :3]]), axis=0), axis=1).sum()
         path_len += float(seg)
         true_log[k + 1] = state[:3]
-        est_log[k + 1] = est_p if mm is None else mm.T[:3, :3] @ est_p + mm.T[:3, 3]
+        est_log[k + 1] = est_p if mm is None else mm.correct_point(est_p)
         # ---- inspection triggers, stamped on the odometry grid (the rig's hardware trigger is
         # sampled by the 200 Hz clock; jitter <= half an odometry period), so each capture uses the
         # exact state at its stamp: marking what the cameras sense (estimated pose), and images ----
@@ -326,8 +324,9 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             R_j = _R_batch(st_j[6], st_j[7], st_j[8])
             T_true_j = _T_from(st_j[:3], R_j)
             z_j = next(z for t_z, z in reversed(z_hist) if t_z <= ts_i) if ts_i >= z_hist[0][0] else z_hist[0][1]
-            T_est_j = _T_from(ep_j + (0.0, 0.0, z_j), _R_batch(*ea_j))
-            if mm is not None:
+            if mm is None:
+                T_est_j = _T_from(ep_j + (0.0, 0.0, z_j), _R_batch(*ea_j))
+            else:  # the attitude as /odometry carries it, as for the clouds
                 T_est_j = mm.T @ _T_from(ep_j + (0.0, 0.0, z_j), quat_xyzw_to_matrix(rpy_to_quat_xyzw(*ea_j)))
             trig_log.append((ts_i, T_true_j, T_est_j, z_j, ep_j.copy()))
             if vmap is not None and world.inspection_gain is not None:
