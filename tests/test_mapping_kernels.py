@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from numba import njit as njit_plain
 
 from tunnelreport import mapping as M
 from tunnelreport.errors import BadInput
@@ -409,3 +410,23 @@ def test_nearest_occupied_matches_brute_force(seed, radius):
         else:
             assert got is not None and got[0] == pytest.approx(d.min(), abs=1e-9)
             assert np.linalg.norm(got[1] - p) == pytest.approx(d.min(), abs=1e-9)
+
+
+@SETTINGS
+@given(st.one_of(st.floats(-K.VOXEL_LIMIT * 0.2 + 1.0, K.VOXEL_LIMIT * 0.2 - 1.0, allow_nan=False),
+                 st.integers(-K.VOXEL_LIMIT + 1, K.VOXEL_LIMIT - 1).map(lambda q: q * 0.2)), VOXELS)
+def test_vidx_lanes_is_vidx_within_the_map_extent(x, vs):
+    """The vectorisable voxel index (floor through int32) equals the scalar one wherever a map reaches."""
+    inv = 1.0 / vs
+    for y in (x, math.nextafter(x, -math.inf), math.nextafter(x, math.inf)):
+        assert _vidx_lanes(y, inv) == _vidx(y, inv) == math.floor(y * inv)
+
+
+@njit_plain
+def _vidx_lanes(x, inv):
+    return K.vidx_lanes(x, inv)
+
+
+@njit_plain
+def _vidx(x, inv):
+    return K.vidx(x, inv)

@@ -85,6 +85,15 @@ def vidx(x, inv_vs):
 
 
 @njit(cache=True, inline="always")
+def vidx_lanes(x, inv_vs):
+    """``vidx`` for vectorised loops: floor in float64, then through int32 (AVX2 has no float64 -> int64
+    vector conversion, so a loop using ``vidx`` is scalarised there). Equal to ``vidx`` for
+    |x / voxel| < 2^31, i.e. everywhere a map can reach (``MapParams`` extent); callers must not rely on
+    the value outside it (e.g. non-finite x, whose key they replace)."""
+    return np.int64(np.int32(np.floor(x * inv_vs)))
+
+
+@njit(cache=True, inline="always")
 def _hmix(key, mask):
     x = np.uint64(key)
     x = x ^ (x >> _S33)
@@ -443,7 +452,7 @@ def _point_key(x, y, z, ox, oy, oz, maxr2, inv_vs):
     dy = y - oy
     dz = z - oz
     r2 = dx * dx + dy * dy + dz * dz
-    key = vkey(vidx(x, inv_vs), vidx(y, inv_vs), vidx(z, inv_vs))
+    key = vkey(vidx_lanes(x, inv_vs), vidx_lanes(y, inv_vs), vidx_lanes(z, inv_vs))
     if r2 > maxr2:
         key = _KEY_FAR
     if not (r2 < np.inf):  # non-finite coordinate (nan or inf)
