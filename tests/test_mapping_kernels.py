@@ -158,6 +158,50 @@ def test_states_and_raycast_match_reference(seed, vs, frames):
                 assert res.hit[r] and tuple(res.ijk[r]) == got[0] and res.distance_m[r] == got[1]
 
 
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), vs=VOXELS)
+def test_long_rays_through_a_sparse_map_match_reference(seed, vs):
+    """Rays of 30 m through a map of a few scattered surface points: runs of skipped blocks (free-only and
+    missing), rays along the axes and through block edges and corners (ties between the axes' events)."""
+    rng = np.random.default_rng(seed)
+    vmap = M.VoxelMap(M.MapParams(voxel_size_m=vs, min_hits=1))
+    rmap = ref.ReferenceMap(voxel_size_m=vs, min_hits=1)
+    for _ in range(2):
+        o = rng.uniform(-2.0, 2.0, 3)
+        d = rng.normal(size=(40, 3))
+        pts = o + d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(6.0, 24.0, (40, 1))
+        M.integrate_cloud(vmap, pts, o, 28.0)
+        rmap.integrate(pts, o, 28.0)
+    side = K.BLOCK_SIDE * vs
+    corner = np.floor(rng.uniform(-3, 3, 3) / side) * side  # a block corner
+    O = np.vstack([rng.uniform(-3, 3, (60, 3)), np.repeat(corner[None], 12, 0)])
+    D = np.vstack([rng.normal(size=(60, 3)),
+                   [[1, 1, 0], [1, 1, 1], [-1, -1, -1], [1, 0, 0], [0, -1, 0], [0, 0, 1], [1, -1, 1], [2, 1, 0],
+                    [-1, 1, 1], [1, 2, 2], [0, 1, -1], [-3, -3, 1]]]).astype(np.float64)
+    # the reference's own hits as targets too: rays aimed at occupied voxels far away
+    occ = np.array([k for k, v in rmap.vox.items() if rmap.state(k) == 2], dtype=np.float64)
+    if len(occ):
+        tgt = (occ[rng.integers(0, len(occ), 30)] + 0.5) * vs
+        O = np.vstack([O, np.zeros((30, 3))])
+        D = np.vstack([D, tgt])
+    res = M.raycast(vmap, O, D, 30.0)
+    hits = 0
+    for r in range(D.shape[0]):
+        got = rmap.first_occupied(O[r], D[r], 30.0)
+        if got is None:
+            assert not res.hit[r], r
+        else:
+            hits += 1
+            assert res.hit[r] and tuple(res.ijk[r]) == got[0] and res.distance_m[r] == got[1], r
+    if len(occ):
+        assert hits > 0
+    bad = M.raycast(vmap, np.zeros(3), np.array([[np.inf, 0.0, 0.0], [np.nan, 1.0, 0.0], [1.0, -np.inf, 2.0]]), 30.0)
+    assert not bad.hit.any()  # non-finite rays end (no hit), they do not hang the walk
+    g = M.mark_inspected(vmap, O[:1], D[:72], 30.0, 25.0, np.array([0]), count_only=True)
+    assert g == rmap.mark_inspected(O[0], D[:72], 30.0, 25.0, np.array([0]), count_only=True)
+
+
 @SETTINGS
 @given(seed=st.integers(0, 2**32 - 1), vs=VOXELS, d_sensed=st.sampled_from([1.5, 2.5, 3.5]))
 def test_mark_inspected_matches_reference(seed, vs, d_sensed):

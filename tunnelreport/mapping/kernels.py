@@ -938,9 +938,10 @@ def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, 
     of the first occupied voxel, flat index -1 if none. (i, j, k) is the voxel of the origin, (v, skip) its
     ``_block_base`` (shared by all rays of a camera, so computed once by the caller).
 
-    Visits the voxels of ``dda_voxels`` in order, but jumps over a block that is missing or holds no
-    occupied voxel straight to the event where the ray leaves it (exact: the jump counts each axis'
-    crossings before that event with the same t formula and tie order as the voxel walk).
+    Visits the voxels of ``dda_voxels`` in order, but walks over blocks that are missing or hold no
+    occupied voxel at block resolution, up to the event where the ray enters a block with occupied voxels
+    (exact: block boundaries are crossing events of the voxel walk, with its t formula and tie order, and
+    the voxel state at the entry counts each axis' crossings before that event).
     """
     ex = ox + dx * length
     ey = oy + dy * length
@@ -961,29 +962,64 @@ def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, 
     bt = 0.0
     while True:
         if skip:
-            kx = ((LOCAL_MASK - (i & LOCAL_MASK)) if sx > 0 else (i & LOCAL_MASK)) + 1
-            ky = ((LOCAL_MASK - (j & LOCAL_MASK)) if sy > 0 else (j & LOCAL_MASK)) + 1
-            kz = ((LOCAL_MASK - (k & LOCAL_MASK)) if sz > 0 else (k & LOCAL_MASK)) + 1
-            Ex = tmx + (mx + kx - 1) * tdx if nx >= kx else np.inf
-            Ey = tmy + (my + ky - 1) * tdy if ny >= ky else np.inf
-            Ez = tmz + (mz + kz - 1) * tdz if nz >= kz else np.inf
-            if Ex <= Ey and Ex <= Ez:
-                E = Ex
-                if E == np.inf:
-                    break  # the ray ends inside this block
-                cx = kx
+            # Block-level walk over missing / occupancy-free blocks. Each axis' next block-boundary crossing
+            # is tracked by its event number (bx_m: the crossing into the next block on x; t = tmx + bx_m
+            # tdx, the voxel walk's own formula), so a skipped block costs a comparison and a look-up; the
+            # voxel state is rebuilt once, where the ray enters a block with occupied voxels.
+            bx_m = mx + ((LOCAL_MASK - (i & LOCAL_MASK)) if sx > 0 else (i & LOCAL_MASK))
+            by_m = my + ((LOCAL_MASK - (j & LOCAL_MASK)) if sy > 0 else (j & LOCAL_MASK))
+            bz_m = mz + ((LOCAL_MASK - (k & LOCAL_MASK)) if sz > 0 else (k & LOCAL_MASK))
+            Nx = mx + nx
+            Ny = my + ny
+            Nz = mz + nz
+            bi = i >> BLOCK_SHIFT
+            bj = j >> BLOCK_SHIFT
+            bk = k >> BLOCK_SHIFT
+            Ex = tmx + bx_m * tdx if bx_m < Nx else np.inf
+            Ey = tmy + by_m * tdy if by_m < Ny else np.inf
+            Ez = tmz + bz_m * tdz if bz_m < Nz else np.inf
+            while True:
+                # ties: x before y before z, as in the voxel walk
+                if Ex <= Ey and Ex <= Ez:
+                    if Ex == np.inf:
+                        return np.int64(-1), i, j, k, np.inf  # the ray ends in a skipped block
+                    axis = 0
+                    E = Ex
+                    bi += sx
+                    bx_m += BLOCK_SIDE
+                    Ex = tmx + bx_m * tdx if bx_m < Nx else np.inf
+                elif Ey <= Ez:
+                    axis = 1
+                    E = Ey
+                    if not E < np.inf:
+                        return np.int64(-1), i, j, k, np.inf  # nan times (a non-finite ray)
+                    bj += sy
+                    by_m += BLOCK_SIDE
+                    Ey = tmy + by_m * tdy if by_m < Ny else np.inf
+                else:
+                    axis = 2
+                    E = Ez
+                    if not E < np.inf:
+                        return np.int64(-1), i, j, k, np.inf
+                    bk += sz
+                    bz_m += BLOCK_SIDE
+                    Ez = tmz + bz_m * tdz if bz_m < Nz else np.inf
+                sl = get_slot(hkeys, hvals, bi, bj, bk)
+                if sl >= 0 and blk[sl, 3] != 0:
+                    break
+            # enter the block at event E of ``axis``: the crossings of every axis up to that event
+            if axis == 0:
+                cx = bx_m - BLOCK_SIDE + 1 - mx
                 cy = _n_before(tmy, my, tdy, ity, ny, E, False)
                 cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
-            elif Ey <= Ez:
-                E = Ey
+            elif axis == 1:
                 cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
-                cy = ky
+                cy = by_m - BLOCK_SIDE + 1 - my
                 cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
             else:
-                E = Ez
                 cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
                 cy = _n_before(tmy, my, tdy, ity, ny, E, True)
-                cz = kz
+                cz = bz_m - BLOCK_SIDE + 1 - mz
             i += sx * cx
             j += sy * cy
             k += sz * cz
@@ -997,8 +1033,8 @@ def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, 
             Ty = tmy + my * tdy if ny > 0 else np.inf
             Tz = tmz + mz * tdz if nz > 0 else np.inf
             bt = E
-            v, skip = _block_base(hkeys, hvals, blk, i, j, k)
-            continue
+            v = sl * BLOCK_VOXELS + local_index(i, j, k)
+            skip = False
         if (flags[v] & OCC) != 0:
             return v, i, j, k, max(bt, 0.0) * length
         if nx + ny + nz == 0:
