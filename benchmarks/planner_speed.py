@@ -111,11 +111,16 @@ def gain_timing(world, res, n: int = 300, seed: int = 5) -> dict:
     recon = ReconstructionGain()
     gain.viewpoint(vmap, pos[0], yaw)
     recon.sections(vmap, pos[0])
+    # Two loops, not one alternating loop: in the planner a gain evaluation follows a steer and a collision
+    # check on the same map, not the other method's 12-section gain, whose 720 rays of up to 10 m would
+    # evict the map's blocks from the cache between two evaluations (that alternation measured 114-135 us
+    # for ours against 95-105 us for the same calls back to back).
     tg, tr, vals = [], [], []
     for q in range(n):
         t0 = time.perf_counter()
         vals.append(gain.viewpoint(vmap, pos[q], yaw))
         tg.append(time.perf_counter() - t0)
+    for q in range(n):
         t0 = time.perf_counter()
         recon.sections(vmap, pos[q])
         tr.append(time.perf_counter() - t0)
@@ -161,6 +166,7 @@ def main() -> None:
         "planner_iteration_ms_median": loop["planner_iteration_ms_median"],
         "planner_iteration_evaluated_ms_median": loop["planner_iteration_evaluated_ms_median"],
         "gain_eval_us_median": gains["gain_eval_us_median"],
+        "gain_eval_in_loop_us_median": loop["gain_eval_in_loop_us_median"],  # the flight's own, d_sensed 2.5 m
         "recon_gain_eval_us_median": gains["recon_gain_eval_us_median"],
         **integ,
         "closed_loop_rtf": loop["closed_loop_rtf"],

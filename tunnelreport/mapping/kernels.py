@@ -1618,3 +1618,13 @@ def yaw_rays(origins_base, dirs_base, px, py, pz, yaw, O, D):
         D[r, 0] = c * dx - s * dy
         D[r, 1] = s * dx + c * dy
         D[r, 2] = dirs_base[r, 2]
+
+
+@njit(cache=True)
+def yawed_gain(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dirs_base, cam_idx, px, py, pz, yaw, O,
+               D, max_dist, d_sensed, vs, inv_vs, skeys, sused, near_n):
+    """``yaw_rays`` then ``mark_inspected(..., count_only=True)`` in one call (the planner's hot path: one
+    dispatch from Python instead of two, the second with 21 arguments to unbox)."""
+    yaw_rays(origins_base, dirs_base, px, py, pz, yaw, O, D)
+    return mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, O, D, cam_idx, max_dist, d_sensed, True,
+                          vs, inv_vs, skeys, sused, np.empty((0, 3), np.int64), np.empty(0), near_n)

@@ -617,14 +617,12 @@ class YawedGain:
 
     def __call__(self, vmap: VoxelMap, p: np.ndarray, yaw: float) -> int:
         """Voxels the rays would newly sense from base_link at ``p`` (3,) with ``yaw`` (rad), level."""
-        K.yaw_rays(self.origins_base, self.dirs_base, float(p[0]), float(p[1]), float(p[2]), float(yaw),
-                   self._O, self._D)
         vmap.refresh_classes()
         sk, su = vmap._scratch(self._D.shape[0])
-        return int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam,
-                                    vmap.nviews, self._O, self._D, self.camera_idx, self.max_dist, self.d_sensed,
-                                    True, vmap.voxel_size_m, vmap.inv_voxel, sk, su, _NO_IJK, _NO_DIST,
-                                    self.near_n))
+        return K.yawed_gain(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
+                            self.origins_base, self.dirs_base, self.camera_idx, float(p[0]), float(p[1]),
+                            float(p[2]), float(yaw), self._O, self._D, self.max_dist, self.d_sensed,
+                            vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.near_n)
 
 
 # --- walls ----------------------------------------------------------------------------------------------

@@ -89,10 +89,10 @@ class InspectionGain:
 
     def viewpoint(self, vmap, p: np.ndarray, yaw: float) -> float:
         """Eq. 5-6 at base_link ``p`` with ``yaw`` (level): rays to d_sensed + one voxel, count only."""
-        from tunnelreport.mapping.voxel_map import YawedGain, near_steps
-
         fast = self._fast.get(vmap.voxel_size_m)
-        if fast is None:
+        if fast is None:  # (the import only here: this is the planner's hot path)
+            from tunnelreport.mapping.voxel_map import YawedGain, near_steps
+
             fast = self._fast[vmap.voxel_size_m] = YawedGain(
                 self.bundle.origins_base, self.bundle.dirs_base, self.bundle.camera_idx,
                 self.d_sensed + vmap.voxel_size_m, self.d_sensed,
