@@ -321,3 +321,49 @@ def test_failed_write_leaves_no_file(tmp_path):
     with pytest.raises(TypeError), FlightLogWriter(p, {}) as w:
         w.write("not a message")  # type: ignore[arg-type]
     assert not p.exists() and list(tmp_path.iterdir()) == []
+
+
+@settings(max_examples=60, deadline=None)
+@given(frame=st.text(st.characters(min_codepoint=48, max_codepoint=122), max_size=13),
+       model=st.sampled_from(["plumb_bob", "equidistant", "", "rational_polynomial"]),
+       nd=st.integers(0, 9), rng_val=st.sampled_from([1.5, float("inf"), float("-inf"), float("nan"), 0.123]),
+       seed=st.integers(0, 2**32 - 1))
+def test_fast_range_and_camera_info_decoders_equal_rosbags(frame, model, nd, rng_val, seed):
+    """The reader's hand-written Range / CameraInfo / AttitudeCommand decoders give the messages its rosbags path gives
+    (every alignment: frame ids and model names of each length mod 4 and 8, D of 0-9 coefficients), and
+    hand bytes they do not take (truncated, padded wrong, big-endian) back to rosbags."""
+    from tunnelreport.replay.cdr import decode_attitude_command, decode_camera_info, decode_range
+    from tunnelreport.replay.reader import _conv_camera_info, _conv_command, _conv_range, _fast_decoder, _Skip
+
+    ts = C.typestore()
+    T = ts.types
+    rng = np.random.default_rng(seed)
+    s = int(rng.integers(0, 2**40))
+    hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=s // NS, nanosec=s % NS),
+                                   frame_id=frame)
+    r = T[C.T_RANGE](header=hdr, radiation_type=int(rng.integers(0, 2)), field_of_view=float(rng.uniform(0, 1)),
+                     min_range=0.5, max_range=15.0, range=rng_val)
+    ci = T[C.T_CAMERA_INFO](
+        header=hdr, height=int(rng.integers(1, 5000)), width=int(rng.integers(1, 5000)), distortion_model=model,
+        d=rng.normal(size=nd), k=rng.normal(size=9), r=rng.normal(size=9), p=rng.normal(size=12), binning_x=1,
+        binning_y=2, roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=1, y_offset=2, height=3, width=4,
+                                                                do_rectify=True))
+    cmd = T[C.T_ATTITUDE_COMMAND](header=hdr, roll=float(rng.normal()), pitch=float(rng.normal()),
+                                  yaw_rate=float(rng.normal()), vertical_velocity=rng_val)
+    for typ, msg, conv, dec in ((C.T_RANGE, r, _conv_range, decode_range),
+                                (C.T_CAMERA_INFO, ci, _conv_camera_info, decode_camera_info),
+                                (C.T_ATTITUDE_COMMAND, cmd, _conv_command, decode_attitude_command)):
+        raw = bytes(ts.serialize_cdr(msg, typ))
+        topic = {C.T_RANGE: "/range", C.T_CAMERA_INFO: "/cameras/front/camera_info"}.get(typ, "/control/command")
+        des = lambda b, typ=typ: ts.deserialize_cdr(b, typ)  # noqa: E731
+        fast = _fast_decoder(typ, topic, conv, des)
+        assert dec(raw) is not None
+        try:
+            want = conv(des(raw), topic)
+        except _Skip:
+            with pytest.raises(_Skip):
+                fast(raw)
+            continue
+        assert repr(_plain(fast(raw))) == repr(_plain(want))  # (repr: nan equals nan)
+        for bad in (raw[:-5], raw + b"\x00" * 5, b"\x01" + raw[1:]):
+            assert dec(bad) is None

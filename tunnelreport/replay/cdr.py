@@ -174,17 +174,32 @@ class AttitudeCommandLayout:
                      {"sec": sec, "nsec": nsec, "f": f})
 
 
-def _odometry_head(mv: memoryview) -> tuple[int, str, str, int] | None:
-    """(stamp_ns, frame_id, child_frame_id, offset of the 85 float64) of a CDR Odometry, or None."""
+def _header(mv: memoryview) -> tuple[int, str, int] | None:
+    """(stamp_ns, frame_id, offset just after the frame_id string) of a little-endian CDR message that
+    starts with a std_msgs/Header, or None (not little-endian CDR, or too short)."""
     n = len(mv)
-    if n < 24 or mv[0] != 0 or mv[1] != 1:
+    if n < 16 or mv[0] != 0 or mv[1] != 1:
         return None
     sec, nsec, len1 = struct.unpack_from("<iII", mv, 4)
     p = 12 + 4  # payload offset 12 -> absolute 16
     if len1 == 0 or p + len1 > n:
         return None
-    frame_id = bytes(mv[p:p + len1 - 1]).decode("utf-8", "replace")
-    p = 4 + _align(p - 4 + len1, 4)
+    return sec * _NS + nsec, bytes(mv[p:p + len1 - 1]).decode("utf-8", "replace"), p + len1
+
+
+def _at(p: int, a: int) -> int:
+    """Absolute offset ``p`` aligned to ``a`` relative to the CDR payload (which starts at byte 4)."""
+    return 4 + _align(p - 4, a)
+
+
+def _odometry_head(mv: memoryview) -> tuple[int, str, str, int] | None:
+    """(stamp_ns, frame_id, child_frame_id, offset of the 85 float64) of a CDR Odometry, or None."""
+    h = _header(mv)
+    if h is None:
+        return None
+    stamp, frame_id, p = h
+    n = len(mv)
+    p = _at(p, 4)
     if p + 4 > n:
         return None
     (len2,) = struct.unpack_from("<I", mv, p)
@@ -192,10 +207,80 @@ def _odometry_head(mv: memoryview) -> tuple[int, str, str, int] | None:
     if len2 == 0 or p + len2 > n:
         return None
     child = bytes(mv[p:p + len2 - 1]).decode("utf-8", "replace")
-    p = 4 + _align(p - 4 + len2, 8)
+    p = _at(p + len2, 8)
     if p + 85 * 8 > n:
         return None
-    return sec * _NS + nsec, frame_id, child, p
+    return stamp, frame_id, child, p
+
+
+_RANGE = struct.Struct("<4f")
+
+
+def decode_range(raw: bytes | memoryview) -> tuple[int, str, int, float, float, float, float] | None:
+    """A little-endian CDR sensor_msgs/Range without rosbags: ``(stamp_ns, frame_id, radiation_type,
+    field_of_view, min_range, max_range, range)`` (float32 values as Python floats), or None when the bytes
+    do not have exactly that layout (the caller then falls back to rosbags)."""
+    mv = memoryview(raw)
+    h = _header(mv)
+    if h is None:
+        return None
+    stamp, frame_id, p = h
+    end = _at(p + 1, 4) + 16
+    if not end <= len(mv) <= end + 3:  # (writers may pad the message to 4 bytes)
+        return None
+    return (stamp, frame_id, mv[p], *_RANGE.unpack_from(mv, _at(p + 1, 4)))
+
+
+_CMD = struct.Struct("<4d")
+
+
+def decode_attitude_command(raw: bytes | memoryview) -> tuple[int, str, float, float, float, float] | None:
+    """A little-endian CDR tunnelreport_msgs/AttitudeCommand without rosbags: ``(stamp_ns, frame_id, roll,
+    pitch, yaw_rate, vertical_velocity)``, or None when the bytes do not have exactly that layout."""
+    mv = memoryview(raw)
+    h = _header(mv)
+    if h is None:
+        return None
+    stamp, frame_id, p = h
+    p = _at(p, 8)
+    if not p + 32 <= len(mv) <= p + 35:
+        return None
+    return (stamp, frame_id, *_CMD.unpack_from(mv, p))
+
+
+def decode_camera_info(raw: bytes | memoryview) -> tuple[int, str, int, int, str, np.ndarray, np.ndarray] | None:
+    """A little-endian CDR sensor_msgs/CameraInfo without rosbags: ``(stamp_ns, frame_id, height, width,
+    distortion_model, D (n,), K (3, 3))`` (copies), or None when the bytes do not have exactly that layout.
+    R, P, binning and ROI are checked for length only."""
+    mv = memoryview(raw)
+    h = _header(mv)
+    if h is None:
+        return None
+    stamp, frame_id, p = h
+    n = len(mv)
+    p = _at(p, 4)
+    if p + 12 > n:
+        return None
+    height, width, ln = struct.unpack_from("<III", mv, p)
+    p += 12
+    if ln == 0 or p + ln > n:
+        return None
+    model = bytes(mv[p:p + ln - 1]).decode("utf-8", "replace")
+    p = _at(p + ln, 4)
+    if p + 4 > n:
+        return None
+    (nd,) = struct.unpack_from("<I", mv, p)
+    p += 4
+    if nd > 64:
+        return None
+    p = _at(p, 8)
+    pk = p + 8 * nd
+    end = pk + 8 * (9 + 9 + 12) + 4 * 6 + 1  # k r p, binning x y, roi x y h w, do_rectify
+    if not end <= n <= end + 3:
+        return None
+    D = np.frombuffer(mv, dtype="<f8", count=nd, offset=p).astype(np.float64)
+    K = np.frombuffer(mv, dtype="<f8", count=9, offset=pk).astype(np.float64).reshape(3, 3)
+    return stamp, frame_id, int(height), int(width), model, D, K
 
 
 def decode_odometry(raw: bytes | memoryview) -> tuple[int, str, str, np.ndarray] | None:

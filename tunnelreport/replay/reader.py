@@ -418,7 +418,7 @@ class _McapSource:
         self._channels: dict[int, Any] = {}
         self._store = None
         self._store_key: tuple = ()
-        self._fast_odometry = False
+        self._fast_types: frozenset[str] = frozenset()  # types with a hand-written CDR decoder in use
         if self.summary is not None:
             self._schemas.update(self.summary.schemas)
             self._channels.update(self.summary.channels)
@@ -444,11 +444,14 @@ class _McapSource:
                 self.bad_schemas.add(sid)
         ts = get_typestore(Stores.EMPTY)
         ts.register(typs)
-        try:
-            self._fast_odometry = ts.generate_msgdef(C.T_ODOMETRY, ros_version=2) == \
-                C.typestore().generate_msgdef(C.T_ODOMETRY, ros_version=2)
-        except Exception:  # noqa: BLE001
-            self._fast_odometry = False
+        fast = set()
+        for typ in _FAST_TYPES:  # the hand-written CDR decoders apply where the log's definition is ours
+            try:
+                if ts.generate_msgdef(typ, ros_version=2) == C.typestore().generate_msgdef(typ, ros_version=2):
+                    fast.add(typ)
+            except Exception:  # noqa: BLE001 - not in the log's schemas
+                pass
+        self._fast_types = frozenset(fast)
         self._store, self._store_key = ts, key
         return ts
 
@@ -655,7 +658,7 @@ class _BagSource:
             raise LogDamageError(path, None, None, f"cannot open {kind}: {type(e).__name__}: {e}") from None
         self._conns = {i: c for i, c in enumerate(self.reader.connections)}
         self._ids = {id(c): i for i, c in self._conns.items()}
-        self._fast_odometry = False
+        self._fast_types: frozenset[str] = frozenset()
 
     def channels(self) -> dict[int, tuple[str, str]]:
         return {i: (c.topic, c.msgtype) for i, c in self._conns.items()}
@@ -891,18 +894,48 @@ class FlightLog:
         des = src.deserializer(cid) if conv is not None else None
         if conv is None or des is None:
             return "unknown", typ or "(no schema)"
-        if typ == C.T_ODOMETRY and src.kind == "mcap" and src._fast_odometry and \
+        if src.kind == "mcap" and typ in src._fast_types and \
                 src._channels[cid].message_encoding == "cdr":
-            from tunnelreport.replay.cdr import decode_odometry_pose_twist
-
-            def fast(raw: bytes) -> list[m.Message]:
-                d = decode_odometry_pose_twist(raw)
-                if d is None:
-                    return conv(des(raw), name)
-                return [_odometry_from_tuples(d[0], d[1], d[2], d[3], d[4], name)]
-
-            return "known", fast
+            return "known", _fast_decoder(typ, name, conv, des)
         return "known", lambda raw: conv(des(raw), name)
+
+
+_FAST_TYPES = (C.T_ODOMETRY, C.T_RANGE, C.T_CAMERA_INFO, C.T_ATTITUDE_COMMAND)
+
+
+def _fast_decoder(typ: str, name: str, conv: Callable[[Any, str], list[m.Message]],
+                  des: Callable[[bytes], Any]) -> Callable[[bytes], list[m.Message]]:
+    """The hand-written CDR decoder of ``typ`` (replay/cdr.py; the same messages as ``conv(des(raw))``,
+    tested field by field), falling back to rosbags for bytes it does not take."""
+    from tunnelreport.replay import cdr
+
+    if typ == C.T_ODOMETRY:
+        def fast(raw: bytes) -> list[m.Message]:
+            d = cdr.decode_odometry_pose_twist(raw)
+            if d is None:
+                return conv(des(raw), name)
+            return [_odometry_from_tuples(d[0], d[1], d[2], d[3], d[4], name)]
+    elif typ == C.T_RANGE:
+        def fast(raw: bytes) -> list[m.Message]:
+            d = cdr.decode_range(raw)
+            if d is None:
+                return conv(des(raw), name)
+            if math.isnan(d[6]):
+                raise _Skip("nonfinite")
+            return [m.Range(d[0], _f32(d[6]), _f32(d[4]), _f32(d[5]), _f32(d[3]), d[1], name)]
+    elif typ == C.T_ATTITUDE_COMMAND:
+        def fast(raw: bytes) -> list[m.Message]:
+            d = cdr.decode_attitude_command(raw)
+            if d is None:
+                return conv(des(raw), name)
+            return [m.AttitudeCommand(d[0], d[2], d[3], d[4], d[5], name)]
+    else:
+        def fast(raw: bytes) -> list[m.Message]:
+            d = cdr.decode_camera_info(raw)
+            if d is None:
+                return conv(des(raw), name)
+            return [m.CameraInfo(d[0], _camera_name(name, d[1]), d[3], d[2], d[6], d[5], d[4], d[1], name)]
+    return fast
 
 
 def open_log(path: str | Path, topics_map: dict[str, str] | None = None, *, allow_partial: bool = False,
