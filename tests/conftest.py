@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pytest
 
+import tunnelreport  # noqa: F401 - first, so that its numba cache directory applies before a test imports numba
+
 
 @pytest.fixture(scope="session")
 def tiny_camera_log(tmp_path_factory) -> Path:
