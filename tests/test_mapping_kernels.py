@@ -474,3 +474,19 @@ def _vidx_lanes(x, inv):
 @njit_plain
 def _vidx(x, inv):
     return K.vidx(x, inv)
+
+
+def test_numba_cache_is_keyed_by_every_jitted_source():
+    """numba does not invalidate a cached kernel when a jitted function it calls from another file changes;
+    the package keys its cache directory by all files with jitted code, so the list must be complete."""
+    import re
+    from pathlib import Path
+
+    import tunnelreport
+
+    root = Path(tunnelreport.__file__).parent
+    jitted = {str(p.relative_to(root)) for p in root.rglob("*.py") if re.search(r"^\s*@(njit|jit)\b|from numba import",
+                                                                            p.read_text(), re.M)}
+    assert jitted <= set(tunnelreport._JIT_SOURCES), jitted - set(tunnelreport._JIT_SOURCES)
+    d = tunnelreport._numba_cache_dir()
+    assert Path(d).parent.name == "numba" and len(Path(d).name) == 16

@@ -66,7 +66,7 @@ VOXEL_LIMIT = _VOFF - 1
 _TRUNC_BIT = 1 << 60
 
 _M1 = np.uint64(0xFF51AFD7ED558CCD)
-_S33 = np.uint64(33)
+_HSHIFT = np.uint64(40)
 
 # status codes of kernels that may need more blocks
 ST_OK = 0
@@ -95,11 +95,12 @@ def vidx_lanes(x, inv_vs):
 
 @njit(cache=True, inline="always")
 def _hmix(key, mask):
-    x = np.uint64(key)
-    x = x ^ (x >> _S33)
-    x = x * _M1
-    x = x ^ (x >> _S33)
-    return np.int64(x & np.uint64(mask))
+    """Table index of a packed key: multiplicative hashing, bits 40+ of key x odd constant (every key bit
+    below them reaches them; keys pack the z index in their low bits, so low product bits would ignore x).
+    One multiply on the look-up path: the ray walks do a look-up per block they cross. Tables of up to
+    2^24 entries use all their slots; larger ones stay correct, with longer probes."""
+    x = np.uint64(key) * _M1
+    return np.int64((x >> _HSHIFT) & np.uint64(mask))
 
 
 @njit(cache=True, inline="always")
