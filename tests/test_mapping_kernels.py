@@ -196,8 +196,13 @@ def test_long_rays_through_a_sparse_map_match_reference(seed, vs):
             assert res.hit[r] and tuple(res.ijk[r]) == got[0] and res.distance_m[r] == got[1], r
     if len(occ):
         assert hits > 0
-    bad = M.raycast(vmap, np.zeros(3), np.array([[np.inf, 0.0, 0.0], [np.nan, 1.0, 0.0], [1.0, -np.inf, 2.0]]), 30.0)
-    assert not bad.hit.any()  # non-finite rays end (no hit), they do not hang the walk
+    # non-finite rays end (no hit), they do not hang the walk (an inf direction normalises to nan, whose voxel
+    # index is -2^63: a walk of ~2^63 steps where the origin's block holds occupied voxels)
+    bad_d = np.array([[np.inf, 0.0, 0.0], [np.nan, 1.0, 0.0], [1.0, -np.inf, 2.0], [1.0, 0.0, 0.0]])
+    for o in [*occ[:3] * vs, np.zeros(3)]:
+        bad = M.raycast(vmap, np.vstack([np.repeat(o[None], 3, 0), [np.nan, 0.0, 0.0]]), bad_d, 30.0)
+        assert not bad.hit.any()
+        assert M.mark_inspected(vmap, o, bad_d[:3], 30.0, 25.0, np.array([0]), count_only=True) == 0
     g = M.mark_inspected(vmap, O[:1], D[:72], 30.0, 25.0, np.array([0]), count_only=True)
     assert g == rmap.mark_inspected(O[0], D[:72], 30.0, 25.0, np.array([0]), count_only=True)
 

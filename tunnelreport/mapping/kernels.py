@@ -947,6 +947,10 @@ def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, 
     ex = ox + dx * length
     ey = oy + dy * length
     ez = oz + dz * length
+    if not abs(ex) + abs(ey) + abs(ez) < np.inf:
+        # a non-finite origin, direction or length: no hit (its voxel indices would be garbage, and a walk
+        # over ~2^63 crossings would not end)
+        return np.int64(-1), i, j, k, np.inf
     sx, tmx, tdx, nx = _dda_axis(i, vidx(ex, inv_vs), ox, ex - ox, vs)
     sy, tmy, tdy, ny = _dda_axis(j, vidx(ey, inv_vs), oy, ey - oy, vs)
     sz, tmz, tdz, nz = _dda_axis(k, vidx(ez, inv_vs), oz, ez - oz, vs)
