@@ -174,22 +174,31 @@ class AttitudeCommandLayout:
                      {"sec": sec, "nsec": nsec, "f": f})
 
 
-def _header(mv: memoryview) -> tuple[int, str, int] | None:
-    """(stamp_ns, frame_id, offset just after the frame_id string) of a little-endian CDR message that
-    starts with a std_msgs/Header, or None (not little-endian CDR, or too short)."""
-    n = len(mv)
-    if n < 16 or mv[0] != 0 or mv[1] != 1:
-        return None
-    sec, nsec, len1 = struct.unpack_from("<iII", mv, 4)
-    p = 12 + 4  # payload offset 12 -> absolute 16
-    if len1 == 0 or p + len1 > n:
-        return None
-    return sec * _NS + nsec, bytes(mv[p:p + len1 - 1]).decode("utf-8", "replace"), p + len1
-
-
 def _at(p: int, a: int) -> int:
     """Absolute offset ``p`` aligned to ``a`` relative to the CDR payload (which starts at byte 4)."""
     return 4 + _align(p - 4, a)
+
+
+def _string(mv: memoryview, p: int) -> tuple[str, int] | None:
+    """The CDR string at absolute offset ``p`` (aligned to 4 here) and the offset after it, or None."""
+    p = _at(p, 4)
+    if p + 4 > len(mv):
+        return None
+    (ln,) = struct.unpack_from("<I", mv, p)
+    p += 4
+    if ln == 0 or p + ln > len(mv):
+        return None
+    return bytes(mv[p:p + ln - 1]).decode("utf-8", "replace"), p + ln
+
+
+def _header(mv: memoryview) -> tuple[int, str, int] | None:
+    """(stamp_ns, frame_id, offset just after the frame_id string) of a little-endian CDR message that
+    starts with a std_msgs/Header, or None (not little-endian CDR, or too short)."""
+    if len(mv) < 16 or mv[0] != 0 or mv[1] != 1:
+        return None
+    sec, nsec = struct.unpack_from("<iI", mv, 4)
+    f = _string(mv, 12)  # payload offset 8
+    return None if f is None else (sec * _NS + nsec, f[0], f[1])
 
 
 def _odometry_head(mv: memoryview) -> tuple[int, str, str, int] | None:
@@ -198,17 +207,12 @@ def _odometry_head(mv: memoryview) -> tuple[int, str, str, int] | None:
     if h is None:
         return None
     stamp, frame_id, p = h
-    n = len(mv)
-    p = _at(p, 4)
-    if p + 4 > n:
+    c = _string(mv, p)
+    if c is None:
         return None
-    (len2,) = struct.unpack_from("<I", mv, p)
-    p += 4
-    if len2 == 0 or p + len2 > n:
-        return None
-    child = bytes(mv[p:p + len2 - 1]).decode("utf-8", "replace")
-    p = _at(p + len2, 8)
-    if p + 85 * 8 > n:
+    child, p = c
+    p = _at(p, 8)
+    if p + 85 * 8 > len(mv):
         return None
     return stamp, frame_id, child, p
 
@@ -259,14 +263,14 @@ def decode_camera_info(raw: bytes | memoryview) -> tuple[int, str, int, int, str
     stamp, frame_id, p = h
     n = len(mv)
     p = _at(p, 4)
-    if p + 12 > n:
+    if p + 8 > n:
         return None
-    height, width, ln = struct.unpack_from("<III", mv, p)
-    p += 12
-    if ln == 0 or p + ln > n:
+    height, width = struct.unpack_from("<II", mv, p)
+    m = _string(mv, p + 8)
+    if m is None:
         return None
-    model = bytes(mv[p:p + ln - 1]).decode("utf-8", "replace")
-    p = _at(p + ln, 4)
+    model, p = m
+    p = _at(p, 4)
     if p + 4 > n:
         return None
     (nd,) = struct.unpack_from("<I", mv, p)
