@@ -997,7 +997,9 @@ def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, 
                     axis = 1
                     E = Ey
                     if not E < np.inf:
-                        return np.int64(-1), i, j, k, np.inf  # nan times (a non-finite ray)
+                        # nan times: the ray is finite (see above), but a segment component so small that
+                        # 1 / d overflows gives inf * 0; without this the loop would not end
+                        return np.int64(-1), i, j, k, np.inf
                     bj += sy
                     by_m += BLOCK_SIDE
                     Ey = tmy + by_m * tdy if by_m < Ny else np.inf

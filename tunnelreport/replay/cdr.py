@@ -229,10 +229,10 @@ def decode_range(raw: bytes | memoryview) -> tuple[int, str, int, float, float, 
     if h is None:
         return None
     stamp, frame_id, p = h
-    end = _at(p + 1, 4) + 16
-    if not end <= len(mv) <= end + 3:  # (writers may pad the message to 4 bytes)
+    pf = _at(p + 1, 4)  # the four float32 after radiation_type
+    if not pf + 16 <= len(mv) <= pf + 19:  # (writers may pad the message to 4 bytes)
         return None
-    return (stamp, frame_id, mv[p], *_RANGE.unpack_from(mv, _at(p + 1, 4)))
+    return (stamp, frame_id, mv[p], *_RANGE.unpack_from(mv, pf))
 
 
 _CMD = struct.Struct("<4d")
