@@ -45,13 +45,13 @@ from typing import Any, Literal
 import numpy as np
 
 from tunnelreport import messages as M
-from tunnelreport.arrays import union_sorted, unique_sorted
 from tunnelreport.errors import BadInput, LogError
 from tunnelreport.geometry.se3 import matrix_to_quat_xyzw
 from tunnelreport.geometry.se3 import quat_xyzw_to_matrix_one as _quat_to_R
 from tunnelreport.localization.lateral import LATERAL_MODES
 from tunnelreport.localization.mapmatch import MAPMATCH_MODES
 from tunnelreport.replay import contract as C
+from tunnelreport.replay.coverage import VoxelCoverage
 
 _NS = 1_000_000_000
 Z_MODES = ("off", "range", "apriltag")
@@ -290,115 +290,6 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                                                                                          keepdims=True)
 
 
-# =============================================================================================
-# Coverage table (per voxel, vectorised merges)
-
-
-class _VoxelCoverage:
-    """Accumulates first hits of inspection rays per voxel key (packed ijk)."""
-
-    def __init__(self) -> None:
-        self.keys = np.zeros(0, np.int64)
-        self.d = np.zeros(0)
-        self.cam = np.zeros(0, np.int16)
-        self.stamp = np.zeros(0, np.int64)
-        self.dir = np.zeros((0, 3))
-        self.views = np.zeros(0, np.int64)
-        self.img_d = np.zeros(0)
-        self.img_cam = np.zeros(0, np.int16)
-        self.img_stamp = np.zeros(0, np.int64)
-        self._buf: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, np.ndarray, np.ndarray]] = []
-        self._n = 0
-
-    @staticmethod
-    def pack(ijk: np.ndarray) -> np.ndarray:
-        o = np.int64(1 << 20)
-        i = ijk.astype(np.int64) + o
-        return (i[:, 0] << 42) | (i[:, 1] << 21) | i[:, 2]
-
-    @staticmethod
-    def unpack(keys: np.ndarray) -> np.ndarray:
-        m = (1 << 21) - 1
-        o = 1 << 20
-        return np.column_stack([(keys >> 42) & m, (keys >> 21) & m, keys & m]).astype(np.int64) - o
-
-    def add(self, ijk: np.ndarray, d: np.ndarray, cam: np.ndarray, stamp: int, dirs: np.ndarray,
-            has_image: np.ndarray) -> None:
-        """First hits of one trigger's rays; reduced here to one row per voxel (its best ray), plus the
-        best ray among cameras with a logged image (flagged rows)."""
-        key = self.pack(ijk)
-        cam = cam.astype(np.int16)
-        order = np.lexsort((cam, d, key))
-        k = key[order]
-        first = np.ones(len(k), bool)
-        first[1:] = k[1:] != k[:-1]
-        sel = order[first]
-        rows = [(key[sel], d[sel], cam[sel], dirs[sel], np.zeros(len(sel), bool), np.ones(len(sel), bool))]
-        if has_image.any():
-            o2 = order[has_image[order]]
-            k2 = key[o2]
-            f2 = np.ones(len(k2), bool)
-            f2[1:] = k2[1:] != k2[:-1]
-            s2 = o2[f2]
-            rows.append((key[s2], d[s2], cam[s2], dirs[s2], np.ones(len(s2), bool), np.zeros(len(s2), bool)))
-        for r in rows:
-            self._buf.append((r[0], r[1], r[2], stamp, r[3], r[4], r[5]))
-            self._n += len(r[0])
-        if self._n > 500_000:
-            self.flush()
-
-    def flush(self) -> None:
-        if not self._buf:
-            return
-        k = np.concatenate([b[0] for b in self._buf])
-        d = np.concatenate([b[1] for b in self._buf])
-        c = np.concatenate([b[2] for b in self._buf])
-        st = np.concatenate([np.full(len(b[0]), b[3], np.int64) for b in self._buf])
-        dr = np.vstack([b[4] for b in self._buf])
-        img = np.concatenate([b[5] for b in self._buf])  # rows for the best-image columns
-        view = np.concatenate([b[6] for b in self._buf])  # rows for the best-view columns (one per voxel)
-        self._buf, self._n = [], 0
-        new = np.setdiff1d(unique_sorted(k), self.keys, assume_unique=True)
-        if len(new):
-            allk = union_sorted(self.keys, new)
-            idx_old = np.searchsorted(allk, self.keys)
-            n = len(allk)
-
-            def grow(a, fill):
-                out = np.full((n,) + a.shape[1:], fill, a.dtype)
-                out[idx_old] = a
-                return out
-
-            self.d, self.cam, self.stamp = grow(self.d, np.inf), grow(self.cam, -1), grow(self.stamp, -1)
-            self.dir, self.views = grow(self.dir, np.nan), grow(self.views, 0)
-            self.img_d, self.img_cam = grow(self.img_d, np.inf), grow(self.img_cam, -1)
-            self.img_stamp = grow(self.img_stamp, -1)
-            self.keys = allk
-        row = np.searchsorted(self.keys, k)
-        # views: one best-view row per (voxel, trigger)
-        np.add.at(self.views, row[view], 1)
-        self._best(row[view], d[view], c[view], st[view], dr[view], None)
-        if img.any():
-            self._best(row[img], d[img], c[img], st[img], dr[img], "img")
-
-    def _best(self, row, d, c, st, dr, which) -> None:
-        # per row the smallest distance; ties: lower camera, then earlier stamp (the map's tie rule)
-        order = np.lexsort((st, c, d, row))
-        first = np.ones(len(order), bool)
-        first[1:] = row[order][1:] != row[order][:-1]
-        sel = order[first]
-        r = row[sel]
-        if which is None:
-            cur_d, cur_c = self.d[r], self.cam[r]
-            better = (d[sel] < cur_d) | ((d[sel] == cur_d) & (c[sel] < cur_c))
-            r, sel = r[better], sel[better]
-            self.d[r], self.cam[r], self.stamp[r], self.dir[r] = d[sel], c[sel], st[sel], dr[sel]
-        else:
-            better = d[sel] < self.img_d[r]
-            r, sel = r[better], sel[better]
-            self.img_d[r], self.img_cam[r], self.img_stamp[r] = d[sel], c[sel], st[sel]
-
-
 def ring_coordinate(profile, y_l: np.ndarray, z_l: np.ndarray, step_m: float = 0.005) -> np.ndarray:
     """Ring coordinate u (m along the profile) of the closest profile point to each (y_l, z_l).
 
@@ -575,7 +466,8 @@ class _Engine:
         self.gain = InspectionGain(self.bundle, ctx.d_sensed)
         self.mark_len = max(4.0, ctx.d_sensed + 0.5)  # InspectionGain.mark's ray length
         self.T_base_from_depth = rig.depth.mount.T_base_from_optical()
-        self.cov = _VoxelCoverage()
+        self.cov = VoxelCoverage()
+        self._no_img = np.zeros(len(self.visual), bool)
         self.est = PoseBuffer()
         self.gt = PoseBuffer()
         if ctx.takeoff is not None:
@@ -880,16 +772,14 @@ class _Engine:
         newly, rc = mark_inspected(self.vmap, o, d, self.mark_len, self.gain.d_sensed, self.bundle.camera_idx,
                                    hits=True)
         self.sensed_series.append((t, newly))
-        hit = rc.hit
-        if hit.any():
-            cam = self.bundle.camera_idx[hit]
-            has_img = np.zeros(len(cam), bool)
+        img_cam = self._no_img
+        if imgs:
+            img_cam = np.zeros(len(self.visual), bool)
             for name in imgs:
                 ci = self.cam_index.get(name)
                 if ci is not None:
-                    has_img |= cam == ci
-            dn = d[hit] / np.linalg.norm(d[hit], axis=1, keepdims=True)
-            self.cov.add(rc.ijk[hit], rc.distance_m[hit], cam, t, dn, has_img)
+                    img_cam[ci] = True
+        self.cov.add(rc.ijk, rc.distance_m, self.bundle.camera_idx, t, d, img_cam)
 
     def _on_image(self, t: int, cam: str) -> None:
         T = self.pose(t)
@@ -1071,19 +961,19 @@ class _Engine:
         if n:
             lo, hi = ijk.min(axis=0), ijk.max(axis=0)
             g_ijk, g_nrm, _ = K.gather_surface(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, lo, hi)
-            gk = _VoxelCoverage.pack(g_ijk)
+            gk = VoxelCoverage.pack(g_ijk)
             order = np.argsort(gk)
-            pos = np.searchsorted(gk[order], _VoxelCoverage.pack(ijk))
+            pos = np.searchsorted(gk[order], VoxelCoverage.pack(ijk))
             pos = np.clip(pos, 0, max(0, len(gk) - 1))
             ok = len(gk) > 0
             if ok:
-                match = gk[order][pos] == _VoxelCoverage.pack(ijk)
+                match = gk[order][pos] == VoxelCoverage.pack(ijk)
                 nn = g_nrm[order][pos]
                 ln = np.linalg.norm(nn, axis=1)
                 good = match & (ln > 1e-9)
                 normals[good] = nn[good] / ln[good, None]
         # coverage rows for the occupied voxels
-        keys = _VoxelCoverage.pack(ijk)
+        keys = VoxelCoverage.pack(ijk)
         cv = self.cov
         r = np.searchsorted(cv.keys, keys)
         r = np.clip(r, 0, max(0, len(cv.keys) - 1))
