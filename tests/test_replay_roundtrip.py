@@ -367,3 +367,52 @@ def test_fast_range_and_camera_info_decoders_equal_rosbags(frame, model, nd, rng
         assert repr(_plain(fast(raw))) == repr(_plain(want))  # (repr: nan equals nan)
         for bad in (raw[:-5], raw + b"\x00" * 5, b"\x01" + raw[1:]):
             assert dec(bad) is None
+
+
+@settings(max_examples=40, deadline=None)
+@given(frames=st.lists(st.tuples(st.sampled_from(["odom", "", "o", "map_long_frame", "abcdefg"]),
+                                 st.sampled_from(["base_link", "", "b", "xyz"])), min_size=1, max_size=8),
+       seed=st.integers(0, 2**32 - 1))
+def test_cached_layout_odometry_decoder_equals_the_long_way_and_rosbags(frames, seed):
+    """OdometryDecoder (one struct unpack for messages laid out as the last one) gives what
+    decode_odometry_pose_twist gives for a stream whose frame ids change (every alignment), hands bad bytes
+    back (None), and the reader's fast Odometry / Reference messages equal its rosbags path's."""
+    from tunnelreport.replay.cdr import OdometryDecoder, decode_odometry_pose_twist
+    from tunnelreport.replay.reader import _conv_odometry, _conv_reference, _fast_decoder, _Skip
+
+    ts = C.typestore()
+    T = ts.types
+    rng = np.random.default_rng(seed)
+    dec = OdometryDecoder()
+    fast = {tp: _fast_decoder(C.T_ODOMETRY, tp, conv, lambda b: ts.deserialize_cdr(b, C.T_ODOMETRY))
+            for tp, conv in (("/odometry", _conv_odometry), (C.CONTROL_REFERENCE, _conv_reference))}
+    for frame, child in frames + frames[:1]:
+        s = int(rng.integers(0, 2**40))
+        vals = rng.normal(size=13)
+        if rng.random() < 0.2:
+            vals[int(rng.integers(0, 13))] = float(rng.choice([np.nan, np.inf]))
+        V3 = T["geometry_msgs/msg/Vector3"]
+        o = T[C.T_ODOMETRY](
+            header=T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=s // NS, nanosec=s % NS),
+                                            frame_id=frame), child_frame_id=child,
+            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](*vals[0:3]), orientation=T["geometry_msgs/msg/Quaternion"](
+                    *vals[3:7])), covariance=rng.normal(size=36)),
+            twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=T["geometry_msgs/msg/Twist"](
+                linear=V3(*vals[7:10]), angular=V3(*vals[10:13])), covariance=rng.normal(size=36)))
+        raw = bytes(ts.serialize_cdr(o, C.T_ODOMETRY))
+        for b in (raw, raw[:-9], b"\x01" + raw[1:], raw):
+            want = decode_odometry_pose_twist(b)
+            got = dec(b)
+            if want is None:
+                assert got is None
+                continue
+            assert got[:3] == want[:3] and repr(got[3]) == repr(want[3] + want[4])
+        for tp, conv in (("/odometry", _conv_odometry), (C.CONTROL_REFERENCE, _conv_reference)):
+            try:
+                ref = conv(ts.deserialize_cdr(raw, C.T_ODOMETRY), tp)
+            except _Skip:
+                with pytest.raises(_Skip):
+                    fast[tp](raw)
+                continue
+            assert repr(_plain(fast[tp](raw))) == repr(_plain(ref))

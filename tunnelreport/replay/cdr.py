@@ -314,3 +314,36 @@ def decode_odometry_pose_twist(raw: bytes | memoryview) -> tuple[int, str, str, 
         return None
     p = h[3]
     return h[0], h[1], h[2], _POSE.unpack_from(mv, p), _TWIST.unpack_from(mv, p + 43 * 8)
+
+
+class OdometryDecoder:
+    """:func:`decode_odometry_pose_twist` for a stream of messages with the same frame ids (one channel).
+
+    The bytes between the stamp and the float64 block (both frame-id strings and their padding) of the
+    last message decoded the long way are kept with a ``struct.Struct`` of the whole layout; a message with
+    those same bytes (and the CDR little-endian header, and the length) is then read in one unpack. Anything
+    else takes the long way and becomes the new layout. Returns ``(stamp_ns, frame_id, child_frame_id,
+    values)`` with values = position(3), quaternion xyzw(4), linear(3), angular(3) as floats, or None as
+    :func:`decode_odometry_pose_twist` does."""
+
+    __slots__ = ("_child", "_frame", "_need", "_p", "_pre", "_st")
+
+    def __init__(self) -> None:
+        self._pre: bytes | None = None
+        self._p = self._need = 0
+        self._st = struct.Struct("<iI")
+        self._frame = self._child = ""
+
+    def __call__(self, raw: bytes | memoryview) -> tuple[int, str, str, tuple] | None:
+        p = self._p
+        if self._pre is not None and raw[:2] == b"\x00\x01" and len(raw) >= self._need and raw[12:p] == self._pre:
+            v = self._st.unpack_from(raw, 4)
+            return v[0] * _NS + v[1], self._frame, self._child, v[2:]
+        mv = memoryview(raw)
+        h = _odometry_head(mv)
+        if h is None:
+            return None
+        stamp, self._frame, self._child, p = h
+        self._pre, self._p, self._need = bytes(mv[12:p]), p, p + 85 * 8
+        self._st = struct.Struct(f"<iI{p - 12}x7d{36 * 8}x6d")
+        return stamp, self._frame, self._child, self._st.unpack_from(mv, 4)[2:]

@@ -50,9 +50,15 @@ COVER_F = 5  # float columns: best distance, best ray direction x y z, best imag
 COVER_I = 6  # int columns: best camera, best stamp, views, last trigger, best image camera, best image stamp
 
 
+_COVER_CELL = (3 << 42) | (3 << 21) | 3  # the low two bits of each axis: a voxel's place in its 4 x 4 x 4 cell
+
+
 def _cover_hash(key, mask):  # pragma: no cover - compiled by numba
-    x = np.uint64(key) * np.uint64(0xFF51AFD7ED558CCD)
-    return np.int64((x >> np.uint64(40)) & np.uint64(mask))
+    """Home slot: the 4 x 4 x 4 cell's hash times 64 plus the voxel's place in the cell, so that the voxels
+    one trigger hits (a patch of wall) share cache lines instead of scattering over the table."""
+    cell = np.uint64(key & ~np.int64(_COVER_CELL)) * np.uint64(0xFF51AFD7ED558CCD)
+    local = ((key >> 38) & 48) | ((key >> 19) & 12) | (key & 3)
+    return np.int64(((cell >> np.uint64(40)) << np.uint64(6)) | np.uint64(local)) & mask
 
 
 def _cover_slot(keys, fv, iv, key, mask):  # pragma: no cover - compiled by numba

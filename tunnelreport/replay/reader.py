@@ -131,14 +131,18 @@ def _conv_odometry(o: Any, topic: str) -> list[m.Message]:
     return [m.Odometry(_stamp(o.header), p, q, v, w, o.header.frame_id, o.child_frame_id, topic)]
 
 
-def _odometry_from_tuples(stamp: int, frame: str, child: str, pose: tuple, twist: tuple,
-                          topic: str) -> m.Message:
-    if not math.isfinite(sum(pose) + sum(twist)):  # NaN/inf anywhere propagate to the sum
+def _odometry_from_values(stamp: int, frame: str, child: str, v: tuple, topic: str) -> m.Message:
+    """``v``: position(3), quaternion xyzw(4), linear(3), angular(3) velocity; the message's arrays are views
+    of one array (one allocation instead of four)."""
+    if topic == C.CONTROL_REFERENCE:  # (its angular velocity is not read: may be anything, as on rosbags' path)
+        if not math.isfinite(sum(v[0:10])):
+            raise _Skip("nonfinite")
+        a = np.array(v[0:10])
+        return m.Reference(stamp, a[0:3], a[7:10], _yaw(a[3:7]), topic)
+    if not math.isfinite(sum(v)):  # NaN/inf anywhere propagate to the sum
         raise _Skip("nonfinite")
-    arr = np.array
-    if topic == C.CONTROL_REFERENCE:
-        return m.Reference(stamp, arr(pose[0:3]), arr(twist[0:3]), _yaw(np.array(pose[3:7])), topic)
-    return m.Odometry(stamp, arr(pose[0:3]), arr(pose[3:7]), arr(twist[0:3]), arr(twist[3:6]), frame, child, topic)
+    a = np.array(v)
+    return m.Odometry(stamp, a[0:3], a[3:7], a[7:10], a[10:13], frame, child, topic)
 
 
 def _conv_reference(o: Any, topic: str) -> list[m.Message]:
@@ -293,8 +297,10 @@ def pointcloud_xyz(height: int, width: int, point_step: int, row_step: int, fiel
     arr = np.frombuffer(buf, dtype=dt, count=n)
     pts = np.empty((n, 3), dtype=np.float32)
     pts[:, 0], pts[:, 1], pts[:, 2] = arr["x"], arr["y"], arr["z"]
-    ok = np.isfinite(pts).all(axis=1)
-    return pts if ok.all() else pts[ok]
+    fin = np.isfinite(pts)
+    if fin.all():  # (one flat reduction; all(axis=1) over rows of 3 costs ~10x more)
+        return pts
+    return pts[fin.all(axis=1)]
 
 
 def _conv_cloud(o: Any, topic: str) -> list[m.Message]:
@@ -910,11 +916,13 @@ def _fast_decoder(typ: str, name: str, conv: Callable[[Any, str], list[m.Message
     from tunnelreport.replay import cdr
 
     if typ == C.T_ODOMETRY:
+        odo = cdr.OdometryDecoder()
+
         def fast(raw: bytes) -> list[m.Message]:
-            d = cdr.decode_odometry_pose_twist(raw)
+            d = odo(raw)
             if d is None:
                 return conv(des(raw), name)
-            return [_odometry_from_tuples(d[0], d[1], d[2], d[3], d[4], name)]
+            return [_odometry_from_values(d[0], d[1], d[2], d[3], name)]
     elif typ == C.T_RANGE:
         def fast(raw: bytes) -> list[m.Message]:
             d = cdr.decode_range(raw)
