@@ -32,12 +32,14 @@ coverage table holds one row per surface voxel, clouds are integrated and droppe
 from __future__ import annotations
 
 import bisect
+import contextlib
 import dataclasses
+import gc
 import heapq
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -445,9 +447,26 @@ def replay(log_path: str | Path, options: ReplayOptions | None = None,
             raise LogError(f"{log_path}: --z-correction apriltag needs {C.APRILTAGS}; present: "
                            f"{', '.join(sorted(topics))}")
         eng = _Engine(log, opt, ctx, topics, has_depth, warnings, progress)
-        eng.run()
+        with _gc_paused():
+            eng.run()
         res = eng.finish(wall0)
     return res
+
+
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector off while the log streams through (restored after, cycles then
+    collected once). The stream allocates a few small objects per message, freed by reference counting,
+    but each allocation burst triggers generational collections that walk the engine's long-lived state:
+    measured ~5 % of a 1750 s replay (70.9 -> 67.5 s)."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+            gc.collect()
 
 
 class _Engine:
