@@ -135,6 +135,44 @@ def test_integration_and_classification_match_reference(seed, vs, min_hits, fram
     f = vmap.flags[: n * K.BLOCK_VOXELS].reshape(n, K.BLOCK_VOXELS)
     assert np.array_equal(vmap.blk[:n, 3], ((f & K.OCC) != 0).sum(axis=1))
     assert np.array_equal(vmap.blk[:n, 4], ((f & 3) != 0).sum(axis=1))
+    assert np.array_equal(vmap.blk[:n, 7], ((f & K.FREE) != 0).sum(axis=1))
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), vs=VOXELS)
+def test_integration_through_all_free_blocks_matches_reference(seed, vs):
+    """Once blocks are all free, cast_rays crosses them at block resolution: rays through them, ending in them
+    with a hit (a point in free space) or cut at max range inside them, along the axes and through block
+    corners, change the same voxels as the reference walk."""
+    rng = np.random.default_rng(seed)
+    vmap = M.VoxelMap(M.MapParams(voxel_size_m=vs, min_hits=1, initial_blocks=4))
+    rmap = ref.ReferenceMap(voxel_size_m=vs, min_hits=1)
+    # a sphere of 18 voxels' radius seen densely (~6000 rays) from near its centre: the blocks inside are all free
+    q = np.arange(6000) + 0.5
+    z = 1.0 - 2.0 * q / q.size
+    phi = q * math.pi * (3.0 - math.sqrt(5.0))
+    sphere = np.column_stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z]) * 18 * vs
+    for o in rng.uniform(-0.5, 0.5, (2, 3)) * vs:
+        pts = o + sphere
+        M.integrate_cloud(vmap, pts, o, 30 * vs)
+        rmap.integrate(pts, o, 30 * vs)
+    n = vmap.n_blocks
+    assert (vmap.blk[:n, 7] == K.BLOCK_VOXELS).sum() >= 1  # the case under test exists
+    side = K.BLOCK_SIDE * vs
+    corner = np.round(rng.uniform(-1.0, 1.0, 3)) * side  # a block corner near the centre
+    for o in (rng.uniform(-3.0, 3.0, 3) * vs, corner):
+        d = np.vstack([rng.normal(size=(50, 3)), [[1, 0, 0], [0, -1, 0], [0, 0, 1], [1, 1, 0], [1, 1, 1],
+                                                   [-1, 2, 2]]])
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        r = np.concatenate([rng.uniform(2.0, 14.0, 30), rng.uniform(14.0, 25.0, len(d) - 30)]) * vs
+        pts = o + d * r[:, None]  # ends in free space (hits there), at the sphere, and beyond max range
+        for mr in (9 * vs, 30 * vs):
+            M.integrate_cloud(vmap, pts, o, mr)
+            rmap.integrate(pts, o, mr)
+            _assert_same(vmap, rmap)
+    n = vmap.n_blocks
+    f = vmap.flags[: n * K.BLOCK_VOXELS].reshape(n, K.BLOCK_VOXELS)
+    assert np.array_equal(vmap.blk[:n, 7], ((f & K.FREE) != 0).sum(axis=1))
 
 
 @SETTINGS

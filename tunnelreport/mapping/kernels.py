@@ -6,9 +6,10 @@ Storage (see ``voxel_map.py`` for the owner object):
   through an open-addressing hash table (``hkeys`` int64, ``hvals`` int32, linear probing, load <= 0.5)
   that maps the packed key to a *slot*; every per-voxel field is a flat array of ``capacity * 512``
   entries and voxel ``(i, j, k)`` lives at ``slot * 512 + ((i & 7) << 6 | (j & 7) << 3 | (k & 7))``.
-* ``blk`` int32 ``(capacity, 7)``: block coordinates, number of occupied voxels, number of observed
+* ``blk`` int32 ``(capacity, 8)``: block coordinates, number of occupied voxels, number of observed
   voxels, dirty flag (the surface classes of the block must be recomputed), neighbour blocks to mark
-  dirty (bit mask, expanded lazily).
+  dirty (bit mask, expanded lazily), number of voxels seen free (512: ray casting crosses the block at
+  block resolution).
 * ``meta`` int64 ``(4,)``: ``[n_blocks, n_dirty, 0, 0]``; ``dlist`` int32 ``(capacity,)``: dirty slots.
 * ``flags`` uint8 per voxel: bit 0 seen free, bit 1 occupied, bit 2 inspected (sensed within
   ``d_sensed``), bits 3-4 surface class (0 none, 1 floor, 2 wall, 3 ceiling).
@@ -183,6 +184,7 @@ def alloc_slot(hkeys, hvals, blk, dlist, meta, bx, by, bz):
     blk[n, 4] = 0
     blk[n, 5] = 0
     blk[n, 6] = 0
+    blk[n, 7] = 0
     meta[0] = n + 1
     _set_dirty(blk, dlist, meta, n)
     return np.int64(n)
@@ -616,6 +618,10 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
     gets ``bseen[slot] = now`` (the map's odometer, see ``VoxelMap.odometer_m``), every block a ray ends
     in with a hit ``bhit[slot] = now``.
 
+    Blocks whose voxels are all free already (``blk[slot, 7]`` counts a block's free voxels) are crossed at
+    block resolution, as ``_first_occupied`` crosses blocks without occupied voxels: a ray changes nothing
+    in them but ``bseen`` (and its end voxel, if it ends there with a hit). The voxels changed are the same.
+
     Returns (next_ray, status): status ST_NEED_BLOCKS means ray ``next_ray`` needs a block that does not
     fit; grow and call again with ``start = next_ray``. ``counters`` int64 (4,) accumulates
     [rays, voxel visits, newly observed voxels, newly occupied voxels].
@@ -644,13 +650,112 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
         Tx = tmx if nx > 0 else np.inf
         Ty = tmy if ny > 0 else np.inf
         Tz = tmz if nz > 0 else np.inf
+        # block-level crossings need finite crossing times (a segment component so small that 1 / d overflows
+        # gives inf or nan ones): such a ray walks voxel by voxel
+        can_skip = ((nx == 0 or abs(tmx) + tdx < np.inf) and (ny == 0 or abs(tmy) + tdy < np.inf)
+                    and (nz == 0 or abs(tmz) + tdz < np.inf))
+        itx = abs(ex - ox) * inv_vs  # ~ 1 / t_delta: seeds _n_before's estimate only
+        ity = abs(ey - oy) * inv_vs
+        itz = abs(ez - oz) * inv_vs
         slot = alloc_slot(hkeys, hvals, blk, dlist, meta, i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
         if slot < 0:
             return r, ST_NEED_BLOCKS
         bseen[slot] = now
         v = slot * BLOCK_VOXELS + local_index(i, j, k)
-        for s in range(total + 1):
-            if s == total and hit:
+        skip = can_skip and blk[slot, 7] == BLOCK_VOXELS
+        while True:
+            if skip:
+                # as in _first_occupied: each axis' next block crossing by its event number in the voxel walk
+                bx_m = mx + ((LOCAL_MASK - (i & LOCAL_MASK)) if sx > 0 else (i & LOCAL_MASK))
+                by_m = my + ((LOCAL_MASK - (j & LOCAL_MASK)) if sy > 0 else (j & LOCAL_MASK))
+                bz_m = mz + ((LOCAL_MASK - (k & LOCAL_MASK)) if sz > 0 else (k & LOCAL_MASK))
+                Nx = mx + nx
+                Ny = my + ny
+                Nz = mz + nz
+                bi = i >> BLOCK_SHIFT
+                bj = j >> BLOCK_SHIFT
+                bk = k >> BLOCK_SHIFT
+                Ex = tmx + bx_m * tdx if bx_m < Nx else np.inf
+                Ey = tmy + by_m * tdy if by_m < Ny else np.inf
+                Ez = tmz + bz_m * tdz if bz_m < Nz else np.inf
+                sl = slot
+                ends_here = False
+                while True:
+                    if Ex <= Ey and Ex <= Ez:  # ties: x before y before z, as in the voxel walk
+                        if Ex == np.inf:
+                            ends_here = True  # no crossing left: the ray ends in this (all free) block
+                            break
+                        axis = 0
+                        E = Ex
+                        bi += sx
+                        bx_m += BLOCK_SIDE
+                        Ex = tmx + bx_m * tdx if bx_m < Nx else np.inf
+                    elif Ey <= Ez:
+                        axis = 1
+                        E = Ey
+                        bj += sy
+                        by_m += BLOCK_SIDE
+                        Ey = tmy + by_m * tdy if by_m < Ny else np.inf
+                    else:
+                        axis = 2
+                        E = Ez
+                        bk += sz
+                        bz_m += BLOCK_SIDE
+                        Ez = tmz + bz_m * tdz if bz_m < Nz else np.inf
+                    sl = get_slot(hkeys, hvals, bi, bj, bk)
+                    if sl < 0 or blk[sl, 7] != BLOCK_VOXELS:
+                        break
+                    bseen[sl] = now
+                if ends_here:
+                    if not hit:
+                        break  # every voxel left on the ray is free already
+                    # straight to the end voxel, the hit
+                    i += sx * nx
+                    j += sy * ny
+                    k += sz * nz
+                    mx += nx
+                    my += ny
+                    mz += nz
+                    nx = 0
+                    ny = 0
+                    nz = 0
+                    slot = sl
+                else:
+                    # enter block (bi, bj, bk) at event E of ``axis``: every axis' crossings up to that event
+                    if axis == 0:
+                        cx = bx_m - BLOCK_SIDE + 1 - mx
+                        cy = _n_before(tmy, my, tdy, ity, ny, E, False)
+                        cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
+                    elif axis == 1:
+                        cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
+                        cy = by_m - BLOCK_SIDE + 1 - my
+                        cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
+                    else:
+                        cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
+                        cy = _n_before(tmy, my, tdy, ity, ny, E, True)
+                        cz = bz_m - BLOCK_SIDE + 1 - mz
+                    i += sx * cx
+                    j += sy * cy
+                    k += sz * cz
+                    mx += cx
+                    my += cy
+                    mz += cz
+                    nx -= cx
+                    ny -= cy
+                    nz -= cz
+                    Tx = tmx + mx * tdx if nx > 0 else np.inf
+                    Ty = tmy + my * tdy if ny > 0 else np.inf
+                    Tz = tmz + mz * tdz if nz > 0 else np.inf
+                    if sl < 0:
+                        sl = alloc_slot(hkeys, hvals, blk, dlist, meta, bi, bj, bk)
+                        if sl < 0:
+                            return r, ST_NEED_BLOCKS
+                    bseen[sl] = now
+                    slot = sl
+                v = slot * BLOCK_VOXELS + local_index(i, j, k)
+                skip = False
+            last = nx + ny + nz == 0
+            if last and hit:
                 bhit[slot] = now
                 h = np.int64(hits[v])
                 if h < 255:
@@ -679,11 +784,12 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
             f = flags[v]
             if (f & FREE) == 0:
                 flags[v] = f | FREE
+                blk[slot, 7] += 1
                 if (f & OCC) == 0:
                     blk[slot, 4] += 1
                     counters[2] += 1
                     _dirty_neighbourhood(hkeys, hvals, blk, dlist, meta, slot, i, j, k)
-            if s == total:
+            if last:
                 break
             moved = False
             if Tx <= Ty and Tx <= Tz:
@@ -720,6 +826,7 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
                     return r, ST_NEED_BLOCKS
                 bseen[slot] = now
                 v = slot * BLOCK_VOXELS + local_index(i, j, k)
+                skip = can_skip and blk[slot, 7] == BLOCK_VOXELS
         counters[0] += 1
         counters[1] += total + 1
     return ends.shape[0], ST_OK

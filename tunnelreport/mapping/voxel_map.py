@@ -140,7 +140,7 @@ class VoxelMap:
     # --- storage ---------------------------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
         nv = cap * K.BLOCK_VOXELS
-        self.blk = np.zeros((cap, 7), np.int32)
+        self.blk = np.zeros((cap, 8), np.int32)
         self.dlist = np.zeros(cap, np.int32)
         self.flags = np.zeros(nv, np.uint8)
         self.hits = np.zeros(nv, np.uint8)
@@ -814,6 +814,7 @@ def from_arrays(arrays: dict[str, np.ndarray], params: MapParams | None = None) 
     slot_of = slots[inv]
     np.add.at(vmap.blk[:, 3], slot_of[(f & K.OCC) != 0], 1)
     np.add.at(vmap.blk[:, 4], slot_of[(f & 3) != 0], 1)
+    np.add.at(vmap.blk[:, 7], slot_of[(f & K.FREE) != 0], 1)
     vmap.refresh_classes()
     return vmap
 
