@@ -109,6 +109,8 @@ class ZCorrector:
         self._acc: deque[float] = deque(maxlen=p.window)
         self._recent: deque[float] = deque(maxlen=p.rough_window)
         self._tags: deque[float] = deque(maxlen=p.tag_window)
+        T = np.asarray(self.T_base_from_rangefinder, float)
+        self._rf_mount = (tuple(float(v) for v in T[:3, 0]), tuple(float(v) for v in T[:3, 3]))
 
     @classmethod
     def for_rig(cls, rig, params: ZCorrectionParams | None = None, tunnel=None) -> ZCorrector:
@@ -138,14 +140,33 @@ class ZCorrector:
 
     def update_range(self, range_m: float, T_map_from_base_est: np.ndarray, min_range_m: float = 0.0,
                      max_range_m: float = math.inf) -> float:
+        """Feed one rangefinder reading (m) with the estimated body pose (4, 4) at its stamp."""
+        r2 = T_map_from_base_est[2]
+        return self._range(range_m, float(r2[0]), float(r2[1]), float(r2[2]), float(r2[3]), min_range_m,
+                           max_range_m)
+
+    def update_range_pose(self, range_m: float, p: np.ndarray, q_xyzw: np.ndarray, min_range_m: float = 0.0,
+                          max_range_m: float = math.inf) -> float:
+        """:meth:`update_range` with the pose as position and quaternion (as odometry carries it): only the
+        rotation's third row is needed, in scalar arithmetic (the replay feeds every reading; 4 x 4 products
+        and numpy scalars were most of its cost)."""
+        x, y, z, w = (float(v) for v in q_xyzw)
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        x, y, z, w = x / n, y / n, z / n, w / n
+        return self._range(range_m, 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+                           float(p[2]), min_range_m, max_range_m)
+
+    def _range(self, range_m: float, r20: float, r21: float, r22: float, pz: float, min_range_m: float,
+               max_range_m: float) -> float:
+        """One reading given the third row (r20 r21 r22, z) of the estimated body pose."""
         p = self.params
         if not (math.isfinite(range_m) and min_range_m <= range_m <= max_range_m):
             return self.offset_m
-        T = T_map_from_base_est @ self.T_base_from_rangefinder
-        beam = T[:3, 0]
-        if beam[2] > -math.cos(p.max_tilt_rad):  # not pointing down within max_tilt
+        (bx, by, bz), (tx, ty, tz) = self._rf_mount
+        beam_z = r20 * bx + r21 * by + r22 * bz  # the beam (the link's +x) in the map frame, z component
+        if beam_z > -math.cos(p.max_tilt_rad):  # not pointing down within max_tilt
             return self.offset_m
-        z_floor_est = float(T[2, 3] + range_m * beam[2])
+        z_floor_est = pz + (r20 * tx + r21 * ty + r22 * tz) + range_m * beam_z
         if self._floor_ref is None:
             self._ref.append(z_floor_est)
             if len(self._ref) >= p.ref_samples:

@@ -815,11 +815,10 @@ class _Engine:
         self.last_range = r.range_m
         if self.zc is None or self.zc.params.mode != "range":
             return
-        T = self.est.at(t)
-        if T is None:
+        pq = self.est.at(t)
+        if pq is None:
             return
-        Tb = _T(T[0], _quat_to_R(T[1]))
-        off = self.zc.update(r, Tb)
+        off = self.zc.update_range_pose(r.range_m, pq[0], pq[1], r.min_range_m, r.max_range_m)
         self._zbuf.append((t, off))
 
     def _on_tag(self, t: int, det: M.AprilTagDetection) -> None:

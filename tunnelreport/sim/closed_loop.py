@@ -302,9 +302,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                 for i_s, r_i in zip(sel, rr, strict=True):
                     # the logged Range is float32: correct with exactly what the log carries
                     # the pose as the log carries it (quaternion), so replay computes the same offsets
-                    R_log = quat_xyzw_to_matrix(rpy_to_quat_xyzw(*ea[i_s]))
-                    zc.update_range(M.f32_decimal(r_i), _T_from(ep[i_s], R_log),
-                                    rig.rangefinder.min_range_m, rig.rangefinder.max_range_m)
+                    zc.update_range_pose(M.f32_decimal(r_i), ep[i_s], rpy_to_quat_xyzw(*ea[i_s]),
+                                         rig.rangefinder.min_range_m, rig.rangefinder.max_range_m)
                     z_hist.append((int(stamps[i_s]), zc.offset_m))
                 z_off = zc.offset_m
         seg = np.linalg.norm(np.diff(np.vstack([true_log[k], sub_states[:, :3]]), axis=0), axis=1).sum()
