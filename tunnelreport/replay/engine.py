@@ -234,7 +234,10 @@ class PoseBuffer:
         return self.t[-1] if self.t else -(2**63)
 
     def trim(self, t_keep: int) -> None:
-        """Drop samples older than the one just before ``t_keep``."""
+        """Drop samples older than the one just before ``t_keep`` (in batches: once more than 8192 are held,
+        so that the per-message call is a length check)."""
+        if len(self.t) <= 8192:
+            return
         i = bisect.bisect_left(self.t, t_keep) - 1
         if i > 4096:
             del self.t[:i], self.p[:i], self.q[:i]
@@ -530,6 +533,7 @@ class _Engine:
         self.t_last_odom: int | None = None
         self.trig_fn = _trigger_stamp_fn(ctx.cfg, rig) if ctx.trigger_mode == "rig" else None
         self.n_trig = 0
+        self.next_trig = self.trig_fn(0) if self.trig_fn is not None else None  # stamp of trigger n_trig
         self.image_stamps: dict[int, set[str]] = {}  # stamp -> cameras with an image (rig-trigger mode)
         self.captures: list[CameraCapture] = []
         self.sensed_series: list[tuple[int, int]] = []
@@ -656,8 +660,9 @@ class _Engine:
                     self._keep_gt(msg)
                 return
             p, q = msg.position, msg.quat_xyzw
-            qq = float(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-            if not (math.isfinite(float(p[0] + p[1] + p[2])) and math.isfinite(qq)) or qq < 1e-12:
+            x, y, z, w = q.tolist()  # (Python floats: numpy scalar arithmetic costs ~10x)
+            qq = x * x + y * y + z * z + w * w
+            if not (math.isfinite(sum(p.tolist())) and math.isfinite(qq)) or qq < 1e-12:
                 self.nan_poses += 1
                 return
             if not self.est.add(msg.stamp_ns, p, q):
@@ -668,9 +673,10 @@ class _Engine:
             if self.shadow is not None:
                 self.shadow.on_odometry(msg)
             if self.trig_fn is not None:
-                while self.trig_fn(self.n_trig) <= msg.stamp_ns:
-                    self.push(self.trig_fn(self.n_trig), 0, "trigger", None)
+                while self.next_trig <= msg.stamp_ns:
+                    self.push(self.next_trig, 0, "trigger", None)
                     self.n_trig += 1
+                    self.next_trig = self.trig_fn(self.n_trig)
             self.drain()
         elif isinstance(msg, M.PointCloud):
             if self.has_depth:
