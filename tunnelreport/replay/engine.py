@@ -458,18 +458,18 @@ def replay(log_path: str | Path, options: ReplayOptions | None = None,
 
 @contextlib.contextmanager
 def _gc_paused() -> Iterator[None]:
-    """Python's cyclic garbage collector off while the log streams through (restored after, cycles then
-    collected once). The stream allocates a few small objects per message, freed by reference counting,
-    but each allocation burst triggers generational collections that walk the engine's long-lived state:
-    measured ~5 % of a 1750 s replay (70.9 -> 67.5 s)."""
+    """Python's cyclic garbage collector off while the log streams through (restored after).
+
+    The stream allocates a few small objects per message, freed by reference counting, but each allocation
+    burst triggers generational collections that walk the engine's long-lived state: measured ~5 % of a
+    1750 s replay (70.9 -> 67.5 s). The few cycles left are collected later, as usual."""
     was = gc.isenabled()
     gc.disable()
     try:
         yield
     finally:
         if was:
-            gc.enable()
-            gc.collect()
+            gc.enable()  # (no explicit collect: it would walk everything the replay holds, ~1 s after a long flight)
 
 
 class _Engine:
@@ -545,7 +545,7 @@ class _Engine:
         self.gt_kept: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.keep_every = int(_NS / opt.pose_table_rate_hz) if opt.pose_table_rate_hz > 0 else 0
         self.path_len = 0.0
-        self._prev_p: np.ndarray | None = None
+        self._prev_p: list[float] | None = None
         self.nan_poses = 0
         self.pose_stamp_dropped = 0
         self.missing_pose = {"cloud": 0, "trigger": 0}
@@ -662,14 +662,15 @@ class _Engine:
             p, q = msg.position, msg.quat_xyzw
             x, y, z, w = q.tolist()  # (Python floats: numpy scalar arithmetic costs ~10x)
             qq = x * x + y * y + z * z + w * w
-            if not (math.isfinite(sum(p.tolist())) and math.isfinite(qq)) or qq < 1e-12:
+            pl = p.tolist()
+            if not (math.isfinite(sum(pl)) and math.isfinite(qq)) or qq < 1e-12:
                 self.nan_poses += 1
                 return
             if not self.est.add(msg.stamp_ns, p, q):
                 self.pose_stamp_dropped += 1  # stamp not after the previous one (duplicate / out of order)
                 return
             self.t_last_odom = msg.stamp_ns
-            self._keep_pose(msg)
+            self._keep_pose(msg, pl)
             if self.shadow is not None:
                 self.shadow.on_odometry(msg)
             if self.trig_fn is not None:
@@ -706,11 +707,11 @@ class _Engine:
             elif isinstance(msg, M.Reference | M.AttitudeCommand):
                 self.shadow.on_message(msg)
 
-    def _keep_pose(self, msg: M.Odometry) -> None:
+    def _keep_pose(self, msg: M.Odometry, pl: list[float]) -> None:
         p = msg.position
         if self._prev_p is not None:
-            self.path_len += float(math.dist(p, self._prev_p))
-        self._prev_p = p
+            self.path_len += math.dist(pl, self._prev_p)
+        self._prev_p = pl
         t = msg.stamp_ns
         b = t // self.keep_every if self.keep_every else t
         if b > self._last_kept:
