@@ -351,6 +351,26 @@ def test_yaw_rays_match_reference(seed, yaw):
     assert np.allclose(O, Or, atol=1e-12) and np.allclose(D, Dr, atol=1e-12)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(-7.0, 7.0))
+def test_pose_rays_match_numpy_and_yaw_rays(seed, yaw):
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    ob, db = rng.normal(0, 0.3, (50, 3)), rng.normal(0, 1, (50, 3))
+    p = rng.normal(0, 20, 3)
+    R = Rotation.from_quat(rng.normal(size=4)).as_matrix()
+    O, D = np.empty_like(ob), np.empty_like(db)
+    K.pose_rays(ob, db, R, p, O, D)
+    assert np.allclose(O, ob @ R.T + p, rtol=0, atol=1e-12) and np.allclose(D, db @ R.T, rtol=0, atol=1e-12)
+    c, s = math.cos(yaw), math.sin(yaw)  # a level pose: exactly the planner's yawed rays
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    K.pose_rays(ob, db, Rz, p, O, D)
+    Oy, Dy = np.empty_like(ob), np.empty_like(db)
+    K.yaw_rays(ob, db, p[0], p[1], p[2], yaw, Oy, Dy)
+    assert np.array_equal(O, Oy) and np.array_equal(D, Dy)
+
+
 @SETTINGS
 @given(seed=st.integers(0, 2**32 - 1), d_sensed=st.sampled_from([1.5, 2.5]), near=st.sampled_from([0.2, 0.4, 0.6]))
 def test_drift_aware_gain_matches_reference(seed, d_sensed, near):

@@ -1735,6 +1735,35 @@ def yaw_rays(origins_base, dirs_base, px, py, pz, yaw, O, D):
 
 
 @njit(cache=True)
+def pose_rays(origins_base, dirs_base, R, t, O, D):
+    """Rays of a rig in the map for base_link pose (R (3, 3), t (3,)): O = R o + t, D = R d, written into O
+    and D ((R, 3) each) in one pass; numpy's two (R, 3) x (3, 3) products cost ~4x (a capture's 3536 rays:
+    88 -> 20 us). Sums in the order r0 x + r1 y + r2 z (+ t), so a yaw-only R gives ``yaw_rays``' values."""
+    r00 = R[0, 0]
+    r01 = R[0, 1]
+    r02 = R[0, 2]
+    r10 = R[1, 0]
+    r11 = R[1, 1]
+    r12 = R[1, 2]
+    r20 = R[2, 0]
+    r21 = R[2, 1]
+    r22 = R[2, 2]
+    for r in range(dirs_base.shape[0]):
+        x = origins_base[r, 0]
+        y = origins_base[r, 1]
+        z = origins_base[r, 2]
+        O[r, 0] = r00 * x + r01 * y + r02 * z + t[0]
+        O[r, 1] = r10 * x + r11 * y + r12 * z + t[1]
+        O[r, 2] = r20 * x + r21 * y + r22 * z + t[2]
+        x = dirs_base[r, 0]
+        y = dirs_base[r, 1]
+        z = dirs_base[r, 2]
+        D[r, 0] = r00 * x + r01 * y + r02 * z
+        D[r, 1] = r10 * x + r11 * y + r12 * z
+        D[r, 2] = r20 * x + r21 * y + r22 * z
+
+
+@njit(cache=True)
 def yawed_gain(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dirs_base, cam_idx, px, py, pz, yaw, O,
                D, max_dist, d_sensed, vs, inv_vs, skeys, sused, near_n):
     """``yaw_rays`` then ``mark_inspected(..., count_only=True)`` in one call (the planner's hot path: one

@@ -27,8 +27,14 @@ class RayBundle:
     names: tuple[str, ...]
 
     def world_pose(self, T_map_from_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        R, t = T_map_from_base[:3, :3], T_map_from_base[:3, 3]
-        return self.origins_base @ R.T + t, self.dirs_base @ R.T
+        """Ray origins and directions (R, 3) each in the map frame for the base_link pose (4, 4)."""
+        from tunnelreport.mapping import kernels as K
+
+        T = np.asarray(T_map_from_base, dtype=np.float64)
+        O, D = np.empty_like(self.origins_base), np.empty_like(self.dirs_base)
+        K.pose_rays(self.origins_base, self.dirs_base, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
+                    O, D)
+        return O, D
 
 
 def camera_rays_optical(cam: CameraSpec, nx: int, ny: int) -> np.ndarray:
