@@ -4,8 +4,8 @@ At every trigger the inspection rays' first hits (voxel, distance, camera, direc
 table keyed by the packed voxel index: views (one per voxel and trigger), the best view (smallest
 distance; ties to the lower camera, then the earlier ray and trigger) with its stamp and ray direction,
 and the best logged image (the same among cameras with an image at that trigger). :class:`VoxelCoverage`
-merges in a numba kernel (``replay.kernels.cover_update``, an open-addressing hash table: one pass over
-the rays, no sort); :class:`VoxelCoverageRef` is the vectorised numpy version it replaced, kept as its
+merges in a numba kernel (``replay.kernels.cover_update``: one pass over the rays, no sort, a hash
+index over dense rows); :class:`VoxelCoverageRef` is the vectorised numpy version it replaced, kept as its
 reference. After ``flush()`` both expose the same sorted columns: ``keys`` (packed, ascending), ``d``,
 ``cam``, ``stamp``, ``dir`` (N, 3), ``views``, ``img_d``, ``img_cam``, ``img_stamp``.
 """
@@ -36,9 +36,8 @@ class VoxelCoverage:
     pack = staticmethod(pack)
     unpack = staticmethod(unpack)
 
-    def __init__(self, capacity: int = 1 << 16) -> None:
-        self._k, self._f, self._i = RK.cover_table(capacity)
-        self._rows = 0
+    def __init__(self, capacity: int = 1 << 14) -> None:
+        self._t = RK.CoverTable(capacity)
         self._trig = 0
         self.flush()
 
@@ -46,21 +45,18 @@ class VoxelCoverage:
             img_cam: np.ndarray) -> None:
         """One trigger's rays: voxel (R, 3) int64, first-hit distance (R,) (inf: no hit), camera (R,) int64,
         direction (R, 3) (any length), and ``img_cam`` (cameras,) bool: that camera logged an image."""
-        n = len(d)
-        if 2 * (self._rows + n) > len(self._k):
-            self._k, self._f, self._i = RK.cover_rehash(self._k, self._f, self._i, 4 * (self._rows + n))
-        self._rows += RK.cover_update(self._k, self._f, self._i, np.ascontiguousarray(ijk, np.int64),
-                                      np.ascontiguousarray(d, np.float64), np.ascontiguousarray(dirs, np.float64),
-                                      np.ascontiguousarray(cam, np.int64), np.ascontiguousarray(img_cam, np.bool_),
-                                      stamp, self._trig)
+        RK.cover_update(self._t, np.ascontiguousarray(ijk, np.int64), np.ascontiguousarray(d, np.float64),
+                        np.ascontiguousarray(dirs, np.float64), np.ascontiguousarray(cam, np.int64),
+                        np.ascontiguousarray(img_cam, np.bool_), stamp, self._trig)
         self._trig += 1
 
     def flush(self) -> None:
-        """Expose the table as sorted columns (cheap to call again: O(table) each time)."""
-        occ = np.flatnonzero(self._k != -1)
-        order = occ[np.argsort(self._k[occ], kind="stable")]
-        f, i = self._f[order], self._i[order]
-        self.keys = self._k[order]
+        """Expose the table as sorted columns (cheap to call again: O(rows) each time)."""
+        t = self._t
+        n = t.n
+        order = np.argsort(t.rkey[:n], kind="stable")
+        f, i = t.fv[:n][order], t.iv[:n][order]
+        self.keys = t.rkey[:n][order]
         self.d, self.dir, self.img_d = f[:, 0].copy(), f[:, 1:4].copy(), f[:, 4].copy()
         self.cam, self.stamp, self.views = i[:, 0].astype(np.int16), i[:, 1].copy(), i[:, 2].copy()
         self.img_cam, self.img_stamp = i[:, 4].astype(np.int16), i[:, 5].copy()

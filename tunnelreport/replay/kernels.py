@@ -1,4 +1,5 @@
-"""numba kernels of the log writer, each with a plain-numpy reference implementation.
+"""numba kernels of the log writer and of the replay's coverage table, each with a numpy reference
+(``scatter_rows_ref`` here; ``replay.coverage.VoxelCoverageRef`` for the table).
 
 numba is imported on first use of a kernel, not at import: loading it costs ~1.5 s per process
 (measured on this machine), which small logs and ``tunnelreport info`` should not pay.
@@ -61,31 +62,37 @@ def _cover_hash(key, mask):  # pragma: no cover - compiled by numba
     return np.int64(((cell >> np.uint64(40)) << np.uint64(6)) | np.uint64(local)) & mask
 
 
-def _cover_slot(keys, fv, iv, key, mask):  # pragma: no cover - compiled by numba
-    """Slot of ``key`` (inserted, with an empty row, if absent) and 1 if it was inserted."""
+def _cover_row(keys, rowof, rkey, fv, iv, meta, key, mask):  # pragma: no cover - compiled by numba
+    """Row of ``key`` (appended, empty, if absent: rows are dense, in insertion order, so the voxels of one
+    patch of wall share cache lines) and 1 if it was appended."""
     h = _cover_hash(key, mask)
     while True:
         k = keys[h]
         if k == key:
-            return h, 0
+            return rowof[h], 0
         if k == -1:
+            n = meta[0]
+            meta[0] = n + 1
             keys[h] = key
-            fv[h, 0] = np.inf
-            fv[h, 1] = np.nan
-            fv[h, 2] = np.nan
-            fv[h, 3] = np.nan
-            fv[h, 4] = np.inf
-            iv[h, 0] = -1
-            iv[h, 1] = -1
-            iv[h, 2] = 0
-            iv[h, 3] = -1
-            iv[h, 4] = -1
-            iv[h, 5] = -1
-            return h, 1
+            rowof[h] = n
+            rkey[n] = key
+            fv[n, 0] = np.inf
+            fv[n, 1] = np.nan
+            fv[n, 2] = np.nan
+            fv[n, 3] = np.nan
+            fv[n, 4] = np.inf
+            iv[n, 0] = -1
+            iv[n, 1] = -1
+            iv[n, 2] = 0
+            iv[n, 3] = -1
+            iv[n, 4] = -1
+            iv[n, 5] = -1
+            return n, 1
         h = (h + 1) & mask
 
 
-def _cover_update_loop(keys, fv, iv, ijk, dist, dirs, cam_idx, img_cam, stamp, trig):  # pragma: no cover
+def _cover_update_loop(keys, rowof, rkey, fv, iv, meta, ijk, dist, dirs, cam_idx, img_cam, stamp,
+                       trig):  # pragma: no cover - compiled by numba
     mask = keys.shape[0] - 1
     off = np.int64(COVER_OFF)
     new = 0
@@ -94,7 +101,7 @@ def _cover_update_loop(keys, fv, iv, ijk, dist, dirs, cam_idx, img_cam, stamp, t
         if not np.isfinite(d):
             continue
         key = ((ijk[r, 0] + off) << 42) | ((ijk[r, 1] + off) << 21) | (ijk[r, 2] + off)
-        h, ins = _cover_slot(keys, fv, iv, key, mask)
+        h, ins = _cover_row(keys, rowof, rkey, fv, iv, meta, key, mask)
         new += ins
         c = cam_idx[r]
         if iv[h, 3] != trig:  # one view per voxel and trigger
@@ -121,18 +128,14 @@ def _cover_update_loop(keys, fv, iv, ijk, dist, dirs, cam_idx, img_cam, stamp, t
     return new
 
 
-def _cover_rehash_loop(keys, fv, iv, nkeys, nfv, niv):  # pragma: no cover - compiled by numba
-    mask = nkeys.shape[0] - 1
-    for s in range(keys.shape[0]):
-        key = keys[s]
-        if key == -1:
-            continue
-        h = _cover_hash(key, mask)
-        while nkeys[h] != -1:
+def _cover_index_loop(rkey, n, keys, rowof):  # pragma: no cover - compiled by numba
+    mask = keys.shape[0] - 1
+    for q in range(n):
+        h = _cover_hash(rkey[q], mask)
+        while keys[h] != -1:
             h = (h + 1) & mask
-        nkeys[h] = key
-        nfv[h] = fv[s]
-        niv[h] = iv[s]
+        keys[h] = rkey[q]
+        rowof[h] = q
 
 
 def _cover_jit() -> tuple[Any, Any]:
@@ -141,37 +144,65 @@ def _cover_jit() -> tuple[Any, Any]:
         from numba import njit
 
         g = globals()
-        for name in ("_cover_hash", "_cover_slot"):  # helpers called from the jitted loops
+        for name in ("_cover_hash", "_cover_row"):  # helpers called from the jitted loops
             if not hasattr(g[name], "py_func"):
                 g[name] = njit(cache=True)(g[name])
         f = _jitted["cover_update"] = njit(cache=True)(_cover_update_loop)
-        _jitted["cover_rehash"] = njit(cache=True)(_cover_rehash_loop)
-    return f, _jitted["cover_rehash"]
+        _jitted["cover_index"] = njit(cache=True)(_cover_index_loop)
+    return f, _jitted["cover_index"]
 
 
-def cover_table(capacity: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """An empty coverage table: keys (S,) int64 all -1, floats (S, COVER_F), ints (S, COVER_I); S a power of 2."""
-    s = 1 << max(4, int(capacity - 1).bit_length())
-    return np.full(s, -1, np.int64), np.zeros((s, COVER_F)), np.zeros((s, COVER_I), np.int64)
+class CoverTable:
+    """The coverage table's storage: an open-addressing index (``keys`` (S,) int64, -1 empty; ``rowof`` (S,)
+    int64) over dense rows in insertion order (``rkey`` (N,) packed key, ``fv`` (N, COVER_F), ``iv`` (N,
+    COVER_I)); ``n`` rows are used. 12 + 96 bytes per voxel instead of ~200 for a table holding the rows."""
+
+    def __init__(self, capacity: int = 1 << 14) -> None:
+        cap = max(16, int(capacity))
+        self.meta = np.zeros(1, np.int64)
+        self.rkey = np.empty(cap, np.int64)
+        self.fv = np.empty((cap, COVER_F))
+        self.iv = np.empty((cap, COVER_I), np.int64)
+        self._index(1 << (2 * cap - 1).bit_length())
+
+    @property
+    def n(self) -> int:
+        return int(self.meta[0])
+
+    def _index(self, slots: int) -> None:
+        self.keys = np.full(slots, -1, np.int64)
+        self.rowof = np.empty(slots, np.int64)
+        _cover_jit()[1](self.rkey, self.n, self.keys, self.rowof)
+
+    def reserve(self, more: int) -> None:
+        """Room for ``more`` new rows (rows grow by 1.5x, the index keeps its load <= 0.5)."""
+        need = self.n + int(more)
+        if need > len(self.rkey):
+            cap = max(need, len(self.rkey) * 3 // 2)
+            n = self.n
+            for name, shape in (("rkey", (cap,)), ("fv", (cap, COVER_F)), ("iv", (cap, COVER_I))):
+                old = getattr(self, name)
+                a = np.empty(shape, old.dtype)
+                a[:n] = old[:n]
+                setattr(self, name, a)
+        if 2 * need > len(self.keys):
+            self._index(1 << (2 * need).bit_length())
+
+    def update(self, ijk: np.ndarray, dist: np.ndarray, dirs: np.ndarray, cam_idx: np.ndarray,
+               img_cam: np.ndarray, stamp: int, trig: int) -> int:
+        """Merge one trigger's inspection rays (see :func:`cover_update`); returns the rows added."""
+        self.reserve(len(dist))
+        return int(_cover_jit()[0](self.keys, self.rowof, self.rkey, self.fv, self.iv, self.meta, ijk, dist,
+                                   dirs, cam_idx, img_cam, np.int64(stamp), np.int64(trig)))
 
 
-def cover_rehash(keys: np.ndarray, fv: np.ndarray, iv: np.ndarray, capacity: int) -> tuple[
-        np.ndarray, np.ndarray, np.ndarray]:
-    """The table's rows in a new table of at least ``capacity`` slots."""
-    nk, nf, ni = cover_table(capacity)
-    _cover_jit()[1](keys, fv, iv, nk, nf, ni)
-    return nk, nf, ni
-
-
-def cover_update(keys: np.ndarray, fv: np.ndarray, iv: np.ndarray, ijk: np.ndarray, dist: np.ndarray,
-                 dirs: np.ndarray, cam_idx: np.ndarray, img_cam: np.ndarray, stamp: int, trig: int) -> int:
-    """Merge one trigger's inspection rays into the coverage table (open addressing, linear probing).
+def cover_update(table: CoverTable, ijk: np.ndarray, dist: np.ndarray, dirs: np.ndarray, cam_idx: np.ndarray,
+                 img_cam: np.ndarray, stamp: int, trig: int) -> int:
+    """Merge one trigger's inspection rays into the coverage table (hash index, linear probing).
 
     Rays with a finite ``dist`` (first hit, m) at voxel ``ijk`` count one view per voxel and trigger
     ``trig``; the best view is the smallest distance, ties to the lower camera, then to the earlier ray and
     trigger (its stamp and unit ``dirs`` are kept); the best image is the same among rays of cameras with
     ``img_cam[camera]`` (a logged image at this trigger), ties to the lower camera within a trigger and to
-    the earlier trigger. The table must have room: ``2 * (rows + len(dist)) <= len(keys)``. Returns the
-    number of rows added."""
-    return int(_cover_jit()[0](keys, fv, iv, ijk, dist, dirs, cam_idx, img_cam, np.int64(stamp),
-                               np.int64(trig)))
+    the earlier trigger. Returns the number of rows added."""
+    return table.update(ijk, dist, dirs, cam_idx, img_cam, stamp, trig)
