@@ -74,3 +74,23 @@ def test_known_triggers_by_hand():
 def test_pack_round_trips_the_index_range():
     ijk = np.array([[-(2 ** 20), 0, 2 ** 20 - 1], [5, -7, 9], [2 ** 20 - 1, -(2 ** 20), 0]])
     np.testing.assert_array_equal(unpack(pack(ijk)), ijk)
+
+
+def test_ring_coordinate_matches_the_resampled_reference():
+    """Exact projection on the profile's segments vs a k-d tree over the profile resampled every 5 mm (exact
+    to 2.5 mm), on points around both presets' profiles, inside and outside, near vertices and the seam."""
+    from tunnelreport.geometry.tunnel import Tunnel, load_tunnel_spec
+    from tunnelreport.replay.engine import ring_coordinate, ring_coordinate_ref
+
+    rng = np.random.default_rng(1)
+    for name in ("rome-sim", "italy-real"):
+        pr = Tunnel(load_tunnel_spec(name)).profile
+        k = rng.integers(0, len(pr.yz), 3000)
+        yz = pr.yz[k] + rng.normal(0, 0.3, (3000, 2))
+        u, ur = ring_coordinate(pr, yz[:, 0], yz[:, 1]), ring_coordinate_ref(pr, yz[:, 0], yz[:, 1])
+        du = np.abs(u - ur)
+        du = np.minimum(du, pr.perimeter - du)  # across the seam at u = 0
+        # equidistant points (medial axis) may go either way; everywhere else within the reference's step
+        assert np.mean(du <= 0.0025 + 1e-9) > 0.995 and np.all((u >= 0) & (u < pr.perimeter))
+        np.testing.assert_allclose(ring_coordinate(pr, pr.yz[:, 0], pr.yz[:, 1]), pr.u % pr.perimeter, atol=1e-9)
+    assert np.isnan(ring_coordinate(pr, np.array([np.nan]), np.array([0.0]))).all()

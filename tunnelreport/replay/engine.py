@@ -295,12 +295,16 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                                                                                          keepdims=True)
 
 
-def ring_coordinate(profile, y_l: np.ndarray, z_l: np.ndarray, step_m: float = 0.005) -> np.ndarray:
-    """Ring coordinate u (m along the profile) of the closest profile point to each (y_l, z_l).
+def ring_coordinate(profile, y_l: np.ndarray, z_l: np.ndarray) -> np.ndarray:
+    """Ring coordinate u (m along the profile) of the closest profile point to each (y_l, z_l)."""
+    from tunnelreport.replay.kernels import ring_coordinate as ring
 
-    The closed profile polyline is resampled every ``step_m`` and queried with a k-d tree, so u is
-    exact to ``step_m / 2`` (2.5 mm, far below the 0.2 m voxels).
-    """
+    return ring(profile.yz, profile.u, profile.perimeter, y_l, z_l)
+
+
+def ring_coordinate_ref(profile, y_l: np.ndarray, z_l: np.ndarray, step_m: float = 0.005) -> np.ndarray:
+    """Reference of :func:`ring_coordinate`: the closed profile polyline resampled every ``step_m`` and
+    queried with a k-d tree (exact to ``step_m / 2``)."""
     from scipy.spatial import cKDTree
 
     a = profile.yz

@@ -206,3 +206,51 @@ def cover_update(table: CoverTable, ijk: np.ndarray, dist: np.ndarray, dirs: np.
     ``img_cam[camera]`` (a logged image at this trigger), ties to the lower camera within a trigger and to
     the earlier trigger. Returns the number of rows added."""
     return table.update(ijk, dist, dirs, cam_idx, img_cam, stamp, trig)
+
+
+# ---------------------------------------------------------------------------------------------
+# Ring coordinate: the closest point of a closed profile polyline
+
+
+def _ring_loop(a, u0, perimeter, y, z, out):  # pragma: no cover - compiled by numba
+    m = a.shape[0]
+    for q in range(y.shape[0]):
+        py = y[q]
+        pz = z[q]
+        best = np.inf
+        bu = np.nan
+        for i in range(m):
+            j = i + 1 if i + 1 < m else 0
+            ay = a[i, 0]
+            az = a[i, 1]
+            dy = a[j, 0] - ay
+            dz = a[j, 1] - az
+            L2 = dy * dy + dz * dz
+            t = 0.0
+            if L2 > 0.0:
+                t = ((py - ay) * dy + (pz - az) * dz) / L2
+                t = min(1.0, max(0.0, t))
+            ey = ay + t * dy - py
+            ez = az + t * dz - pz
+            d2 = ey * ey + ez * ez
+            if d2 < best:  # ties: the first segment
+                best = d2
+                bu = u0[i] + t * np.sqrt(L2)
+        out[q] = bu % perimeter if np.isfinite(bu) else np.nan
+
+
+def ring_coordinate(yz: np.ndarray, u: np.ndarray, perimeter: float, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Ring coordinate (m along a closed profile polyline, vertices ``yz`` (M, 2) at ring coordinates ``u``)
+    of the closest profile point to each (y, z): exact projection on every segment (~3 ns per point and
+    segment; a k-d tree over the polyline resampled every 5 mm took ~5 us per point, for 2.5 mm
+    resolution). Non-finite points give nan."""
+    f = _jitted.get("ring")
+    if f is None:
+        from numba import njit
+
+        f = _jitted["ring"] = njit(cache=True)(_ring_loop)
+    y = np.ascontiguousarray(y, np.float64)
+    out = np.empty(len(y))
+    f(np.ascontiguousarray(yz, np.float64), np.ascontiguousarray(u, np.float64), float(perimeter), y,
+      np.ascontiguousarray(z, np.float64), out)
+    return out
