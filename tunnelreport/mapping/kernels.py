@@ -80,6 +80,12 @@ UNKNOWN_OCCUPIED = 2  # any unknown voxel within the collision radius blocks
 
 # --- small helpers ----------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
+def _entries(R):
+    """The nine entries of a (3, 3) matrix, row by row (scalars for the hot loops)."""
+    return R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2], R[2, 0], R[2, 1], R[2, 2]
+
+
+@njit(cache=True, inline="always")
 def vidx(x, inv_vs):
     """Voxel index of a coordinate (m): floor(x / voxel_size), computed as floor(x * (1/voxel))."""
     return np.int64(math.floor(x * inv_vs))
@@ -512,15 +518,7 @@ def bundle_points_tf(points, R, t, max_range, inv_vs):
     ox = t[0]
     oy = t[1]
     oz = t[2]
-    r00 = R[0, 0]
-    r01 = R[0, 1]
-    r02 = R[0, 2]
-    r10 = R[1, 0]
-    r11 = R[1, 1]
-    r12 = R[1, 2]
-    r20 = R[2, 0]
-    r21 = R[2, 1]
-    r22 = R[2, 2]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _entries(R)
     maxr2 = max_range * max_range
     xs = np.empty(CH, np.float64)
     ys = np.empty(CH, np.float64)
@@ -564,15 +562,7 @@ def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
     ox = t[0]
     oy = t[1]
     oz = t[2]
-    r00 = R[0, 0]
-    r01 = R[0, 1]
-    r02 = R[0, 2]
-    r10 = R[1, 0]
-    r11 = R[1, 1]
-    r12 = R[1, 2]
-    r20 = R[2, 0]
-    r21 = R[2, 1]
-    r22 = R[2, 2]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _entries(R)
     maxr2 = max_range * max_range
     xr = np.empty(W, np.float64)
     for u in range(W):
@@ -666,42 +656,17 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
         while True:
             if skip:
                 # as in _first_occupied: each axis' next block crossing by its event number in the voxel walk
-                bx_m = mx + ((LOCAL_MASK - (i & LOCAL_MASK)) if sx > 0 else (i & LOCAL_MASK))
-                by_m = my + ((LOCAL_MASK - (j & LOCAL_MASK)) if sy > 0 else (j & LOCAL_MASK))
-                bz_m = mz + ((LOCAL_MASK - (k & LOCAL_MASK)) if sz > 0 else (k & LOCAL_MASK))
-                Nx = mx + nx
-                Ny = my + ny
-                Nz = mz + nz
-                bi = i >> BLOCK_SHIFT
-                bj = j >> BLOCK_SHIFT
-                bk = k >> BLOCK_SHIFT
-                Ex = tmx + bx_m * tdx if bx_m < Nx else np.inf
-                Ey = tmy + by_m * tdy if by_m < Ny else np.inf
-                Ez = tmz + bz_m * tdz if bz_m < Nz else np.inf
+                bi, bj, bk, bx_m, by_m, bz_m, Nx, Ny, Nz, Ex, Ey, Ez = _block_walk_start(
+                    i, j, k, sx, sy, sz, mx, my, mz, nx, ny, nz, tmx, tmy, tmz, tdx, tdy, tdz)
                 sl = slot
                 ends_here = False
                 while True:
-                    if Ex <= Ey and Ex <= Ez:  # ties: x before y before z, as in the voxel walk
-                        if Ex == np.inf:
-                            ends_here = True  # no crossing left: the ray ends in this (all free) block
-                            break
-                        axis = 0
-                        E = Ex
-                        bi += sx
-                        bx_m += BLOCK_SIDE
-                        Ex = tmx + bx_m * tdx if bx_m < Nx else np.inf
-                    elif Ey <= Ez:
-                        axis = 1
-                        E = Ey
-                        bj += sy
-                        by_m += BLOCK_SIDE
-                        Ey = tmy + by_m * tdy if by_m < Ny else np.inf
-                    else:
-                        axis = 2
-                        E = Ez
-                        bk += sz
-                        bz_m += BLOCK_SIDE
-                        Ez = tmz + bz_m * tdz if bz_m < Nz else np.inf
+                    axis, E, bi, bj, bk, bx_m, by_m, bz_m, Ex, Ey, Ez = _next_crossing(
+                        sx, sy, sz, bi, bj, bk, bx_m, by_m, bz_m, Nx, Ny, Nz, Ex, Ey, Ez, tmx, tmy, tmz, tdx, tdy,
+                        tdz)
+                    if axis < 0:
+                        ends_here = True  # no crossing left: the ray ends in this (all free) block
+                        break
                     sl = get_slot(hkeys, hvals, bi, bj, bk)
                     if sl < 0 or blk[sl, 7] != BLOCK_VOXELS:
                         break
@@ -722,30 +687,9 @@ def cast_rays(hkeys, hvals, blk, dlist, meta, flags, hits, weight, ends, ends_hi
                     slot = sl
                 else:
                     # enter block (bi, bj, bk) at event E of ``axis``: every axis' crossings up to that event
-                    if axis == 0:
-                        cx = bx_m - BLOCK_SIDE + 1 - mx
-                        cy = _n_before(tmy, my, tdy, ity, ny, E, False)
-                        cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
-                    elif axis == 1:
-                        cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
-                        cy = by_m - BLOCK_SIDE + 1 - my
-                        cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
-                    else:
-                        cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
-                        cy = _n_before(tmy, my, tdy, ity, ny, E, True)
-                        cz = bz_m - BLOCK_SIDE + 1 - mz
-                    i += sx * cx
-                    j += sy * cy
-                    k += sz * cz
-                    mx += cx
-                    my += cy
-                    mz += cz
-                    nx -= cx
-                    ny -= cy
-                    nz -= cz
-                    Tx = tmx + mx * tdx if nx > 0 else np.inf
-                    Ty = tmy + my * tdy if ny > 0 else np.inf
-                    Tz = tmz + mz * tdz if nz > 0 else np.inf
+                    i, j, k, mx, my, mz, nx, ny, nz, Tx, Ty, Tz = _enter_block(
+                        axis, E, i, j, k, sx, sy, sz, bx_m, by_m, bz_m, mx, my, mz, nx, ny, nz, tmx, tmy, tmz, tdx,
+                        tdy, tdz, itx, ity, itz)
                     if sl < 0:
                         sl = alloc_slot(hkeys, hvals, blk, dlist, meta, bi, bj, bk)
                         if sl < 0:
@@ -1032,6 +976,74 @@ def _n_before(tm0, m, td, inv_td, n, E, first):
 
 
 @njit(cache=True, inline="always")
+def _block_walk_start(i, j, k, sx, sy, sz, mx, my, mz, nx, ny, nz, tmx, tmy, tmz, tdx, tdy, tdz):
+    """State of a block-level walk from voxel (i, j, k) after (mx, my, mz) steps with (nx, ny, nz) left:
+    block (bi, bj, bk); each axis' next block-boundary crossing by its event number in the voxel walk (bx_m:
+    the step into the next block on x, at t = tmx + bx_m tdx, the voxel walk's own formula); the axes' step
+    totals (Nx, Ny, Nz); and the crossings' times (Ex, Ey, Ez; inf when the ray ends first)."""
+    bx_m = mx + ((LOCAL_MASK - (i & LOCAL_MASK)) if sx > 0 else (i & LOCAL_MASK))
+    by_m = my + ((LOCAL_MASK - (j & LOCAL_MASK)) if sy > 0 else (j & LOCAL_MASK))
+    bz_m = mz + ((LOCAL_MASK - (k & LOCAL_MASK)) if sz > 0 else (k & LOCAL_MASK))
+    Nx = mx + nx
+    Ny = my + ny
+    Nz = mz + nz
+    return (i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT, bx_m, by_m, bz_m, Nx, Ny, Nz,
+            tmx + bx_m * tdx if bx_m < Nx else np.inf, tmy + by_m * tdy if by_m < Ny else np.inf,
+            tmz + bz_m * tdz if bz_m < Nz else np.inf)
+
+
+@njit(cache=True, inline="always")
+def _next_crossing(sx, sy, sz, bi, bj, bk, bx_m, by_m, bz_m, Nx, Ny, Nz, Ex, Ey, Ez, tmx, tmy, tmz, tdx, tdy, tdz):
+    """One step of a block-level walk: the earliest of the axes' next block crossings (ties x, then y, then z,
+    as in the voxel walk). Returns (axis, E, bi, bj, bk, bx_m, by_m, bz_m, Ex, Ey, Ez) after it; axis -1 (and
+    nothing moved) when no crossing is left (the ray ends in the current block) or a crossing time is nan (a
+    segment component so small that 1 / d overflows gives inf * 0; the walk would not end)."""
+    if Ex <= Ey and Ex <= Ez:
+        if not Ex < np.inf:
+            return -1, Ex, bi, bj, bk, bx_m, by_m, bz_m, Ex, Ey, Ez
+        m = bx_m + BLOCK_SIDE
+        return 0, Ex, bi + sx, bj, bk, m, by_m, bz_m, tmx + m * tdx if m < Nx else np.inf, Ey, Ez
+    if Ey <= Ez:
+        if not Ey < np.inf:
+            return -1, Ey, bi, bj, bk, bx_m, by_m, bz_m, Ex, Ey, Ez
+        m = by_m + BLOCK_SIDE
+        return 1, Ey, bi, bj + sy, bk, bx_m, m, bz_m, Ex, tmy + m * tdy if m < Ny else np.inf, Ez
+    if not Ez < np.inf:
+        return -1, Ez, bi, bj, bk, bx_m, by_m, bz_m, Ex, Ey, Ez
+    m = bz_m + BLOCK_SIDE
+    return 2, Ez, bi, bj, bk + sz, bx_m, by_m, m, Ex, Ey, tmz + m * tdz if m < Nz else np.inf
+
+
+@njit(cache=True, inline="always")
+def _enter_block(axis, E, i, j, k, sx, sy, sz, bx_m, by_m, bz_m, mx, my, mz, nx, ny, nz, tmx, tmy, tmz, tdx, tdy, tdz,
+                 itx, ity, itz):
+    """The voxel walk's state (i, j, k, m?, n?, T?) just after block-crossing event E of ``axis`` (whose event
+    number is its b?_m - BLOCK_SIDE: the block walk has moved b?_m on to the next crossing): that axis' steps
+    up to and including it, the other axes' by :func:`_n_before` with the walk's tie order (x, y, z)."""
+    if axis == 0:
+        cx = bx_m - BLOCK_SIDE + 1 - mx
+        cy = _n_before(tmy, my, tdy, ity, ny, E, False)
+        cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
+    elif axis == 1:
+        cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
+        cy = by_m - BLOCK_SIDE + 1 - my
+        cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
+    else:
+        cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
+        cy = _n_before(tmy, my, tdy, ity, ny, E, True)
+        cz = bz_m - BLOCK_SIDE + 1 - mz
+    mx += cx
+    my += cy
+    mz += cz
+    nx -= cx
+    ny -= cy
+    nz -= cz
+    return (i + sx * cx, j + sy * cy, k + sz * cz, mx, my, mz, nx, ny, nz,
+            tmx + mx * tdx if nx > 0 else np.inf, tmy + my * tdy if ny > 0 else np.inf,
+            tmz + mz * tdz if nz > 0 else np.inf)
+
+
+@njit(cache=True, inline="always")
 def _block_base(hkeys, hvals, blk, i, j, k):
     """(flat index of voxel (i, j, k) or -1, block can be skipped: missing or without occupied voxel)."""
     s = get_slot(hkeys, hvals, i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
@@ -1078,74 +1090,20 @@ def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, 
             # is tracked by its event number (bx_m: the crossing into the next block on x; t = tmx + bx_m
             # tdx, the voxel walk's own formula), so a skipped block costs a comparison and a look-up; the
             # voxel state is rebuilt once, where the ray enters a block with occupied voxels.
-            bx_m = mx + ((LOCAL_MASK - (i & LOCAL_MASK)) if sx > 0 else (i & LOCAL_MASK))
-            by_m = my + ((LOCAL_MASK - (j & LOCAL_MASK)) if sy > 0 else (j & LOCAL_MASK))
-            bz_m = mz + ((LOCAL_MASK - (k & LOCAL_MASK)) if sz > 0 else (k & LOCAL_MASK))
-            Nx = mx + nx
-            Ny = my + ny
-            Nz = mz + nz
-            bi = i >> BLOCK_SHIFT
-            bj = j >> BLOCK_SHIFT
-            bk = k >> BLOCK_SHIFT
-            Ex = tmx + bx_m * tdx if bx_m < Nx else np.inf
-            Ey = tmy + by_m * tdy if by_m < Ny else np.inf
-            Ez = tmz + bz_m * tdz if bz_m < Nz else np.inf
+            bi, bj, bk, bx_m, by_m, bz_m, Nx, Ny, Nz, Ex, Ey, Ez = _block_walk_start(
+                i, j, k, sx, sy, sz, mx, my, mz, nx, ny, nz, tmx, tmy, tmz, tdx, tdy, tdz)
             while True:
-                # ties: x before y before z, as in the voxel walk
-                if Ex <= Ey and Ex <= Ez:
-                    if Ex == np.inf:
-                        return np.int64(-1), i, j, k, np.inf  # the ray ends in a skipped block
-                    axis = 0
-                    E = Ex
-                    bi += sx
-                    bx_m += BLOCK_SIDE
-                    Ex = tmx + bx_m * tdx if bx_m < Nx else np.inf
-                elif Ey <= Ez:
-                    axis = 1
-                    E = Ey
-                    if not E < np.inf:
-                        # nan times: the ray is finite (see above), but a segment component so small that
-                        # 1 / d overflows gives inf * 0; without this the loop would not end
-                        return np.int64(-1), i, j, k, np.inf
-                    bj += sy
-                    by_m += BLOCK_SIDE
-                    Ey = tmy + by_m * tdy if by_m < Ny else np.inf
-                else:
-                    axis = 2
-                    E = Ez
-                    if not E < np.inf:
-                        return np.int64(-1), i, j, k, np.inf
-                    bk += sz
-                    bz_m += BLOCK_SIDE
-                    Ez = tmz + bz_m * tdz if bz_m < Nz else np.inf
+                axis, E, bi, bj, bk, bx_m, by_m, bz_m, Ex, Ey, Ez = _next_crossing(
+                    sx, sy, sz, bi, bj, bk, bx_m, by_m, bz_m, Nx, Ny, Nz, Ex, Ey, Ez, tmx, tmy, tmz, tdx, tdy, tdz)
+                if axis < 0:
+                    return np.int64(-1), i, j, k, np.inf  # the ray ends in a skipped block (or has nan times)
                 sl = get_slot(hkeys, hvals, bi, bj, bk)
                 if sl >= 0 and blk[sl, 3] != 0:
                     break
             # enter the block at event E of ``axis``: the crossings of every axis up to that event
-            if axis == 0:
-                cx = bx_m - BLOCK_SIDE + 1 - mx
-                cy = _n_before(tmy, my, tdy, ity, ny, E, False)
-                cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
-            elif axis == 1:
-                cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
-                cy = by_m - BLOCK_SIDE + 1 - my
-                cz = _n_before(tmz, mz, tdz, itz, nz, E, False)
-            else:
-                cx = _n_before(tmx, mx, tdx, itx, nx, E, True)
-                cy = _n_before(tmy, my, tdy, ity, ny, E, True)
-                cz = bz_m - BLOCK_SIDE + 1 - mz
-            i += sx * cx
-            j += sy * cy
-            k += sz * cz
-            mx += cx
-            my += cy
-            mz += cz
-            nx -= cx
-            ny -= cy
-            nz -= cz
-            Tx = tmx + mx * tdx if nx > 0 else np.inf
-            Ty = tmy + my * tdy if ny > 0 else np.inf
-            Tz = tmz + mz * tdz if nz > 0 else np.inf
+            i, j, k, mx, my, mz, nx, ny, nz, Tx, Ty, Tz = _enter_block(
+                axis, E, i, j, k, sx, sy, sz, bx_m, by_m, bz_m, mx, my, mz, nx, ny, nz, tmx, tmy, tmz, tdx, tdy, tdz,
+                itx, ity, itz)
             bt = E
             v = sl * BLOCK_VOXELS + local_index(i, j, k)
             skip = False
@@ -1739,15 +1697,7 @@ def pose_rays(origins_base, dirs_base, R, t, O, D):
     """Rays of a rig in the map for base_link pose (R (3, 3), t (3,)): O = R o + t, D = R d, written into O
     and D ((R, 3) each) in one pass; numpy's two (R, 3) x (3, 3) products cost ~4x (a capture's 3536 rays:
     88 -> 20 us). Sums in the order r0 x + r1 y + r2 z (+ t), so a yaw-only R gives ``yaw_rays``' values."""
-    r00 = R[0, 0]
-    r01 = R[0, 1]
-    r02 = R[0, 2]
-    r10 = R[1, 0]
-    r11 = R[1, 1]
-    r12 = R[1, 2]
-    r20 = R[2, 0]
-    r21 = R[2, 1]
-    r22 = R[2, 2]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _entries(R)
     for r in range(dirs_base.shape[0]):
         x = origins_base[r, 0]
         y = origins_base[r, 1]
