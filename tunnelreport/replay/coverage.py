@@ -4,7 +4,7 @@ At every trigger the inspection rays' first hits (voxel, distance, camera, direc
 table keyed by the packed voxel index: views (one per voxel and trigger), the best view (smallest
 distance; ties to the lower camera, then the earlier ray and trigger) with its stamp and ray direction,
 and the best logged image (the same among cameras with an image at that trigger). :class:`VoxelCoverage`
-merges in a numba kernel (``replay.kernels.cover_update``: one pass over the rays, no sort, a hash
+merges in a numba kernel (``replay.kernels.CoverTable``: one pass over the rays, no sort, a hash
 index over dense rows); :class:`VoxelCoverageRef` is the vectorised numpy version it replaced, kept as its
 reference. After ``flush()`` both expose the same sorted columns: ``keys`` (packed, ascending), ``d``,
 ``cam``, ``stamp``, ``dir`` (N, 3), ``views``, ``img_d``, ``img_cam``, ``img_stamp``.
@@ -45,7 +45,7 @@ class VoxelCoverage:
             img_cam: np.ndarray) -> None:
         """One trigger's rays: voxel (R, 3) int64, first-hit distance (R,) (inf: no hit), camera (R,) int64,
         direction (R, 3) (any length), and ``img_cam`` (cameras,) bool: that camera logged an image."""
-        RK.cover_update(self._t, np.ascontiguousarray(ijk, np.int64), np.ascontiguousarray(d, np.float64),
+        self._t.update(np.ascontiguousarray(ijk, np.int64), np.ascontiguousarray(d, np.float64),
                         np.ascontiguousarray(dirs, np.float64), np.ascontiguousarray(cam, np.int64),
                         np.ascontiguousarray(img_cam, np.bool_), stamp, self._trig)
         self._trig += 1

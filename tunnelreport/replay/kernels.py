@@ -190,22 +190,17 @@ class CoverTable:
 
     def update(self, ijk: np.ndarray, dist: np.ndarray, dirs: np.ndarray, cam_idx: np.ndarray,
                img_cam: np.ndarray, stamp: int, trig: int) -> int:
-        """Merge one trigger's inspection rays (see :func:`cover_update`); returns the rows added."""
+        """Merge one trigger's inspection rays; returns the number of rows added.
+
+        Rays with a finite ``dist`` (first hit, m) at voxel ``ijk`` count one view per voxel and trigger
+        ``trig``; the best view is the smallest distance, ties to the lower camera, then to the earlier ray
+        and trigger (its stamp and unit ``dirs`` are kept); the best image is the same among rays of cameras
+        with ``img_cam[camera]`` (a logged image at this trigger), ties to the lower camera within a trigger
+        and to the earlier trigger."""
         self.reserve(len(dist))
         return int(_cover_jit()[0](self.keys, self.rowof, self.rkey, self.fv, self.iv, self.meta, ijk, dist,
                                    dirs, cam_idx, img_cam, np.int64(stamp), np.int64(trig)))
 
-
-def cover_update(table: CoverTable, ijk: np.ndarray, dist: np.ndarray, dirs: np.ndarray, cam_idx: np.ndarray,
-                 img_cam: np.ndarray, stamp: int, trig: int) -> int:
-    """Merge one trigger's inspection rays into the coverage table (hash index, linear probing).
-
-    Rays with a finite ``dist`` (first hit, m) at voxel ``ijk`` count one view per voxel and trigger
-    ``trig``; the best view is the smallest distance, ties to the lower camera, then to the earlier ray and
-    trigger (its stamp and unit ``dirs`` are kept); the best image is the same among rays of cameras with
-    ``img_cam[camera]`` (a logged image at this trigger), ties to the lower camera within a trigger and to
-    the earlier trigger. Returns the number of rows added."""
-    return table.update(ijk, dist, dirs, cam_idx, img_cam, stamp, trig)
 
 
 # ---------------------------------------------------------------------------------------------
