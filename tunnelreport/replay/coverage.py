@@ -46,8 +46,8 @@ class VoxelCoverage:
         """One trigger's rays: voxel (R, 3) int64, first-hit distance (R,) (inf: no hit), camera (R,) int64,
         direction (R, 3) (any length), and ``img_cam`` (cameras,) bool: that camera logged an image."""
         self._t.update(np.ascontiguousarray(ijk, np.int64), np.ascontiguousarray(d, np.float64),
-                        np.ascontiguousarray(dirs, np.float64), np.ascontiguousarray(cam, np.int64),
-                        np.ascontiguousarray(img_cam, np.bool_), stamp, self._trig)
+                       np.ascontiguousarray(dirs, np.float64), np.ascontiguousarray(cam, np.int64),
+                       np.ascontiguousarray(img_cam, np.bool_), stamp, self._trig)
         self._trig += 1
 
     def flush(self) -> None:
