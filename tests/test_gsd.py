@@ -90,3 +90,37 @@ def test_coverage_of_a_wall_at_known_distance():
     ok = np.isfinite(cov.gsd_mm)
     assert np.all(cov.gsd_oblique_mm[ok] >= cov.gsd_mm[ok] - 1e-9)
     assert cov.pct_within(2.5, "wall") > 0
+
+
+def test_merge_kernel_matches_the_numpy_reference():
+    """gsd/kernels.merge_hits (one pass) against merge_hits_ref (sort-based), batch after batch: hits on a
+    coarse grid so that cells get many rays, tied distances, misses, rays beyond the range and off the grid;
+    the same minima, cameras, captures, views and GSD, incidence to the last bits of a dot product."""
+    from tunnelreport.gsd.kernels import merge_hits, merge_hits_ref
+
+    t_ = Tunnel(TunnelSpec(name="t", centreline=(SegmentSpec("straight", 12.0),),
+                           profile=ProfileSpec("horseshoe", 7.0, 9.0)))
+    cams = (load_rig().camera("right"), load_rig().camera("front"))
+    a, b = (SurfaceCoverage.empty(t_, cams, cell_m=1.0) for _ in range(2))
+    last = np.empty(a.shape, np.int64)
+    rng = np.random.default_rng(4)
+    for batch in range(6):
+        n = 5000
+        cap = np.sort(rng.integers(0, 40, n)) + 40 * batch  # a capture's rays are contiguous
+        t = rng.integers(1, 12, n) * 0.5  # ties
+        t[rng.random(n) < 0.1] = np.inf  # misses
+        s = rng.uniform(-1.0, 13.0, n)  # some off the grid
+        s[rng.random(n) < 0.05] = np.nan
+        u = rng.uniform(0.0, t_.profile.perimeter, n)
+        nrm = rng.normal(size=(n, 3))
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        d = rng.normal(size=(n, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        ci = batch % 2
+        merge_hits(a, t, s, u, nrm, d, cap, 5.0, 0.7, ci, last)
+        merge_hits_ref(b, t, s, u, nrm, d, cap, 5.0, 0.7, ci)
+    for f in ("min_dist_m", "best_camera", "best_capture", "n_views", "gsd_mm"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    for f in ("incidence_rad", "gsd_oblique_mm"):
+        np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-12, atol=1e-12, err_msg=f)
+    assert np.isfinite(a.min_dist_m).sum() > 50 and a.n_views.max() > 3

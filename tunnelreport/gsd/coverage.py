@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tunnelreport.arrays import unique_sorted
 from tunnelreport.geometry.tunnel import Region, Tunnel
 from tunnelreport.gsd.equation import gsd_mm
+from tunnelreport.gsd.kernels import merge_hits
 from tunnelreport.rig import CameraSpec
 
 
@@ -105,7 +105,7 @@ def observe(cov: SurfaceCoverage, tunnel: Tunnel, cameras: tuple[CameraSpec, ...
     T_map_from_base = np.asarray(T_map_from_base, float).reshape(-1, 4, 4)
     K = len(T_map_from_base)
     ids = np.arange(K) if capture_ids is None else np.asarray(capture_ids)
-    n_s, n_u = cov.shape
+    last = np.empty(cov.shape, np.int64)  # merge_hits' scratch
     for ci, cam in enumerate(cameras):
         rays, g1 = pixel_grid_rays(cam, rays_x, rays_y)
         T_bo = cam.mount.T_base_from_optical()
@@ -116,35 +116,8 @@ def observe(cov: SurfaceCoverage, tunnel: Tunnel, cameras: tuple[CameraSpec, ...
         for a in range(0, len(dirs), 400_000):  # bounded memory
             sl = slice(a, a + 400_000)
             hits = tunnel.cast(orig[sl], dirs[sl])
-            ok = hits.hit & np.isfinite(hits.s) & (hits.t <= max_range_m)
-            if not ok.any():
-                continue
-            t = hits.t[ok]
-            cosi = np.clip(-np.einsum("ij,ij->i", hits.normal[ok], dirs[sl][ok]), 1e-3, 1.0)
-            i_s = np.floor((hits.s[ok] - cov.s_edges[0]) / (cov.s_edges[-1] - cov.s_edges[0]) * n_s).astype(int)
-            i_u = np.floor(hits.u[ok] / cov.u_edges[-1] * n_u).astype(int) % n_u
-            inside = (i_s >= 0) & (i_s < n_s)
-            i_s, i_u, t, cosi, c_k = i_s[inside], i_u[inside], t[inside], cosi[inside], cap[sl][ok][inside]
-            flat = i_s * n_u + i_u
-            # views: distinct (cell, capture) pairs
-            pair = unique_sorted(flat.astype(np.int64) * (K + 1) + c_k)
-            np.add.at(cov.n_views.reshape(-1), pair // (K + 1), 1)
-            # minimum distance per cell in this batch, then merge
-            order = np.lexsort((t, flat))
-            first = np.ones(len(order), bool)
-            first[1:] = flat[order][1:] != flat[order][:-1]
-            sel = order[first]
-            cells, tmin = flat[sel], t[sel]
-            cur = cov.min_dist_m.reshape(-1)
-            better = tmin < cur[cells]
-            cells, sel = cells[better], sel[better]
-            cur[cells] = t[sel]
-            inc = np.arccos(cosi[sel])
-            cov.incidence_rad.reshape(-1)[cells] = inc
-            cov.gsd_mm.reshape(-1)[cells] = g1 * t[sel]
-            cov.gsd_oblique_mm.reshape(-1)[cells] = g1 * t[sel] / cosi[sel]
-            cov.best_camera.reshape(-1)[cells] = ci
-            cov.best_capture.reshape(-1)[cells] = c_k[sel]
+            merge_hits(cov, hits.t, hits.s, hits.u, hits.normal, dirs[sl], cap[sl], max_range_m, float(g1), ci,
+                       last)
 
 
 def cumulative_pct_by_distance(cov: SurfaceCoverage, region: str = "wall", max_m: float = 6.0,
