@@ -66,12 +66,25 @@ def quat_xyzw_to_matrix(q: np.ndarray) -> np.ndarray:
 def quat_xyzw_to_matrix_one(q) -> np.ndarray:
     """:func:`quat_xyzw_to_matrix` for one quaternion, in scalar arithmetic: per-event callers (the replay
     converts one pose per message) would spend most of the time in numpy's per-call overhead (~35 us)."""
-    x, y, z, w = (float(v) for v in q)
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    x, y, z, w = x / n, y / n, z / n, w / n
+    x, y, z, w = _unit_xyzw(q)
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+                     list(_z_row(x, y, z, w))])
+
+
+def quat_xyzw_z_row(q) -> tuple[float, float, float]:
+    """The third row of :func:`quat_xyzw_to_matrix_one` (where the body's axes point in z), as floats."""
+    return _z_row(*_unit_xyzw(q))
+
+
+def _unit_xyzw(q) -> tuple[float, float, float, float]:
+    x, y, z, w = (float(v) for v in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    return x / n, y / n, z / n, w / n
+
+
+def _z_row(x: float, y: float, z: float, w: float) -> tuple[float, float, float]:
+    return 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
 
 
 def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:

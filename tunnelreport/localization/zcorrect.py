@@ -29,6 +29,7 @@ import numpy as np
 
 from tunnelreport import messages as M
 from tunnelreport.errors import BadInput
+from tunnelreport.geometry.se3 import quat_xyzw_z_row
 
 Z_MODES = ("range", "apriltag", "off")
 
@@ -150,11 +151,8 @@ class ZCorrector:
         """:meth:`update_range` with the pose as position and quaternion (as odometry carries it): only the
         rotation's third row is needed, in scalar arithmetic (the replay feeds every reading; 4 x 4 products
         and numpy scalars were most of its cost)."""
-        x, y, z, w = (float(v) for v in q_xyzw)
-        n = math.sqrt(x * x + y * y + z * z + w * w)
-        x, y, z, w = x / n, y / n, z / n, w / n
-        return self._range(range_m, 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-                           float(p[2]), min_range_m, max_range_m)
+        r20, r21, r22 = quat_xyzw_z_row(q_xyzw)
+        return self._range(range_m, r20, r21, r22, float(p[2]), min_range_m, max_range_m)
 
     def _range(self, range_m: float, r20: float, r21: float, r22: float, pz: float, min_range_m: float,
                max_range_m: float) -> float:
