@@ -395,6 +395,8 @@ def test_bad_input_is_one_line():
         M.integrate_cloud(vmap, np.zeros((5, 3)), [1e6, 0, 0], 5.0)
     with pytest.raises(BadInput, match="camera_idx"):
         M.mark_inspected(vmap, np.zeros(3), np.ones((4, 3)), 5.0, 2.0, 300)
+    with pytest.raises(BadInput, match="camera_idx"):  # negative indices too (one unsigned reduction)
+        M.mark_inspected(vmap, np.zeros(3), np.ones((4, 3)), 5.0, 2.0, [0, 1, -1, 2])
     with pytest.raises(BadInput, match="origins"):
         M.raycast(vmap, np.zeros((2, 3)), np.ones((4, 3)), 5.0)
     with pytest.raises(BadInput, match="voxel_size_m"):

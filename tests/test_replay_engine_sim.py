@@ -75,6 +75,24 @@ def test_replay_reproduces_the_onboard_map_and_coverage(sim_log):
     assert set(np.unique(cov["surface_class"])) <= {0, 1, 2, 3}
 
 
+def test_ground_truth_is_decoded_only_at_the_pose_table_rate(sim_log):
+    """Without images, ground truth only fills the pose table: the reader decodes one message per table
+    period, and the table's true poses are the logged ones at its stamps."""
+    from tunnelreport.replay import contract as C
+    from tunnelreport.replay.reader import open_log
+
+    p, _, _ = sim_log
+    r = replay(p, ReplayOptions(shadow=False))
+    with open_log(p) as log:
+        gt = {x.stamp_ns: x.position for _, x in log.messages([C.GROUND_TRUTH_ODOMETRY])}
+    n_gt = len(gt)
+    assert r.summary["input"]["thinned"] >= n_gt // 2  # 200 Hz ground truth, 50 Hz table
+    ok = np.isfinite(r.poses.true_position[:, 0])
+    assert ok.mean() > 0.99
+    want = np.array([gt[int(t)] for t in r.poses.stamp_ns[ok]])
+    np.testing.assert_array_equal(r.poses.true_position[ok], want)
+
+
 def test_shadow_planner_and_mpc(sim_log):
     p, _, _ = sim_log
     r = replay(p, ReplayOptions(shadow_planner_every_s=1.0, shadow_mpc_every_s=2.0, shadow_mpc_window_s=1.5))

@@ -215,6 +215,22 @@ def test_time_and_topic_filters(flight):
     assert all(isinstance(x, m.Range) for _, x in got)
 
 
+def test_keep_predicate_thins_a_topic_before_decoding(flight):
+    log = open_log(flight[0])
+    odometry = [t for t, x in log.messages(topics=["/range", "/odometry"]) if not isinstance(x, m.Range)]
+    asked: list[int] = []
+
+    def every_other(t: int) -> bool:
+        asked.append(t)
+        return len(asked) % 2 == 1
+
+    got = list(log.messages(topics=["/range", "/odometry"], keep={"/range": every_other}))
+    ranges = [t for t, x in got if isinstance(x, m.Range)]
+    assert ranges == asked[::2] and len(asked) == sum(1 for _, x in log.messages(topics=["/range"]))
+    assert [t for t, x in got if not isinstance(x, m.Range)] == odometry  # other topics untouched
+    assert log.stats.thinned == len(asked) // 2
+
+
 def test_image_compression_round_trip(tmp_path):
     rng = np.random.default_rng(1)
     rgb = np.zeros((32, 40, 3), np.uint8)

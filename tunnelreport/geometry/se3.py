@@ -78,7 +78,7 @@ def quat_xyzw_z_row(q) -> tuple[float, float, float]:
 
 
 def _unit_xyzw(q) -> tuple[float, float, float, float]:
-    x, y, z, w = (float(v) for v in q)
+    x, y, z, w = q.tolist() if isinstance(q, np.ndarray) else (float(v) for v in q)
     n = math.sqrt(x * x + y * y + z * z + w * w)
     return x / n, y / n, z / n, w / n
 

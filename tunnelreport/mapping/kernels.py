@@ -831,7 +831,7 @@ def voxel_flags(hkeys, hvals, flags, i, j, k):
 
 
 @njit(cache=True)
-def classify_voxel(hkeys, hvals, flags, nb, bx, by, bz, i, j, k, cos_floor, cos_ceiling, col_n, band_n):
+def classify_voxel(hkeys, hvals, flags, nb, colsl, bx, by, bz, i, j, k, cos_floor, cos_ceiling, col_n, band_n):
     """Surface class of occupied voxel (i, j, k).
 
     Floor: a voxel of the 3 x 3 layer above is free, the free-side normal is within acos(cos_floor) of +z (a loose test:
@@ -840,6 +840,8 @@ def classify_voxel(hkeys, hvals, flags, nb, bx, by, bz, i, j, k, cos_floor, cos_
     near the bottom of the cross-section).
     Ceiling: free-side normal within acos(cos_ceiling) of -z. Wall: everything else (also no free
     neighbour: a surface seen only edge-on still gives gain).
+    ``nb``: :func:`neighbour_slots` of block (bx, by, bz); ``colsl[m]``: slot of block (bx, by, bz - m) (the
+    column scan's blocks, looked up once per block).
     """
     nx, ny, nz, n = free_side_normal(flags, nb, bx, by, bz, i, j, k)
     if n == 0:
@@ -851,14 +853,13 @@ def classify_voxel(hkeys, hvals, flags, nb, bx, by, bz, i, j, k, cos_floor, cos_
             if (f & FREE) != 0 and (f & OCC) == 0:
                 open_above = True
     if nz >= cos_floor and open_above:
-        lowest = 0
-        for d in range(1, col_n + 1):
-            f = voxel_flags(hkeys, hvals, flags, i, j, k - d)
-            if (f & OCC) != 0:
-                lowest = d
-        if lowest <= band_n:
-            return CLS_FLOOR
-        return CLS_WALL
+        # the lowest occupied voxel within col_n below is at most band_n below <=> none in (band_n, col_n]
+        for d in range(band_n + 1, col_n + 1):
+            kk = k - d
+            s = colsl[bz - (kk >> BLOCK_SHIFT)]
+            if s >= 0 and (flags[s * BLOCK_VOXELS + local_index(i, j, kk)] & OCC) != 0:
+                return CLS_WALL
+        return CLS_FLOOR
     if nz <= -cos_ceiling:
         return CLS_CEILING
     return CLS_WALL
@@ -869,6 +870,7 @@ def classify_dirty(hkeys, hvals, blk, dlist, meta, flags, cos_floor, cos_ceiling
     """Recompute the surface class of every voxel of the dirty blocks; clears the dirty list."""
     _expand_dirty(hkeys, hvals, blk, dlist, meta, col_n)
     nb = np.empty(27, np.int64)
+    colsl = np.empty((LOCAL_MASK + col_n) // BLOCK_SIDE + 2, np.int64)
     keep = ~CLASS_MASK
     for q in range(meta[1]):
         slot = dlist[q]
@@ -882,6 +884,10 @@ def classify_dirty(hkeys, hvals, blk, dlist, meta, flags, cos_floor, cos_ceiling
                 flags[base + lv] &= keep
             continue
         neighbour_slots(hkeys, hvals, bx, by, bz, nb)
+        colsl[0] = slot
+        colsl[1] = nb[12]  # (0, 0, -1)
+        for m in range(2, colsl.shape[0]):
+            colsl[m] = get_slot(hkeys, hvals, bx, by, bz - m)
         for li in range(BLOCK_SIDE):
             for lj in range(BLOCK_SIDE):
                 for lk in range(BLOCK_SIDE):
@@ -889,7 +895,7 @@ def classify_dirty(hkeys, hvals, blk, dlist, meta, flags, cos_floor, cos_ceiling
                     f = flags[v]
                     c = 0
                     if (f & OCC) != 0:
-                        c = classify_voxel(hkeys, hvals, flags, nb, bx, by, bz, (bx << BLOCK_SHIFT) + li,
+                        c = classify_voxel(hkeys, hvals, flags, nb, colsl, bx, by, bz, (bx << BLOCK_SHIFT) + li,
                                            (by << BLOCK_SHIFT) + lj, (bz << BLOCK_SHIFT) + lk, cos_floor,
                                            cos_ceiling, col_n, band_n)
                     flags[v] = (f & keep) | np.uint8(c << CLASS_SHIFT)

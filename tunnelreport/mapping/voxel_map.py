@@ -590,7 +590,8 @@ def near_steps(vmap: VoxelMap, sensed_near_m: float) -> int:
 def _camera_idx(camera_idx: int | np.ndarray, n_rays: int, what: str) -> np.ndarray:
     """Camera of each ray as the kernel wants it: contiguous int64, one value or one per ray, in [0, 254]."""
     c = np.ascontiguousarray(np.asarray(camera_idx, dtype=np.int64).reshape(-1))
-    if c.shape[0] not in (1, n_rays) or np.any(c < 0) or np.any(c > 254):
+    # one reduction: negative values wrap to huge unsigned ones (the replay checks 3536 rays per trigger)
+    if c.shape[0] not in (1, n_rays) or (c.size and int(c.view(np.uint64).max()) > 254):
         raise BadInput(f"{what}: camera_idx must be one int or one per ray, each in [0, 254]")
     return c
 

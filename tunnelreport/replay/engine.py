@@ -193,6 +193,19 @@ def _in_force(history: list[tuple], t: int) -> tuple | None:
     return history[i] if i >= 0 else None
 
 
+def _first_per_period(period_ns: int) -> Callable[[int], bool]:
+    """A reader ``keep`` predicate: True for the first record of each ``period_ns`` of log time."""
+    last = [None]
+
+    def keep(t: int) -> bool:
+        b = t // period_ns
+        if b == last[0]:
+            return False
+        last[0] = b
+        return True
+    return keep
+
+
 def _T(p: np.ndarray, R: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R
@@ -624,12 +637,18 @@ class _Engine:
         if self.opt.z_correction == "apriltag":
             want.append(C.APRILTAGS)
         want = [w for w in want if w in self.topics]
+        keep: dict[str, Callable[[int], bool]] = {}
+        if self.keep_every and not any(C.camera_info_topic(c) in self.topics for c in M.CAMERA_NAMES):
+            # without images, ground truth only fills the pose table's rows: decode one per row period
+            keep[C.GROUND_TRUTH_ODOMETRY] = _first_per_period(self.keep_every)
+        if self.shadow is not None:
+            keep[C.CONTROL_COMMAND] = self.shadow.command_wanted
         start, end = log.start_ns, log.end_ns
         dur = max(1e-9, ((end or 0) - (start or 0)) / 1e9)
         next_prog = 0
         self.damage = None
         try:
-            for lt, msg in log.messages(want):
+            for lt, msg in log.messages(want, keep=keep):
                 if self.t_first is None:
                     self.t_first = lt
                 self.handle(msg)
@@ -893,6 +912,7 @@ class _Engine:
             "input": {
                 "kind": self.log.kind,
                 "messages": stats.messages,
+                "thinned": stats.thinned,  # not decoded: ground truth beyond the pose table's rate, commands
                 "unknown_types": dict(stats.unknown_types),
                 "unknown": stats.unknown,
                 "nonfinite_skipped": stats.nonfinite + self.nan_poses,
@@ -1339,6 +1359,16 @@ class _Shadow:
             self._warm = 0
         except Exception as e:  # noqa: BLE001
             self.mpc_error = f"{type(e).__name__}: {e}"
+
+    def command_wanted(self, t: int) -> bool:
+        """The reader's filter of logged commands (log time ``t``): only those near an MPC window are decoded
+        (a 1 s margin either side; :meth:`on_message` keeps those stamped inside it)."""
+        if self.win_len <= 0:
+            return False
+        if self.t0 is None:
+            return True
+        off = (t - self.t0) % max(1, self.win_every)
+        return off < self.win_len + _NS or off > self.win_every - _NS
 
     def on_message(self, msg: Any) -> None:
         if isinstance(msg, M.Reference):

@@ -66,6 +66,7 @@ class ReadStats:
     reordered: int = 0
     late_dropped: int = 0
     decode_errors: int = 0
+    thinned: int = 0  # records a caller's ``keep`` predicate declined before decoding (not counted above)
     warnings: list[str] = field(default_factory=list)
     damage: tuple[int | None, int | None] | None = None  # (offset, last_good_ns) with allow_partial
 
@@ -813,12 +814,18 @@ class FlightLog:
 
     # -- messages ----------------------------------------------------------------------------
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
-                 end_ns: int | None = None) -> Iterator[tuple[int, m.Message]]:
+                 end_ns: int | None = None,
+                 keep: dict[str, Callable[[int], bool]] | None = None) -> Iterator[tuple[int, m.Message]]:
         """(log_time_ns, internal message) in log-time order, for ``start_ns <= log_time < end_ns``.
 
         ``topics`` are contract names (after remapping); None means every known topic.
+        ``keep``: per contract topic, a predicate of a record's log time, asked in file order before the
+        record is decoded (or reordered); records it declines are skipped and counted in ``stats.thinned``
+        (a caller that needs a high-rate topic only every so often saves the decoding).
         """
         wanted = None if topics is None else set(topics)
+        keep = keep or {}
+        keep_of: dict[int, Callable[[int], bool] | None] = {}
         stats = self.stats
         src = self._src
         self._check_map(t for t, _ in src.channels().values())
@@ -866,6 +873,13 @@ class FlightLog:
         for t, cid, raw in raw_iter:
             if not lo <= t < hi:
                 continue
+            if keep:
+                k = keep_of.get(cid, 0)
+                if k == 0:
+                    k = keep_of[cid] = keep.get(self._canonical(src.channels().get(cid, ("", ""))[0]))
+                if k is not None and not k(t):
+                    stats.thinned += 1
+                    continue
             if t < max_seen:
                 stats.reordered += 1
             else:
