@@ -152,6 +152,61 @@ def test_out_of_order_records_are_reordered_and_counted(tmp_path):
     assert log.stats.reordered == 3 and log.stats.late_dropped == 1
 
 
+def _reorder_reference(times: list[int], window: int) -> tuple[list[int], int, int]:
+    """The reader's contract with one heap: (delivered times, reordered, late_dropped)."""
+    import heapq
+
+    heap: list = []
+    out: list[int] = []
+    max_seen = last_out = -(2**63)
+    reordered = late = 0
+    for n, t in enumerate(times):
+        if t < max_seen:
+            reordered += 1
+        else:
+            max_seen = t
+        if t < last_out:
+            late += 1
+            continue
+        heapq.heappush(heap, (t, n))
+        while heap and heap[0][0] <= max_seen - window:
+            last_out = heapq.heappop(heap)[0]
+            out.append(last_out)
+    out += [heapq.heappop(heap)[0] for _ in range(len(heap))]
+    return out, reordered, late
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.integers(0, 40), min_size=1, max_size=60), st.integers(0, 12))
+def test_reordering_matches_a_single_heap(tmp_path_factory, steps, window):
+    """Records arriving in any order (ties, late ones, ones beyond the window) come out as one heap over the
+    window would deliver them (the reader keeps in-order records in a FIFO and only late ones in a heap)."""
+    from mcap.writer import Writer
+
+    from tunnelreport.replay.cdr import RangeLayout
+
+    times = [(s * 7919) % 41 + (i // 3) * 5 for i, s in enumerate(steps)]  # jittered, slowly rising
+    p = tmp_path_factory.mktemp("ro") / "ro.mcap"
+    lay = RangeLayout("r", 1)
+    rows = lay.encode(np.array(times), np.arange(len(times), dtype=float) + 1.0, 0.5, 1e9, 0.03)
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="test")
+        sid = w.register_schema(C.T_RANGE, "ros2msg", C.msgdef(C.T_RANGE).encode())
+        cid = w.register_channel("/range", "cdr", sid)
+        for t, r in zip(times, rows, strict=True):
+            w.add_message(cid, T0 + t, r.tobytes(), T0 + t)
+        w.finish()
+    log = open_log(p, reorder_window_ns=window)
+    got = [(t - T0, x.range_m) for t, x in log.messages()]
+    want, reordered, late = _reorder_reference(times, window)
+    assert [t for t, _ in got] == want
+    # equal stamps leave in arrival order (the range value is the arrival index + 1)
+    for (t0, r0), (t1, r1) in zip(got, got[1:], strict=False):
+        assert t0 < t1 or r0 < r1
+    assert (log.stats.reordered, log.stats.late_dropped) == (reordered, late)
+
+
 def test_require_topics_lists_what_is_present(tmp_path):
     p = tmp_path / "f.mcap"
     _odo_log(p, n=200)

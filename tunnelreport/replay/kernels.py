@@ -96,13 +96,17 @@ def _cover_update_loop(keys, rowof, rkey, fv, iv, meta, ijk, dist, dirs, cam_idx
     mask = keys.shape[0] - 1
     off = np.int64(COVER_OFF)
     new = 0
+    prev = np.int64(-1)
+    h = np.int64(0)
     for r in range(dist.shape[0]):
         d = dist[r]
         if not np.isfinite(d):
             continue
         key = ((ijk[r, 0] + off) << 42) | ((ijk[r, 1] + off) << 21) | (ijk[r, 2] + off)
-        h, ins = _cover_row(keys, rowof, rkey, fv, iv, meta, key, mask)
-        new += ins
+        if key != prev:  # neighbouring rays of a camera often hit the same voxel: its row is at hand
+            h, ins = _cover_row(keys, rowof, rkey, fv, iv, meta, key, mask)
+            new += ins
+            prev = key
         c = cam_idx[r]
         if iv[h, 3] != trig:  # one view per voxel and trigger
             iv[h, 3] = trig
