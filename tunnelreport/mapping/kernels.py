@@ -830,26 +830,68 @@ def voxel_flags(hkeys, hvals, flags, i, j, k):
     return flags[s * BLOCK_VOXELS + local_index(i, j, k)]
 
 
-@njit(cache=True)
-def classify_voxel(hkeys, hvals, flags, nb, colsl, bx, by, bz, i, j, k, cos_floor, cos_ceiling, col_n, band_n):
-    """Surface class of occupied voxel (i, j, k).
+PAD = BLOCK_SIDE + 2  # a block's voxels with a one-voxel border from its neighbours (classification)
 
-    Floor: a voxel of the 3 x 3 layer above is free, the free-side normal is within acos(cos_floor) of +z (a loose test:
-    a floor seen at a grazing angle has free neighbours towards the sensor too) and the lowest occupied
-    voxel found scanning down ``col_n`` voxels is at most ``band_n`` voxels below (roughly horizontal,
-    near the bottom of the cross-section).
+
+@njit(cache=True, inline="always")
+def _pad_index(li, lj, lk):
+    return ((li + 1) * PAD + lj + 1) * PAD + lk + 1
+
+
+@njit(cache=True)
+def gather_padded(flags, nb, pad):
+    """pad[_pad_index(li, lj, lk)] = flags of local voxel (li, lj, lk), li, lj, lk in -1 .. BLOCK_SIDE, of the
+    block whose :func:`neighbour_slots` are ``nb`` (0 in missing blocks): every neighbour of a block's voxel
+    at a constant offset, so classifying a block costs no block look-up per neighbour."""
+    for a in range(PAD):
+        dx = -1 if a == 0 else (1 if a == PAD - 1 else 0)
+        li = (a - 1) & LOCAL_MASK
+        for b in range(PAD):
+            dy = -1 if b == 0 else (1 if b == PAD - 1 else 0)
+            lj = (b - 1) & LOCAL_MASK
+            row = (a * PAD + b) * PAD
+            for c in range(PAD):
+                dz = -1 if c == 0 else (1 if c == PAD - 1 else 0)
+                s = nb[(dx + 1) * 9 + (dy + 1) * 3 + (dz + 1)]
+                pad[row + c] = 0 if s < 0 else flags[s * BLOCK_VOXELS + (li << 6) + (lj << 3) + ((c - 1) & LOCAL_MASK)]
+
+
+@njit(cache=True, inline="always")
+def _classify_padded(flags, pad, p, colsl, bz, i, j, k, cos_floor, cos_ceiling, col_n, band_n):
+    """Surface class of occupied voxel (i, j, k) of block column (., ., bz), at ``pad[p]`` (see
+    :func:`gather_padded`; ``colsl[m]``: slot of block (i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, bz - m)).
+
+    Floor: a voxel of the 3 x 3 layer above is free, the free-side normal (:func:`free_side_normal`, summed
+    in its order) is within acos(cos_floor) of +z (a loose test: a floor seen at a grazing angle has free
+    neighbours towards the sensor too) and the lowest occupied voxel found scanning down ``col_n`` voxels
+    is at most ``band_n`` voxels below (roughly horizontal, near the bottom of the cross-section).
     Ceiling: free-side normal within acos(cos_ceiling) of -z. Wall: everything else (also no free
     neighbour: a surface seen only edge-on still gives gain).
-    ``nb``: :func:`neighbour_slots` of block (bx, by, bz); ``colsl[m]``: slot of block (bx, by, bz - m) (the
-    column scan's blocks, looked up once per block).
     """
-    nx, ny, nz, n = free_side_normal(flags, nb, bx, by, bz, i, j, k)
+    sx = 0.0
+    sy = 0.0
+    sz = 0.0
+    n = 0
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            for dz in range(-1, 2):
+                if dx == 0 and dy == 0 and dz == 0:
+                    continue
+                f = pad[p + (dx * PAD + dy) * PAD + dz]
+                if (f & FREE) != 0 and (f & OCC) == 0:
+                    inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
+                    sx += dx * inv
+                    sy += dy * inv
+                    sz += dz * inv
+                    n += 1
     if n == 0:
         return CLS_WALL
+    norm = math.sqrt(sx * sx + sy * sy + sz * sz)
+    nz = 0.0 if norm < 1e-9 else sz / norm
     open_above = False
     for dx in range(-1, 2):
         for dy in range(-1, 2):
-            f = _flags_nb(flags, nb, bx, by, bz, i + dx, j + dy, k + 1)
+            f = pad[p + (dx * PAD + dy) * PAD + 1]
             if (f & FREE) != 0 and (f & OCC) == 0:
                 open_above = True
     if nz >= cos_floor and open_above:
@@ -871,6 +913,7 @@ def classify_dirty(hkeys, hvals, blk, dlist, meta, flags, cos_floor, cos_ceiling
     _expand_dirty(hkeys, hvals, blk, dlist, meta, col_n)
     nb = np.empty(27, np.int64)
     colsl = np.empty((LOCAL_MASK + col_n) // BLOCK_SIDE + 2, np.int64)
+    pad = np.empty(PAD * PAD * PAD, np.uint8)
     keep = ~CLASS_MASK
     for q in range(meta[1]):
         slot = dlist[q]
@@ -884,6 +927,7 @@ def classify_dirty(hkeys, hvals, blk, dlist, meta, flags, cos_floor, cos_ceiling
                 flags[base + lv] &= keep
             continue
         neighbour_slots(hkeys, hvals, bx, by, bz, nb)
+        gather_padded(flags, nb, pad)
         colsl[0] = slot
         colsl[1] = nb[12]  # (0, 0, -1)
         for m in range(2, colsl.shape[0]):
@@ -895,9 +939,9 @@ def classify_dirty(hkeys, hvals, blk, dlist, meta, flags, cos_floor, cos_ceiling
                     f = flags[v]
                     c = 0
                     if (f & OCC) != 0:
-                        c = classify_voxel(hkeys, hvals, flags, nb, colsl, bx, by, bz, (bx << BLOCK_SHIFT) + li,
-                                           (by << BLOCK_SHIFT) + lj, (bz << BLOCK_SHIFT) + lk, cos_floor,
-                                           cos_ceiling, col_n, band_n)
+                        c = _classify_padded(flags, pad, _pad_index(li, lj, lk), colsl, bz, (bx << BLOCK_SHIFT) + li,
+                                             (by << BLOCK_SHIFT) + lj, (bz << BLOCK_SHIFT) + lk, cos_floor,
+                                             cos_ceiling, col_n, band_n)
                     flags[v] = (f & keep) | np.uint8(c << CLASS_SHIFT)
     meta[1] = 0
 
