@@ -6,6 +6,7 @@ comparison demands bit-for-bit equality of everything the map exposes.
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -369,6 +370,36 @@ def test_pose_rays_match_numpy_and_yaw_rays(seed, yaw):
     Oy, Dy = np.empty_like(ob), np.empty_like(db)
     K.yaw_rays(ob, db, p[0], p[1], p[2], yaw, Oy, Dy)
     assert np.array_equal(O, Oy) and np.array_equal(D, Dy)
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.integers(0, 2**31 - 1))
+def test_posed_marks_equal_world_rays_and_mark_inspected(seed):
+    """PosedMarks (the replay's per-trigger marking: rays posed and walked in one kernel, buffers reused) gives
+    mark_inspected(hits=True)'s gain, hits and map changes for the same rays, pose after pose."""
+    from scipy.spatial.transform import Rotation
+
+    rng, vmap, _ = _build_pair(seed, 0.2, 1, 3)
+    twin = copy.deepcopy(vmap)
+    ob = rng.normal(0, 0.2, (4, 3)).repeat(30, axis=0)  # four cameras' centres, 30 rays each
+    db = rng.normal(0, 1, (120, 3))
+    cam = np.repeat(np.arange(4), 30)
+    marks = M.PosedMarks(ob, db, cam, 4.0, 1.5)
+    for _ in range(4):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(rng.normal(size=4)).as_matrix()
+        T[:3, 3] = rng.uniform(-1.0, 1.0, 3)
+        O, D = np.empty_like(ob), np.empty_like(db)
+        K.pose_rays(ob, db, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), O, D)
+        g, rc = M.mark_inspected(twin, O, D, 4.0, 1.5, cam, hits=True)
+        assert marks(vmap, T) == g
+        assert np.array_equal(marks.ijk, rc.ijk) and np.array_equal(marks.distance_m, rc.distance_m)
+        assert np.array_equal(marks.origins, O) and np.array_equal(marks.dirs, D)
+        assert np.isfinite(rc.distance_m).any()
+    for f in ("min_mm", "cam", "nviews", "flags"):
+        assert np.array_equal(getattr(vmap, f), getattr(twin, f)), f
+    with pytest.raises(BadInput, match="finite"):
+        marks(vmap, np.full((4, 4), np.nan))
 
 
 @SETTINGS

@@ -3,6 +3,7 @@
 from tunnelreport.mapping.voxel_map import (
     IntegrationStats,
     MapParams,
+    PosedMarks,
     RaycastResult,
     SegmentChecker,
     SurfaceClass,
@@ -34,7 +35,7 @@ from tunnelreport.mapping.voxel_map import (
 )
 
 __all__ = [
-    "IntegrationStats", "MapParams", "RaycastResult", "SegmentChecker", "SurfaceClass", "UnknownPolicy",
+    "IntegrationStats", "MapParams", "PosedMarks", "RaycastResult", "SegmentChecker", "SurfaceClass", "UnknownPolicy",
     "VoxelFields", "VoxelMap", "VoxelState", "WallEstimate", "WallParams", "detect_walls", "fov_ray_grid",
     "from_arrays", "integrate_cloud", "integrate_depth", "integrate_sensor_cloud", "is_free_segment",
     "maps_equal", "mark_inspected", "near_steps", "nearest_occupied", "raycast", "segments_free", "states_at",

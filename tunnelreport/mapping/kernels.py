@@ -1764,6 +1764,18 @@ def pose_rays(origins_base, dirs_base, R, t, O, D):
 
 
 @njit(cache=True)
+def posed_marks(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dirs_base, cam_idx, R, t, O, D, max_dist,
+                d_sensed, vs, inv_vs, skeys, sused, out_ijk, out_dist):
+    """``pose_rays`` then ``mark_inspected(..., hits)`` (recording) in one call, ``out_ijk`` / ``out_dist`` reset
+    to -1 / inf first (the replay's per-trigger path: one dispatch, no allocation)."""
+    pose_rays(origins_base, dirs_base, R, t, O, D)
+    out_ijk[:] = -1
+    out_dist[:] = np.inf
+    return mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, O, D, cam_idx, max_dist, d_sensed, False, vs,
+                          inv_vs, skeys, sused, out_ijk, out_dist, 0)
+
+
+@njit(cache=True)
 def yawed_gain(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dirs_base, cam_idx, px, py, pz, yaw, O,
                D, max_dist, d_sensed, vs, inv_vs, skeys, sused, near_n):
     """``yaw_rays`` then ``mark_inspected(..., count_only=True)`` in one call (the planner's hot path: one

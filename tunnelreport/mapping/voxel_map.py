@@ -626,6 +626,40 @@ class YawedGain:
                             vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.near_n)
 
 
+class PosedMarks:
+    """``mark_inspected(..., hits=True)`` of one rig's rays at successive base_link poses: the replay marks
+    every camera trigger this way. The rays are validated once; each call maps them to the pose and walks
+    them in one kernel, into buffers that the next call overwrites."""
+
+    def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray,
+                 max_dist: float, d_sensed: float):
+        O, D = _rays(origins_base, dirs_base, "PosedMarks")
+        self.origins_base = np.ascontiguousarray(np.broadcast_to(O, D.shape), dtype=np.float64)
+        self.dirs_base = D
+        self.camera_idx = _camera_idx(camera_idx, D.shape[0], "PosedMarks")
+        self.max_dist = _positive(max_dist, "PosedMarks: max_dist")
+        self.d_sensed = _positive(d_sensed, "PosedMarks: d_sensed")
+        n = D.shape[0]
+        self.origins = np.empty_like(self.origins_base)  # the last call's rays, map frame
+        self.dirs = np.empty_like(D)
+        self.ijk = np.empty((n, 3), np.int64)  # the last call's first hits (-1 / inf: none), as raycast's
+        self.distance_m = np.empty(n)
+
+    def __call__(self, vmap: VoxelMap, T_map_from_base: np.ndarray) -> int:
+        """Mark the rays from base_link pose ``T_map_from_base`` (4, 4); returns the voxels newly sensed
+        (as :func:`mark_inspected`). ``origins``, ``dirs``, ``ijk`` and ``distance_m`` then hold this call's rays
+        and their first hits."""
+        T = np.asarray(T_map_from_base, dtype=np.float64)
+        if T.shape != (4, 4) or not math.isfinite(float(T[:3].sum())):
+            raise BadInput(f"PosedMarks: the pose must be a finite (4, 4) matrix, got shape {T.shape}")
+        vmap.refresh_classes()
+        sk, su = vmap._scratch(self.dirs.shape[0])
+        return int(K.posed_marks(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
+                                 self.origins_base, self.dirs_base, self.camera_idx, np.ascontiguousarray(T[:3, :3]),
+                                 np.ascontiguousarray(T[:3, 3]), self.origins, self.dirs, self.max_dist,
+                                 self.d_sensed, vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.ijk, self.distance_m))
+
+
 # --- walls ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class WallParams:

@@ -492,7 +492,7 @@ def _gc_paused() -> Iterator[None]:
 class _Engine:
     def __init__(self, log, opt: ReplayOptions, ctx: _Ctx, topics: dict, has_depth: bool, warnings: list[str],
                  progress) -> None:
-        from tunnelreport.mapping.voxel_map import MapParams, VoxelMap
+        from tunnelreport.mapping.voxel_map import MapParams, PosedMarks, VoxelMap
         from tunnelreport.planner.gain import InspectionGain, make_bundle
 
         self.log, self.opt, self.ctx, self.topics, self.has_depth = log, opt, ctx, topics, has_depth
@@ -504,6 +504,10 @@ class _Engine:
         self.bundle = make_bundle(self.visual, ctx.rays_x, ctx.rays_y)
         self.gain = InspectionGain(self.bundle, ctx.d_sensed)
         self.mark_len = max(4.0, ctx.d_sensed + 0.5)  # InspectionGain.mark's ray length
+        # = InspectionGain.mark(vmap, T) (same rays, length and d_sensed); the same walk returns each ray's
+        # first hit (raycast) for the coverage table
+        self.marks = PosedMarks(self.bundle.origins_base, self.bundle.dirs_base, self.bundle.camera_idx,
+                                self.mark_len, self.gain.d_sensed)
         self.T_base_from_depth = rig.depth.mount.T_base_from_optical()
         self.cov = VoxelCoverage()
         self._no_img = np.zeros(len(self.visual), bool)
@@ -803,8 +807,6 @@ class _Engine:
             self.recent_clouds.append((t, pts_odom))
 
     def _on_trigger(self, t: int, _payload: Any) -> None:
-        from tunnelreport.mapping.voxel_map import mark_inspected
-
         T = self.pose(t)
         if T is None:
             self.missing_pose["trigger"] += 1
@@ -815,11 +817,8 @@ class _Engine:
             self.model_T.append(T)
             self.model_ids.append(("", t))
             return
-        o, d = self.bundle.world_pose(T)
-        # = InspectionGain.mark(vmap, T) (same rays, length and d_sensed), without recomputing the rays; the
-        # same walk returns each ray's first hit (raycast) for the coverage table
-        newly, rc = mark_inspected(self.vmap, o, d, self.mark_len, self.gain.d_sensed, self.bundle.camera_idx,
-                                   hits=True)
+        mk = self.marks
+        newly = mk(self.vmap, T)
         self.sensed_series.append((t, newly))
         img_cam = self._no_img
         if imgs:
@@ -828,7 +827,7 @@ class _Engine:
                 ci = self.cam_index.get(name)
                 if ci is not None:
                     img_cam[ci] = True
-        self.cov.add(rc.ijk, rc.distance_m, self.bundle.camera_idx, t, d, img_cam)
+        self.cov.add(mk.ijk, mk.distance_m, mk.camera_idx, t, mk.dirs, img_cam)
 
     def _on_image(self, t: int, cam: str) -> None:
         T = self.pose(t)
