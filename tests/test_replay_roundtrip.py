@@ -295,6 +295,62 @@ def test_bulk_cdr_equals_rosbags(frames):
         assert bytes(ts.serialize_cdr(c, C.T_ATTITUDE_COMMAND)) == cc[i].tobytes()
 
 
+def _chunk_reference(data: bytes) -> tuple[list[tuple[int, int, int, int]], str | None]:
+    """The chunk's records through mcapio.iter_chunk_records (the Python reference) and the reader's check."""
+    import struct
+
+    from tunnelreport.replay import mcapio
+
+    ch = mcapio.ChunkHeader(0, 0, 0, len(data), 0, "", data)
+    out: list[tuple[int, int, int, int]] = []
+    try:
+        for op, rb in mcapio.iter_chunk_records(ch, data):
+            cid, t = -1, 0
+            if op == 5:
+                if len(rb) < 22:
+                    return out, "message record too short"
+                cid, _, t, _ = struct.unpack_from("<HIQQ", rb, 0)
+            out.append((op, len(rb), cid, t))
+    except mcapio.McapDamage as e:
+        return out, e.what
+    return out, None
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from([3, 4, 5, 5, 5, 9]), st.binary(max_size=40)), max_size=12),
+       st.integers(0, 30), st.booleans())
+def test_chunk_records_match_the_record_walk(records, cut, garble):
+    """The one-pass record index of a chunk equals the record-by-record walk: opcodes, lengths, channel ids
+    and log times, and where and why a cut or garbled chunk stops (header cut, record past the end, message
+    record shorter than its header)."""
+    import struct
+
+    from tunnelreport.replay import kernels as RK
+
+    buf = bytearray()
+    starts = []
+    for op, body in records:
+        buf += struct.pack("<BQ", op, len(body))
+        starts.append(len(buf))
+        buf += body
+    if garble and buf:
+        buf[len(buf) // 2] ^= 0xFF  # may turn a length into a huge one
+    data = bytes(buf[:max(0, len(buf) - cut)])
+    want, why = _chunk_reference(data)
+    recs, status = RK.chunk_records(data)
+    got = [tuple(int(x) for x in r) for r in recs]
+    assert [(g[0], g[2], g[3], g[4]) for g in got] == want
+    # body offsets: each record's body follows its 9-byte header
+    p = 0
+    for g in got:
+        assert g[1] == p + 9
+        p = g[1] + g[2]
+    names = {RK.REC_OK: None, RK.REC_HEADER_CUT: "record header cut inside chunk",
+             RK.REC_RUNS_PAST: "record inside chunk runs past the chunk",
+             RK.REC_MESSAGE_SHORT: "message record too short"}
+    assert names[status] == why
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.integers(1, 40), min_size=1, max_size=12), st.integers(0, 2**32 - 1))
 def test_scatter_rows_matches_reference(widths, seed):

@@ -44,6 +44,68 @@ def scatter_rows_ref(out: np.ndarray, rows: np.ndarray, dest: np.ndarray) -> Non
 
 
 # ---------------------------------------------------------------------------------------------
+# MCAP chunk records: one pass over a decompressed chunk instead of a Python step per record
+
+REC_OK, REC_HEADER_CUT, REC_RUNS_PAST, REC_MESSAGE_SHORT, REC_FULL = 0, 1, 2, 3, -1
+
+
+def _chunk_records_loop(buf, out):  # pragma: no cover - compiled by numba
+    n = buf.shape[0]
+    p = 0
+    m = 0
+    while p < n:
+        if p + 9 > n:
+            return m, REC_HEADER_CUT
+        op = np.int64(buf[p])
+        length = np.uint64(0)
+        for b in range(8):
+            length |= np.uint64(buf[p + 1 + b]) << np.uint64(8 * b)
+        p += 9
+        if length > np.uint64(n - p):
+            return m, REC_RUNS_PAST
+        ln = np.int64(length)
+        cid = np.int64(-1)
+        t = np.int64(0)
+        if op == 5:
+            if ln < 22:
+                return m, REC_MESSAGE_SHORT
+            cid = np.int64(buf[p]) | (np.int64(buf[p + 1]) << 8)
+            tu = np.uint64(0)
+            for b in range(8):
+                tu |= np.uint64(buf[p + 6 + b]) << np.uint64(8 * b)
+            t = np.int64(tu)
+        if m == out.shape[0]:
+            return m, REC_FULL
+        out[m, 0] = op
+        out[m, 1] = p
+        out[m, 2] = ln
+        out[m, 3] = cid
+        out[m, 4] = t
+        m += 1
+        p += ln
+    return m, REC_OK
+
+
+def chunk_records(data: bytes) -> tuple[np.ndarray, int]:
+    """Records of a decompressed MCAP chunk: (M, 5) int64 rows (opcode, body offset, body length, channel id
+    and log time of message records, else -1 and 0), and a status: REC_OK, or why the record after the M
+    returned is bad (REC_HEADER_CUT, REC_RUNS_PAST, REC_MESSAGE_SHORT: as ``mcapio.iter_chunk_records`` and
+    the reader raise). Jitted with ``numba.njit(cache=True)`` on first call."""
+    f = _jitted.get("chunk_records")
+    if f is None:
+        from numba import njit
+
+        f = _jitted["chunk_records"] = njit(cache=True)(_chunk_records_loop)
+    buf = np.frombuffer(data, np.uint8)
+    out = np.empty((len(buf) // 31 + 16, 5), np.int64)  # a message record takes >= 31 bytes
+    m, st = f(buf, out)
+    if st == REC_FULL:  # many small non-message records
+        out = np.empty((len(buf) // 9 + 1, 5), np.int64)
+        m, st = f(buf, out)
+    return out[:m], int(st)
+
+
+# ---------------------------------------------------------------------------------------------
 # Replay coverage table: per surface voxel, the best view and the best logged image of the inspection rays
 
 COVER_OFF = 1 << 20  # ijk offset of the packed voxel key (21 bits per axis), as replay.coverage.pack

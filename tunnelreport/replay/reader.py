@@ -568,13 +568,15 @@ class _McapSource:
         return True
 
     # -- messages --------------------------------------------------------------------------
-    def _messages_of(self, off: int, op: int, body: bytes, want: set[int] | None,
+    def _messages_of(self, off: int, op: int, body: bytes, want: Callable[[int], bool] | None,
                      t_lo: int | None = None, t_hi: int | None = None) -> Iterator[tuple[int, int, Any]]:
+        """(channel id, log time, CDR bytes) of the message records of a message or chunk record, for the
+        channels ``want`` takes (None: all); a chunk's schemas and channels are registered first."""
         io = self._io
         unpack = struct.unpack_from
         if op == 0x05:
             cid, _, t, _ = unpack("<HIQQ", body, 0)
-            if want is None or cid in want:
+            if want is None or want(cid):
                 yield cid, t, memoryview(body)[22:]
             return
         ch = io.parse_chunk(off, body)
@@ -583,15 +585,25 @@ class _McapSource:
         if t_hi is not None and ch.message_start_time >= t_hi:
             return
         data = io.decompress_chunk(ch)
-        for rop, rb in io.iter_chunk_records(ch, data):
-            if rop == 0x05:
-                if len(rb) < 22:
-                    raise io.McapDamage(off, "message record too short")
-                cid, _, t, _ = unpack("<HIQQ", rb, 0)
-                if want is None or cid in want:
-                    yield cid, t, rb[22:]
-            elif rop in (0x03, 0x04):
-                self._register(rop, bytes(rb))
+        from tunnelreport.replay import kernels as RK
+
+        recs, status = RK.chunk_records(data)  # (the records before any damage, and the damage)
+        ops = recs[:, 0]
+        for q in np.flatnonzero((ops == 0x03) | (ops == 0x04)).tolist():  # schemas and channels first
+            s0, n0 = int(recs[q, 1]), int(recs[q, 2])
+            self._register(int(ops[q]), bytes(data[s0:s0 + n0]))
+        msg = recs[ops == 0x05]
+        if want is not None and len(msg):
+            ok = [c for c in np.unique(msg[:, 3]).tolist() if want(c)]
+            msg = msg[np.isin(msg[:, 3], np.array(ok, np.int64))]
+        mv = memoryview(data)
+        for s0, n0, cid, t in zip(msg[:, 1].tolist(), msg[:, 2].tolist(), msg[:, 3].tolist(), msg[:, 4].tolist(),
+                                  strict=True):
+            yield cid, t, mv[s0 + 22:s0 + n0]
+        if status != RK.REC_OK:
+            raise io.McapDamage(off, {RK.REC_HEADER_CUT: "record header cut inside chunk",
+                                      RK.REC_RUNS_PAST: "record inside chunk runs past the chunk",
+                                      RK.REC_MESSAGE_SHORT: "message record too short"}[status])
 
     def iter_raw(self, want: Callable[[int], bool], t_lo: int | None, t_hi: int | None,
                  on_damage: Callable[[int, str], None]) -> Iterator[tuple[int, int, Any]]:
@@ -625,9 +637,8 @@ class _McapSource:
                         if length > self.size - ci.chunk_start_offset - 9:
                             raise io.McapDamage(ci.chunk_start_offset, "chunk runs past the end of the file")
                         body = f.read(length)
-                        for cid, t, raw in self._messages_of(ci.chunk_start_offset, 0x06, body, None, t_lo, t_hi):
-                            if keep(cid):
-                                yield t, cid, raw
+                        for cid, t, raw in self._messages_of(ci.chunk_start_offset, 0x06, body, keep, t_lo, t_hi):
+                            yield t, cid, raw
                     return
                 scanner = io.RecordScanner(f, self.size)
                 scanner.check_magic()
@@ -635,9 +646,8 @@ class _McapSource:
                     if self._register(op, body):
                         continue
                     if op in (0x05, 0x06):
-                        for cid, t, raw in self._messages_of(off, op, body, None, t_lo, t_hi):
-                            if keep(cid):
-                                yield t, cid, raw
+                        for cid, t, raw in self._messages_of(off, op, body, keep, t_lo, t_hi):
+                            yield t, cid, raw
                     elif op == 0x0F:
                         return
             except io.McapDamage as e:
