@@ -441,6 +441,48 @@ def test_fast_range_and_camera_info_decoders_equal_rosbags(frame, model, nd, rng
             assert dec(bad) is None
 
 
+@settings(max_examples=60, deadline=None)
+@given(extra=st.lists(st.tuples(st.text(st.characters(min_codepoint=97, max_codepoint=122), min_size=1, max_size=9),
+                                st.sampled_from([2, 4, 7, 8])), max_size=3),
+       xyz64=st.booleans(), first=st.booleans(), pad=st.sampled_from([0, 4]), h=st.integers(0, 3),
+       w=st.integers(0, 40), nan=st.booleans(), seed=st.integers(0, 2**32 - 1))
+def test_pointcloud_xyz_reads_the_written_points(extra, xyz64, first, pad, h, w, nan, seed):
+    """A PointCloud2 read through the reader gives the points written: x y z float32 (adjacent: the strided-view
+    path) or float64, before or after other fields, padded points and rows, empty clouds, non-finite rows
+    dropped."""
+    from tunnelreport.replay.reader import _conv_cloud
+
+    ts = C.typestore()
+    T = ts.types
+    rng = np.random.default_rng(seed)
+    hdr = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=3, nanosec=4), frame_id="d")
+    size = {2: 1, 4: 2, 7: 4, 8: 8}
+    fields, off = [], 0
+    other = [(f"q{name}", dt) for name, dt in extra]  # (never x, y or z)
+    xyz = [(k, 8 if xyz64 else 7) for k in "xyz"]
+    for name, dt in (xyz + other if first else other + xyz):
+        off += (-off) % size[dt]
+        fields.append(T["sensor_msgs/msg/PointField"](name=name, offset=off, datatype=dt, count=1))
+        off += size[dt]
+    point_step = off + pad
+    row_step = w * point_step + (pad if h > 1 else 0)
+    data = rng.integers(0, 256, h * row_step, dtype=np.uint8)
+    pts = rng.normal(size=(h * w, 3)).astype(np.float64 if xyz64 else np.float32)
+    if nan and len(pts):
+        pts[rng.integers(0, len(pts))] = np.nan
+    for r in range(h):
+        for c in range(w):
+            for q, f in enumerate(fields[:3] if first else fields[-3:]):
+                at = r * row_step + c * point_step + f.offset
+                data[at:at + pts.itemsize] = np.frombuffer(pts[r * w + c, q].tobytes(), np.uint8)
+    msg = T[C.T_POINTCLOUD2](header=hdr, height=h, width=w, fields=fields, is_bigendian=False, point_step=point_step,
+                             row_step=row_step, data=data, is_dense=not nan)
+    raw = bytes(ts.serialize_cdr(msg, C.T_POINTCLOUD2))
+    got = _conv_cloud(ts.deserialize_cdr(raw, C.T_POINTCLOUD2), "/depth/points")[0]
+    want = pts[np.isfinite(pts).all(axis=1)].astype(np.float32)
+    assert got.points.dtype == np.float32 and np.array_equal(got.points, want)
+
+
 @settings(max_examples=40, deadline=None)
 @given(frames=st.lists(st.tuples(st.sampled_from(["odom", "", "o", "map_long_frame", "abcdefg"]),
                                  st.sampled_from(["base_link", "", "b", "xyz"])), min_size=1, max_size=8),

@@ -294,10 +294,16 @@ def pointcloud_xyz(height: int, width: int, point_step: int, row_step: int, fiel
     if row_step != width * point_step:
         rows = [buf[r * row_step:r * row_step + width * point_step] for r in range(height)]
         buf = np.concatenate(rows)
-    dt = np.dtype({"names": ["x", "y", "z"], "formats": fmts, "offsets": offs, "itemsize": int(point_step)})
-    arr = np.frombuffer(buf, dtype=dt, count=n)
-    pts = np.empty((n, 3), dtype=np.float32)
-    pts[:, 0], pts[:, 1], pts[:, 2] = arr["x"], arr["y"], arr["z"]
+    if fmts == ["<f4"] * 3 and point_step % 4 == 0 and offs[0] % 4 == 0 and offs[1] == offs[0] + 4 \
+            and offs[2] == offs[0] + 8:
+        # x, y, z adjacent little-endian float32 (depth cameras, Ouster, Velodyne): three columns of a view
+        j = offs[0] // 4
+        pts = np.array(buf[:n * point_step].view("<f4").reshape(n, point_step // 4)[:, j:j + 3], np.float32)
+    else:
+        dt = np.dtype({"names": ["x", "y", "z"], "formats": fmts, "offsets": offs, "itemsize": int(point_step)})
+        arr = np.frombuffer(buf, dtype=dt, count=n)
+        pts = np.empty((n, 3), dtype=np.float32)
+        pts[:, 0], pts[:, 1], pts[:, 2] = arr["x"], arr["y"], arr["z"]
     fin = np.isfinite(pts)
     if fin.all():  # (one flat reduction; all(axis=1) over rows of 3 costs ~10x more)
         return pts
