@@ -705,7 +705,9 @@ class _Engine:
                     self.push(self.next_trig, 0, "trigger", None)
                     self.n_trig += 1
                     self.next_trig = self.trig_fn(self.n_trig)
-            self.drain()
+            ev = self.events
+            if (ev and ev[0][0] < msg.stamp_ns) or self.tum is not None:  # (else nothing is due: drain would
+                self.drain()                                                # only trim, which can wait)
         elif isinstance(msg, M.PointCloud):
             if self.has_depth:
                 # the simulator integrates its take-off cloud before the take-off trigger (see module doc)
