@@ -128,16 +128,13 @@ def test_unknown_types_are_counted_and_nan_poses_skipped(tmp_path):
     assert {t.name for t in log.topics()} == {"/temperature", "/odometry"}
 
 
-def test_out_of_order_records_are_reordered_and_counted(tmp_path):
+def _range_log(p, times: list[int], ranges: np.ndarray, max_range: float) -> None:
+    """One /range channel with records in exactly this file order (log time = stamp = T0 + t)."""
     from mcap.writer import Writer
 
     from tunnelreport.replay.cdr import RangeLayout
 
-    p = tmp_path / "ooo.mcap"
-    # one chunk, records in this file order; 600 ns comes after 6.5 s was delivered: beyond the window
-    times = [100, 300, 200, 400, 350, 500, 5 * NS, 6500 * NS // 1000, 600]
-    lay = RangeLayout("r", 1)
-    rows = lay.encode(np.array(times), np.ones(len(times)), 0.5, 15.0, 0.03)
+    rows = RangeLayout("r", 1).encode(np.array(times), ranges, 0.5, max_range, 0.03)
     with open(p, "wb") as f:
         w = Writer(f)
         w.start(profile="ros2", library="test")
@@ -146,6 +143,13 @@ def test_out_of_order_records_are_reordered_and_counted(tmp_path):
         for t, r in zip(times, rows, strict=True):
             w.add_message(cid, T0 + t, r.tobytes(), T0 + t)
         w.finish()
+
+
+def test_out_of_order_records_are_reordered_and_counted(tmp_path):
+    p = tmp_path / "ooo.mcap"
+    # one chunk, records in this file order; 600 ns comes after 6.5 s was delivered: beyond the window
+    times = [100, 300, 200, 400, 350, 500, 5 * NS, 6500 * NS // 1000, 600]
+    _range_log(p, times, np.ones(len(times)), 15.0)
     log = open_log(p, reorder_window_ns=NS)
     got = [t - T0 for t, _ in log.messages()]
     assert got == [100, 200, 300, 350, 400, 500, 5 * NS, 6500 * NS // 1000]
@@ -180,23 +184,10 @@ def _reorder_reference(times: list[int], window: int) -> tuple[list[int], int, i
 @given(st.lists(st.integers(0, 40), min_size=1, max_size=60), st.integers(0, 12))
 def test_reordering_matches_a_single_heap(tmp_path_factory, steps, window):
     """Records arriving in any order (ties, late ones, ones beyond the window) come out as one heap over the
-    window would deliver them (the reader keeps in-order records in a FIFO and only late ones in a heap)."""
-    from mcap.writer import Writer
-
-    from tunnelreport.replay.cdr import RangeLayout
-
+    window would deliver them."""
     times = [(s * 7919) % 41 + (i // 3) * 5 for i, s in enumerate(steps)]  # jittered, slowly rising
     p = tmp_path_factory.mktemp("ro") / "ro.mcap"
-    lay = RangeLayout("r", 1)
-    rows = lay.encode(np.array(times), np.arange(len(times), dtype=float) + 1.0, 0.5, 1e9, 0.03)
-    with open(p, "wb") as f:
-        w = Writer(f)
-        w.start(profile="ros2", library="test")
-        sid = w.register_schema(C.T_RANGE, "ros2msg", C.msgdef(C.T_RANGE).encode())
-        cid = w.register_channel("/range", "cdr", sid)
-        for t, r in zip(times, rows, strict=True):
-            w.add_message(cid, T0 + t, r.tobytes(), T0 + t)
-        w.finish()
+    _range_log(p, times, np.arange(len(times), dtype=float) + 1.0, 1e9)
     log = open_log(p, reorder_window_ns=window)
     got = [(t - T0, x.range_m) for t, x in log.messages()]
     want, reordered, late = _reorder_reference(times, window)

@@ -796,10 +796,10 @@ def _flags_nb(flags, nb, bx, by, bz, i, j, k):
     return flags[s * BLOCK_VOXELS + local_index(i, j, k)]
 
 
-@njit(cache=True)
-def free_side_normal(flags, nb, bx, by, bz, i, j, k):
-    """Unit vector towards the free side of voxel (i, j, k): normalised sum of unit offsets to its 26
-    neighbours that are free (and not occupied). Returns (nx, ny, nz, n_free); zeros if none is free."""
+@njit(cache=True, inline="always")
+def _free_sum(fl, c, s1, s2):
+    """Sum of unit offsets (and count) to the free, not occupied neighbours of the voxel whose flags are
+    ``fl[c]``, neighbour (dx, dy, dz) at ``fl[c + dx s1 + dy s2 + dz]`` (summed in this loop order)."""
     sx = 0.0
     sy = 0.0
     sz = 0.0
@@ -809,13 +809,26 @@ def free_side_normal(flags, nb, bx, by, bz, i, j, k):
             for dz in range(-1, 2):
                 if dx == 0 and dy == 0 and dz == 0:
                     continue
-                f = _flags_nb(flags, nb, bx, by, bz, i + dx, j + dy, k + dz)
+                f = fl[c + dx * s1 + dy * s2 + dz]
                 if (f & FREE) != 0 and (f & OCC) == 0:
                     inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
                     sx += dx * inv
                     sy += dy * inv
                     sz += dz * inv
                     n += 1
+    return sx, sy, sz, n
+
+
+@njit(cache=True)
+def free_side_normal(flags, nb, bx, by, bz, i, j, k, loc):
+    """Unit vector towards the free side of voxel (i, j, k): normalised sum of unit offsets to its 26
+    neighbours that are free (and not occupied). Returns (nx, ny, nz, n_free); zeros if none is free.
+    ``loc``: (27,) uint8 scratch (the neighbourhood's flags)."""
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            for dz in range(-1, 2):
+                loc[(dx + 1) * 9 + (dy + 1) * 3 + dz + 1] = _flags_nb(flags, nb, bx, by, bz, i + dx, j + dy, k + dz)
+    sx, sy, sz, n = _free_sum(loc, 13, 9, 3)
     norm = math.sqrt(sx * sx + sy * sy + sz * sz)
     if norm < 1e-9:
         return 0.0, 0.0, 0.0, n
@@ -868,22 +881,7 @@ def _classify_padded(flags, pad, p, colsl, bz, i, j, k, cos_floor, cos_ceiling, 
     Ceiling: free-side normal within acos(cos_ceiling) of -z. Wall: everything else (also no free
     neighbour: a surface seen only edge-on still gives gain).
     """
-    sx = 0.0
-    sy = 0.0
-    sz = 0.0
-    n = 0
-    for dx in range(-1, 2):
-        for dy in range(-1, 2):
-            for dz in range(-1, 2):
-                if dx == 0 and dy == 0 and dz == 0:
-                    continue
-                f = pad[p + (dx * PAD + dy) * PAD + dz]
-                if (f & FREE) != 0 and (f & OCC) == 0:
-                    inv = 1.0 / math.sqrt(dx * dx + dy * dy + dz * dz)
-                    sx += dx * inv
-                    sy += dy * inv
-                    sz += dz * inv
-                    n += 1
+    sx, sy, sz, n = _free_sum(pad, p, PAD * PAD, PAD)
     if n == 0:
         return CLS_WALL
     norm = math.sqrt(sx * sx + sy * sy + sz * sz)
@@ -1685,6 +1683,7 @@ def gather_surface(hkeys, hvals, blk, flags, lo, hi):
     cls = np.empty(cap, np.uint8)
     m = 0
     nb = np.empty(27, np.int64)
+    loc = np.empty(27, np.uint8)
     for bx in range(lo[0] >> BLOCK_SHIFT, (hi[0] >> BLOCK_SHIFT) + 1):
         for by in range(lo[1] >> BLOCK_SHIFT, (hi[1] >> BLOCK_SHIFT) + 1):
             for bz in range(lo[2] >> BLOCK_SHIFT, (hi[2] >> BLOCK_SHIFT) + 1):
@@ -1710,7 +1709,7 @@ def gather_surface(hkeys, hvals, blk, flags, lo, hi):
                                 c = np.empty(cap, np.uint8)
                                 c[:m] = cls[:m]
                                 cls = c
-                            gx, gy, gz, _n = free_side_normal(flags, nb, bx, by, bz, i, j, k)
+                            gx, gy, gz, _n = free_side_normal(flags, nb, bx, by, bz, i, j, k, loc)
                             ijk[m, 0] = i
                             ijk[m, 1] = j
                             ijk[m, 2] = k

@@ -596,6 +596,18 @@ def _camera_idx(camera_idx: int | np.ndarray, n_rays: int, what: str) -> np.ndar
     return c
 
 
+def _rig_rays(obj: object, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray, max_dist: float,
+              d_sensed: float, what: str) -> None:
+    """Validate a rig's base_link rays once and set them on ``obj`` (origins_base / dirs_base (R, 3),
+    camera_idx, max_dist, d_sensed), for the per-pose markers below."""
+    O, D = _rays(origins_base, dirs_base, what)
+    obj.origins_base = np.ascontiguousarray(np.broadcast_to(O, D.shape), dtype=np.float64)
+    obj.dirs_base = D
+    obj.camera_idx = _camera_idx(camera_idx, D.shape[0], what)
+    obj.max_dist = _positive(max_dist, f"{what}: max_dist")
+    obj.d_sensed = _positive(d_sensed, f"{what}: d_sensed")
+
+
 class YawedGain:
     """``mark_inspected(..., count_only=True)`` for one rig's rays at many (position, yaw) viewpoints: the
     planner's hot path. Inputs are validated once here; each call rotates the rays in a kernel into
@@ -604,14 +616,9 @@ class YawedGain:
     def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray,
                  max_dist: float, d_sensed: float, near_n: int = 0):
         """``near_n``: voxel steps of the drift-aware check (:func:`near_steps`; 0: Eq. 6 as in the paper)."""
-        O, D = _rays(origins_base, dirs_base, "YawedGain")
-        self.origins_base = np.ascontiguousarray(np.broadcast_to(O, D.shape), dtype=np.float64)
-        self.dirs_base = D
-        self.camera_idx = _camera_idx(camera_idx, D.shape[0], "YawedGain")
-        self.max_dist = _positive(max_dist, "YawedGain: max_dist")
-        self.d_sensed = _positive(d_sensed, "YawedGain: d_sensed")
+        _rig_rays(self, origins_base, dirs_base, camera_idx, max_dist, d_sensed, "YawedGain")
         self._O = np.empty_like(self.origins_base)
-        self._D = np.empty_like(D)
+        self._D = np.empty_like(self.dirs_base)
         self.near_n = int(near_n)
         if not 0 <= self.near_n <= 20:
             raise BadInput(f"YawedGain: near_n must be in [0, 20], got {near_n!r}")
@@ -633,15 +640,10 @@ class PosedMarks:
 
     def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray,
                  max_dist: float, d_sensed: float):
-        O, D = _rays(origins_base, dirs_base, "PosedMarks")
-        self.origins_base = np.ascontiguousarray(np.broadcast_to(O, D.shape), dtype=np.float64)
-        self.dirs_base = D
-        self.camera_idx = _camera_idx(camera_idx, D.shape[0], "PosedMarks")
-        self.max_dist = _positive(max_dist, "PosedMarks: max_dist")
-        self.d_sensed = _positive(d_sensed, "PosedMarks: d_sensed")
-        n = D.shape[0]
+        _rig_rays(self, origins_base, dirs_base, camera_idx, max_dist, d_sensed, "PosedMarks")
+        n = self.dirs_base.shape[0]
         self.origins = np.empty_like(self.origins_base)  # the last call's rays, map frame
-        self.dirs = np.empty_like(D)
+        self.dirs = np.empty_like(self.dirs_base)
         self.ijk = np.empty((n, 3), np.int64)  # the last call's first hits (-1 / inf: none), as raycast's
         self.distance_m = np.empty(n)
 
