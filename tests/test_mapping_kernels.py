@@ -342,7 +342,10 @@ def test_bundle_points_tf_matches_reference(seed, n):
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.floats(-7.0, 7.0))
-def test_yaw_rays_match_reference(seed, yaw):
+def test_yaw_and_pose_rays_match_references(seed, yaw):
+    """yaw_rays against the reference; pose_rays against numpy, and on a level pose exactly yaw_rays."""
+    from scipy.spatial.transform import Rotation
+
     rng = np.random.default_rng(seed)
     ob, db = rng.normal(0, 0.3, (50, 3)), rng.normal(0, 1, (50, 3))
     p = rng.normal(0, 20, 3)
@@ -350,18 +353,7 @@ def test_yaw_rays_match_reference(seed, yaw):
     K.yaw_rays(ob, db, p[0], p[1], p[2], yaw, O, D)
     Or, Dr = ref.yaw_rays(ob, db, p, yaw)
     assert np.allclose(O, Or, atol=1e-12) and np.allclose(D, Dr, atol=1e-12)
-
-
-@settings(max_examples=40, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.floats(-7.0, 7.0))
-def test_pose_rays_match_numpy_and_yaw_rays(seed, yaw):
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(seed)
-    ob, db = rng.normal(0, 0.3, (50, 3)), rng.normal(0, 1, (50, 3))
-    p = rng.normal(0, 20, 3)
     R = Rotation.from_quat(rng.normal(size=4)).as_matrix()
-    O, D = np.empty_like(ob), np.empty_like(db)
     K.pose_rays(ob, db, R, p, O, D)
     assert np.allclose(O, ob @ R.T + p, rtol=0, atol=1e-12) and np.allclose(D, db @ R.T, rtol=0, atol=1e-12)
     c, s = math.cos(yaw), math.sin(yaw)  # a level pose: exactly the planner's yawed rays

@@ -345,10 +345,7 @@ def test_chunk_records_match_the_record_walk(records, cut, garble):
     for g in got:
         assert g[1] == p + 9
         p = g[1] + g[2]
-    names = {RK.REC_OK: None, RK.REC_HEADER_CUT: "record header cut inside chunk",
-             RK.REC_RUNS_PAST: "record inside chunk runs past the chunk",
-             RK.REC_MESSAGE_SHORT: "message record too short"}
-    assert names[status] == why
+    assert (None if status == RK.REC_OK else RK.REC_WHAT[status]) == why
 
 
 @settings(max_examples=40, deadline=None)

@@ -596,19 +596,21 @@ def _camera_idx(camera_idx: int | np.ndarray, n_rays: int, what: str) -> np.ndar
     return c
 
 
-def _rig_rays(obj: object, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray, max_dist: float,
-              d_sensed: float, what: str) -> None:
-    """Validate a rig's base_link rays once and set them on ``obj`` (origins_base / dirs_base (R, 3),
-    camera_idx, max_dist, d_sensed), for the per-pose markers below."""
-    O, D = _rays(origins_base, dirs_base, what)
-    obj.origins_base = np.ascontiguousarray(np.broadcast_to(O, D.shape), dtype=np.float64)
-    obj.dirs_base = D
-    obj.camera_idx = _camera_idx(camera_idx, D.shape[0], what)
-    obj.max_dist = _positive(max_dist, f"{what}: max_dist")
-    obj.d_sensed = _positive(d_sensed, f"{what}: d_sensed")
+class _RigRays:
+    """A rig's base_link rays, validated once (origins_base / dirs_base (R, 3), camera_idx, max_dist,
+    d_sensed) for the per-pose markers below."""
+
+    def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray, max_dist: float,
+                 d_sensed: float, what: str):
+        O, D = _rays(origins_base, dirs_base, what)
+        self.origins_base = np.ascontiguousarray(np.broadcast_to(O, D.shape), dtype=np.float64)
+        self.dirs_base = D
+        self.camera_idx = _camera_idx(camera_idx, D.shape[0], what)
+        self.max_dist = _positive(max_dist, f"{what}: max_dist")
+        self.d_sensed = _positive(d_sensed, f"{what}: d_sensed")
 
 
-class YawedGain:
+class YawedGain(_RigRays):
     """``mark_inspected(..., count_only=True)`` for one rig's rays at many (position, yaw) viewpoints: the
     planner's hot path. Inputs are validated once here; each call rotates the rays in a kernel into
     preallocated buffers and runs the ray walk (no per-call checks or allocations)."""
@@ -616,7 +618,7 @@ class YawedGain:
     def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray,
                  max_dist: float, d_sensed: float, near_n: int = 0):
         """``near_n``: voxel steps of the drift-aware check (:func:`near_steps`; 0: Eq. 6 as in the paper)."""
-        _rig_rays(self, origins_base, dirs_base, camera_idx, max_dist, d_sensed, "YawedGain")
+        super().__init__(origins_base, dirs_base, camera_idx, max_dist, d_sensed, "YawedGain")
         self._O = np.empty_like(self.origins_base)
         self._D = np.empty_like(self.dirs_base)
         self.near_n = int(near_n)
@@ -633,14 +635,14 @@ class YawedGain:
                             vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.near_n)
 
 
-class PosedMarks:
+class PosedMarks(_RigRays):
     """``mark_inspected(..., hits=True)`` of one rig's rays at successive base_link poses: the replay marks
     every camera trigger this way. The rays are validated once; each call maps them to the pose and walks
     them in one kernel, into buffers that the next call overwrites."""
 
     def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray,
                  max_dist: float, d_sensed: float):
-        _rig_rays(self, origins_base, dirs_base, camera_idx, max_dist, d_sensed, "PosedMarks")
+        super().__init__(origins_base, dirs_base, camera_idx, max_dist, d_sensed, "PosedMarks")
         n = self.dirs_base.shape[0]
         self.origins = np.empty_like(self.origins_base)  # the last call's rays, map frame
         self.dirs = np.empty_like(self.dirs_base)

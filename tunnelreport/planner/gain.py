@@ -26,16 +26,6 @@ class RayBundle:
     camera_idx: np.ndarray
     names: tuple[str, ...]
 
-    def world_pose(self, T_map_from_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ray origins and directions (R, 3) each in the map frame for the base_link pose (4, 4)."""
-        from tunnelreport.mapping import kernels as K
-
-        T = np.asarray(T_map_from_base, dtype=np.float64)
-        O, D = np.empty_like(self.origins_base), np.empty_like(self.dirs_base)
-        K.pose_rays(self.origins_base, self.dirs_base, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
-                    O, D)
-        return O, D
-
 
 def camera_rays_optical(cam: CameraSpec, nx: int, ny: int) -> np.ndarray:
     """(nx*ny, 3) unit rays over the camera's FOV in its optical frame (pixel-centre grid)."""
@@ -92,6 +82,7 @@ class InspectionGain:
         self.p_sensed = p_sensed
         self.evaluations = 0
         self._fast: dict[float, object] = {}  # voxel size -> mapping.YawedGain
+        self._marks = None  # mapping.PosedMarks, made on the first mark
 
     def viewpoint(self, vmap, p: np.ndarray, yaw: float) -> float:
         """Eq. 5-6 at base_link ``p`` with ``yaw`` (level): rays to d_sensed + one voxel, count only."""
@@ -113,9 +104,18 @@ class InspectionGain:
             g += self.viewpoint(vmap, a + (b - a) * (k / n_points), yaw)
         return g
 
+    @property
+    def marks(self):
+        """The ``mapping.PosedMarks`` that :meth:`mark` records captures with (rays of ``max(4, d_sensed +
+        0.5)`` m); after a mark it holds that capture's rays and first hits (the replay's coverage table)."""
+        if self._marks is None:
+            from tunnelreport.mapping.voxel_map import PosedMarks
+
+            b = self.bundle
+            self._marks = PosedMarks(b.origins_base, b.dirs_base, b.camera_idx, max(4.0, self.d_sensed + 0.5),
+                                     self.d_sensed)
+        return self._marks
+
     def mark(self, vmap, T_map_from_base: np.ndarray) -> int:
         """Record an actual inspection capture (all cameras) on the map; returns newly sensed voxels."""
-        from tunnelreport.mapping.voxel_map import mark_inspected
-
-        o, d = self.bundle.world_pose(T_map_from_base)
-        return mark_inspected(vmap, o, d, max(4.0, self.d_sensed + 0.5), self.d_sensed, self.bundle.camera_idx)
+        return self.marks(vmap, T_map_from_base)

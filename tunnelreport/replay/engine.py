@@ -492,7 +492,7 @@ def _gc_paused() -> Iterator[None]:
 class _Engine:
     def __init__(self, log, opt: ReplayOptions, ctx: _Ctx, topics: dict, has_depth: bool, warnings: list[str],
                  progress) -> None:
-        from tunnelreport.mapping.voxel_map import MapParams, PosedMarks, VoxelMap
+        from tunnelreport.mapping.voxel_map import MapParams, VoxelMap
         from tunnelreport.planner.gain import InspectionGain, make_bundle
 
         self.log, self.opt, self.ctx, self.topics, self.has_depth = log, opt, ctx, topics, has_depth
@@ -503,11 +503,6 @@ class _Engine:
         self.cam_index = {c.name: i for i, c in enumerate(self.visual)}
         self.bundle = make_bundle(self.visual, ctx.rays_x, ctx.rays_y)
         self.gain = InspectionGain(self.bundle, ctx.d_sensed)
-        self.mark_len = max(4.0, ctx.d_sensed + 0.5)  # InspectionGain.mark's ray length
-        # = InspectionGain.mark(vmap, T) (same rays, length and d_sensed); the same walk returns each ray's
-        # first hit (raycast) for the coverage table
-        self.marks = PosedMarks(self.bundle.origins_base, self.bundle.dirs_base, self.bundle.camera_idx,
-                                self.mark_len, self.gain.d_sensed)
         self.T_base_from_depth = rig.depth.mount.T_base_from_optical()
         self.cov = VoxelCoverage()
         self._no_img = np.zeros(len(self.visual), bool)
@@ -819,8 +814,8 @@ class _Engine:
             self.model_T.append(T)
             self.model_ids.append(("", t))
             return
-        mk = self.marks
-        newly = mk(self.vmap, T)
+        newly = self.gain.mark(self.vmap, T)  # as onboard; its walk also gives each ray's first hit (raycast)
+        mk = self.gain.marks
         self.sensed_series.append((t, newly))
         img_cam = self._no_img
         if imgs:

@@ -47,6 +47,8 @@ def scatter_rows_ref(out: np.ndarray, rows: np.ndarray, dest: np.ndarray) -> Non
 # MCAP chunk records: one pass over a decompressed chunk instead of a Python step per record
 
 REC_OK, REC_HEADER_CUT, REC_RUNS_PAST, REC_MESSAGE_SHORT, REC_FULL = 0, 1, 2, 3, -1
+REC_WHAT = {REC_HEADER_CUT: "record header cut inside chunk", REC_RUNS_PAST: "record inside chunk runs past the chunk",
+            REC_MESSAGE_SHORT: "message record too short"}  # the damage, as the reader reports it
 
 
 def _chunk_records_loop(buf, out):  # pragma: no cover - compiled by numba

@@ -374,7 +374,8 @@ def decompress_chunk(ch: ChunkHeader) -> bytes:
 
 
 def iter_chunk_records(ch: ChunkHeader, data: bytes) -> Iterator[tuple[int, memoryview]]:
-    """(opcode, body) of the records inside decompressed chunk ``data``."""
+    """(opcode, body) of the records inside decompressed chunk ``data``: the record-by-record reference of
+    ``replay.kernels.chunk_records``, which the reader uses (tests/test_replay_roundtrip.py)."""
     mv = memoryview(data)
     n = len(mv)
     p = 0

@@ -607,9 +607,7 @@ class _McapSource:
                                   strict=True):
             yield cid, t, mv[s0 + 22:s0 + n0]
         if status != RK.REC_OK:
-            raise io.McapDamage(off, {RK.REC_HEADER_CUT: "record header cut inside chunk",
-                                      RK.REC_RUNS_PAST: "record inside chunk runs past the chunk",
-                                      RK.REC_MESSAGE_SHORT: "message record too short"}[status])
+            raise io.McapDamage(off, RK.REC_WHAT[status])
 
     def iter_raw(self, want: Callable[[int], bool], t_lo: int | None, t_hi: int | None,
                  on_damage: Callable[[int, str], None]) -> Iterator[tuple[int, int, Any]]:
