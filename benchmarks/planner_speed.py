@@ -107,7 +107,7 @@ def gain_timing(world, res, n: int = 300, seed: int = 5) -> dict:
     pos = base + d * rng.uniform(1.0, 4.0, (n, 1))
     pos[:, 2] = np.clip(pos[:, 2], 1.0, 6.0)
     yaw = np.arctan2(np.diff(path[:, 1]).mean(), np.diff(path[:, 0]).mean())
-    gain = InspectionGain(make_bundle(world.rig.visual, 16, 12), 3.5)
+    gain = InspectionGain(make_bundle(world.rig.visual, 16, 12, world.rig.inspection_near_m), 3.5)
     recon = ReconstructionGain()
     gain.viewpoint(vmap, pos[0], yaw)
     recon.sections(vmap, pos[0])

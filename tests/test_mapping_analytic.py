@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -144,6 +145,35 @@ def test_gain_on_a_known_wall():
     far = seen & ~a["inspected"]
     assert far.sum() > 0 and np.all(a["min_dist_m"][far] > 2.2)
     assert M.mark_inspected(vmap, np.zeros(3), d, 6.0, 2.5, 0, count_only=True) == 0
+
+
+def test_near_limit_passes_a_wall_the_camera_is_inside():
+    """Two walls, x = 0.1 m (a copy mapped where the camera now is, as drifting odometry leaves one) and
+    x = 2.03 m. From a camera centre inside the first wall's voxel, every ray "senses" that voxel at 0 m;
+    with a 0.3 m near limit the rays pass through it and sense the far wall, as from free space."""
+    far = M.VoxelMap()
+    M.integrate_cloud(far, wall_cloud(x=2.03, half=2.5, step=0.04), np.zeros(3) - [0.5, 0, 0], 8.0)
+    both = copy.deepcopy(far)
+    M.integrate_cloud(both, wall_cloud(x=0.1, half=2.5, step=0.04), np.zeros(3) - [0.5, 0, 0], 8.0)
+    o = np.array([0.05, 0.01, 0.02])  # inside the first wall's voxel (x in [0, 0.2))
+    d = pinhole_dirs(60, 45, 24, 18)
+    _, hit0 = M.mark_inspected(copy.deepcopy(both), o, d, 6.0, 2.2, 0, hits=True)
+    assert np.all(hit0.distance_m == 0.0) and np.all(hit0.ijk[:, 0] == 0)
+    # with the near limit: the far wall's voxels and distances, exactly as without the near copy
+    g_far, hit_far = M.mark_inspected(copy.deepcopy(far), o, d, 6.0, 2.2, 0, hits=True)
+    g, hit = M.mark_inspected(both, o, d, 6.0, 2.2, 0, hits=True, near_m=0.3)
+    assert g == g_far > 0
+    assert np.array_equal(hit.ijk, hit_far.ijk) and np.array_equal(hit.distance_m, hit_far.distance_m)
+    assert np.all(hit.ijk[:, 0] == 10) and np.all(hit.distance_m >= 1.95 - 1e-9)
+    a = M.to_arrays(both)
+    near_wall = a["ijk"][:, 0] == 0
+    assert near_wall.any() and np.all(a["n_views"][near_wall] == 0)  # the copy was not sensed
+    assert M.mark_inspected(both, o, d, 6.0, 2.2, 0, count_only=True, near_m=0.3) == 0  # nothing left
+    from tunnelreport.errors import BadInput
+
+    for bad in (-0.1, math.nan, 2.2):
+        with pytest.raises(BadInput, match="near_m"):
+            M.mark_inspected(both, o, d, 6.0, 2.2, 0, near_m=bad)
 
 
 def floor_and_shelf_map() -> M.VoxelMap:

@@ -247,23 +247,28 @@ def test_long_rays_through_a_sparse_map_match_reference(seed, vs):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 2**32 - 1), vs=VOXELS, d_sensed=st.sampled_from([1.5, 2.5, 3.5]))
-def test_mark_inspected_matches_reference(seed, vs, d_sensed):
+@given(seed=st.integers(0, 2**32 - 1), vs=VOXELS, d_sensed=st.sampled_from([1.5, 2.5, 3.5]),
+       near=st.sampled_from([0.0, 0.3, 0.75]))
+def test_mark_inspected_matches_reference(seed, vs, d_sensed, near):
     rng, vmap, rmap = _build_pair(seed, vs, 1, 3)
     for call in range(3):
         o = rng.uniform(-1.5, 1.5, 3)
         D = rng.normal(size=(120, 3))
         cam = rng.integers(0, 4, 120) if call % 2 else np.array([call])
-        g1 = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam, count_only=True)
-        assert g1 == rmap.mark_inspected(o, D, 5.0, d_sensed, cam, count_only=True)
+        g1 = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam, count_only=True, near_m=near)
+        assert g1 == rmap.mark_inspected(o, D, 5.0, d_sensed, cam, count_only=True, near_m=near)
         rc = M.raycast(vmap, o, D, 5.0)
         if call == 1:  # the shared walk returns raycast's hits, and the same gain and map update
-            g2, hits = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam, hits=True)
-            assert np.array_equal(hits.hit, rc.hit) and np.array_equal(hits.ijk[rc.hit], rc.ijk[rc.hit])
-            assert np.array_equal(hits.distance_m, rc.distance_m)
+            g2, hits = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam, hits=True, near_m=near)
+            if near == 0.0:
+                assert np.array_equal(hits.hit, rc.hit) and np.array_equal(hits.ijk[rc.hit], rc.ijk[rc.hit])
+                assert np.array_equal(hits.distance_m, rc.distance_m)
+            else:  # the same first hits where raycast's is beyond the near limit, none nearer
+                far = rc.distance_m >= near
+                assert np.array_equal(hits.ijk[far], rc.ijk[far]) and np.all(hits.distance_m >= near)
         else:
-            g2 = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam)
-        assert g2 == rmap.mark_inspected(o, D, 5.0, d_sensed, cam)
+            g2 = M.mark_inspected(vmap, o, D, 5.0, d_sensed, cam, near_m=near)
+        assert g2 == rmap.mark_inspected(o, D, 5.0, d_sensed, cam, near_m=near)
         assert g1 == g2  # count_only predicts the update
         _assert_same(vmap, rmap)
     assert np.all(vmap._skeys == K.EMPTY)  # scratch left clean
@@ -376,14 +381,14 @@ def test_posed_marks_equal_world_rays_and_mark_inspected(seed):
     ob = rng.normal(0, 0.2, (4, 3)).repeat(30, axis=0)  # four cameras' centres, 30 rays each
     db = rng.normal(0, 1, (120, 3))
     cam = np.repeat(np.arange(4), 30)
-    marks = M.PosedMarks(ob, db, cam, 4.0, 1.5)
+    marks = M.PosedMarks(ob, db, cam, 4.0, 1.5, near_m=0.3)
     for _ in range(4):
         T = np.eye(4)
         T[:3, :3] = Rotation.from_quat(rng.normal(size=4)).as_matrix()
         T[:3, 3] = rng.uniform(-1.0, 1.0, 3)
         O, D = np.empty_like(ob), np.empty_like(db)
         K.pose_rays(ob, db, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]), O, D)
-        g, rc = M.mark_inspected(twin, O, D, 4.0, 1.5, cam, hits=True)
+        g, rc = M.mark_inspected(twin, O, D, 4.0, 1.5, cam, hits=True, near_m=0.3)
         assert marks(vmap, T) == g
         assert np.array_equal(marks.ijk, rc.ijk) and np.array_equal(marks.distance_m, rc.distance_m)
         assert np.array_equal(marks.origins, O) and np.array_equal(marks.dirs, D)
@@ -446,12 +451,16 @@ def test_yawed_gain_equals_mark_inspected_count(seed=3):
     db[:, 0] = np.abs(db[:, 0]) + 1.0
     cam = np.repeat(np.arange(3), 100)
     g = YawedGain(ob, db, cam, 2.7, 2.5)
+    g_near = YawedGain(ob, db, cam, 2.7, 2.5, near_m=2.1)  # the wall is nearer than 2.1 m along some rays
     for yaw in (0.0, 0.3, -0.4, 3.0):
         c, s = math.cos(yaw), math.sin(yaw)
         R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
         want = M.mark_inspected(vm, ob @ R.T, db @ R.T, 2.7, 2.5, cam, count_only=True)
         assert g(vm, np.zeros(3), yaw) == want
+        want = M.mark_inspected(vm, ob @ R.T, db @ R.T, 2.7, 2.5, cam, count_only=True, near_m=2.1)
+        assert g_near(vm, np.zeros(3), yaw) == want
     assert g(vm, np.zeros(3), 0.0) > 50  # the wall is there
+    assert 0 < g_near(vm, np.zeros(3), 0.0) < g(vm, np.zeros(3), 0.0)
 
 
 def _free_by_calls(vmap, a, b, robot, r, rc, mr, mm, ru, trust):

@@ -163,3 +163,40 @@ def test_kernel_matches_reference(scene):
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
     # the scratch cube is reused across calls: a second call gives the same answer
     np.testing.assert_allclose(g.sections(vm, view), got)
+
+
+def test_rig_near_limit_reaches_every_inspection_ray_user(tmp_path):
+    """The rig's ``inspection_near_m`` is what the simulator's marking, the tree planner's gain and the replay's
+    marking use (a rig TOML can change it), and a bundle's near limit reaches both kernels: on the known wall,
+    only rays entering it at >= the limit count."""
+    from pathlib import Path
+
+    from tunnelreport.rig import load_rig
+    from tunnelreport.sim.world import SimConfig, build_world
+
+    assert load_rig("paper").inspection_near_m == 0.3
+    world = build_world(SimConfig(tunnel="rome-sim", planner="ours", duration_s=1.0, images=False))
+    assert world.inspection_gain.bundle.near_m == 0.3 and world.inspection_gain.marks.near_m == 0.3
+    assert world.planner.bundle.near_m == 0.3
+    src = (Path(__file__).parents[1] / "tunnelreport" / "presets" / "rig" / "paper.toml").read_text()
+    assert "inspection_near_m = 0.3\n" in src
+    (tmp_path / "rig.toml").write_text(src.replace("inspection_near_m = 0.3\n", "inspection_near_m = 0.5\n"))
+    assert load_rig(tmp_path / "rig.toml").inspection_near_m == 0.5
+
+    vm = wall_map()
+    dirs = fan()
+    p = np.array([0.1, 0.1, 1.1])
+    near = 2.1
+    t = (2.0 - p[0]) / dirs[:, 0]  # where each ray enters the wall face x = 2.0
+    hit = p + t[:, None] * dirs
+    ok = (t >= near) & (t <= 2.35)
+    assert np.all(np.abs(t - near) > 0.01) and 0 < ok.sum() < len(t)
+    want = len({(int(math.floor(y / VS)), int(math.floor(z / VS))) for y, z in hit[ok, 1:]})
+    bundle = RayBundle(np.zeros_like(dirs), dirs, np.zeros(len(dirs), np.int64), ("test",), near_m=near)
+    g = InspectionGain(bundle, 2.35)
+    assert g.viewpoint(vm, p, 0.0) == want < hand_count(p, dirs, 2.35)
+    T = np.eye(4)
+    T[:3, 3] = p
+    assert g.mark(vm, T) == want
+    d = g.marks.distance_m
+    assert np.array_equal(np.isfinite(d), t >= near)  # nearer rays pass the one-voxel wall: no hit behind it

@@ -126,6 +126,12 @@ class Rig:
     depth: DepthSpec = field(default_factory=DepthSpec)
     rangefinder: RangefinderSpec = field(default_factory=RangefinderSpec)
     trigger_rate_hz: float = 15.0  # hardware-synchronised triggers (paper section 2)
+    # Inspection rays count no hit nearer than this (m) from a camera centre. The cameras sit inside the
+    # airframe (the vehicle's body radius is 0.45 m, DJI Matrice 100): lining that close would be a
+    # collision, so a mapped voxel there is a map artefact. Drifting odometry puts them there: a wall
+    # mapped on an earlier pass lands where the drone flies later, and a camera centre inside it would
+    # "sense" it at 0 m (measured on wall-following flights: 5 % of observed voxels; docs/metrics.md).
+    inspection_near_m: float = 0.3
 
     def camera(self, name: str) -> CameraSpec:
         for c in self.cameras:

@@ -40,6 +40,7 @@ class FlightCameras:
     attachments: dict[str, bytes] = field(default_factory=dict)
     has_depth: bool = False
     depth_max_range_m: float = 6.0
+    inspection_near_m: float = 0.0  # the rig's near limit of inspection rays (Rig.inspection_near_m)
 
 
 @dataclass
@@ -210,7 +211,8 @@ def load_flight(flight: Path, poses_file: Path | None = None) -> FlightCameras:
     return FlightCameras(
         cameras=cams, stamps={k: np.unique(np.asarray(v, np.int64)) for k, v in stamps.items()},
         T_base_from_optical=_tf_chain(tfs, rig), est=est, gt=gt, metadata=meta, config=cfg, attachments=att,
-        has_depth=C.DEPTH_POINTS in topics, depth_max_range_m=float(rig.depth.max_range_m))
+        has_depth=C.DEPTH_POINTS in topics, depth_max_range_m=float(rig.depth.max_range_m),
+        inspection_near_m=float(rig.inspection_near_m))
 
 
 def camera_pose(fc: FlightCameras, camera: str, stamps: np.ndarray, which: str = "est"

@@ -1101,10 +1101,12 @@ def _block_base(hkeys, hvals, blk, i, j, k):
 
 
 @njit(cache=True, inline="always")
-def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, dy, dz, length, vs, inv_vs):
+def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, dy, dz, length, vs, inv_vs,
+                    near_m):
     """Walk a unit ray of ``length`` m from (ox, oy, oz); returns (flat index, i, j, k, entry distance m)
-    of the first occupied voxel, flat index -1 if none. (i, j, k) is the voxel of the origin, (v, skip) its
-    ``_block_base`` (shared by all rays of a camera, so computed once by the caller).
+    of the first occupied voxel entered at >= ``near_m`` m (nearer ones are passed through; 0: none),
+    flat index -1 if none. (i, j, k) is the voxel of the origin, (v, skip) its ``_block_base`` (shared by
+    all rays of a camera, so computed once by the caller).
 
     Visits the voxels of ``dda_voxels`` in order, but walks over blocks that are missing or hold no
     occupied voxel at block resolution, up to the event where the ray enters a block with occupied voxels
@@ -1156,7 +1158,9 @@ def _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i, j, k, v, skip, dx, 
             v = sl * BLOCK_VOXELS + local_index(i, j, k)
             skip = False
         if (flags[v] & OCC) != 0:
-            return v, i, j, k, max(bt, 0.0) * length
+            d = max(bt, 0.0) * length
+            if d >= near_m:
+                return v, i, j, k, d
         if nx + ny + nz == 0:
             break
         moved = False
@@ -1225,7 +1229,7 @@ def raycast(hkeys, hvals, blk, flags, origins, dirs, max_dist, vs, inv_vs):
             continue
         inv = 1.0 / nrm
         v, i, j, k, d = _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i0, j0, k0, v0, skip0,
-                                        dx * inv, dy * inv, dz * inv, max_dist, vs, inv_vs)
+                                        dx * inv, dy * inv, dz * inv, max_dist, vs, inv_vs, 0.0)
         if v >= 0:
             ijk[r, 0] = i
             ijk[r, 1] = j
@@ -1267,7 +1271,7 @@ def _sensed_along(hkeys, hvals, min_mm, ox, oy, oz, dx, dy, dz, d, near_n, d_sen
 
 @njit(cache=True)
 def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs, cam_idx, max_dist, d_sensed,
-                   count_only, vs, inv_vs, skeys, sused, out_ijk, out_dist, near_n):
+                   count_only, vs, inv_vs, skeys, sused, out_ijk, out_dist, near_n, near_m):
     """Gain (paper Eq. 5-6) of inspection rays, and optionally record the sensing in the map.
 
     Each ray (unit-normalised here) walks to its first occupied voxel within ``max_dist`` (unknown and
@@ -1278,7 +1282,8 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
     more view per call. ``skeys`` (S,) int64 all -1 and ``sused`` (S//2,) int64 are scratch (S >= 2 R,
     power of two); they are left all -1 on return. ``out_ijk`` (R, 3) int64 / ``out_dist`` (R,) float64, when
     of length R (else length 0), receive what :func:`raycast` returns for the same rays (the walk is shared:
-    the replay needs both). Returns the gain (int).
+    the replay needs both). Occupied voxels entered nearer than ``near_m`` m are passed through, as if free
+    (see ``mapping.voxel_map.mark_inspected``). Returns the gain (int).
     """
     record = out_dist.shape[0] == dirs.shape[0]
     d_sensed_mm = np.int64(d_sensed * 1000.0 + 0.5)
@@ -1310,7 +1315,7 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
             continue
         inv = 1.0 / nrm
         v, vi, vj, vk, d = _first_occupied(hkeys, hvals, blk, flags, ox, oy, oz, i0, j0, k0, v0,
-                                           skip0, dx * inv, dy * inv, dz * inv, length, vs, inv_vs)
+                                           skip0, dx * inv, dy * inv, dz * inv, length, vs, inv_vs, near_m)
         if v < 0:
             continue
         if record:
@@ -1764,21 +1769,21 @@ def pose_rays(origins_base, dirs_base, R, t, O, D):
 
 @njit(cache=True)
 def posed_marks(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dirs_base, cam_idx, R, t, O, D, max_dist,
-                d_sensed, vs, inv_vs, skeys, sused, out_ijk, out_dist):
+                d_sensed, vs, inv_vs, skeys, sused, out_ijk, out_dist, near_m):
     """``pose_rays`` then ``mark_inspected(..., hits)`` (recording) in one call, ``out_ijk`` / ``out_dist`` reset
     to -1 / inf first (the replay's per-trigger path: one dispatch, no allocation)."""
     pose_rays(origins_base, dirs_base, R, t, O, D)
     out_ijk[:] = -1
     out_dist[:] = np.inf
     return mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, O, D, cam_idx, max_dist, d_sensed, False, vs,
-                          inv_vs, skeys, sused, out_ijk, out_dist, 0)
+                          inv_vs, skeys, sused, out_ijk, out_dist, 0, near_m)
 
 
 @njit(cache=True)
 def yawed_gain(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dirs_base, cam_idx, px, py, pz, yaw, O,
-               D, max_dist, d_sensed, vs, inv_vs, skeys, sused, near_n):
+               D, max_dist, d_sensed, vs, inv_vs, skeys, sused, near_n, near_m):
     """``yaw_rays`` then ``mark_inspected(..., count_only=True)`` in one call (the planner's hot path: one
     dispatch from Python instead of two, the second with 21 arguments to unbox)."""
     yaw_rays(origins_base, dirs_base, px, py, pz, yaw, O, D)
     return mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, O, D, cam_idx, max_dist, d_sensed, True,
-                          vs, inv_vs, skeys, sused, np.empty((0, 3), np.int64), np.empty(0), near_n)
+                          vs, inv_vs, skeys, sused, np.empty((0, 3), np.int64), np.empty(0), near_n, near_m)

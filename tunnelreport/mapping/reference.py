@@ -186,8 +186,9 @@ class ReferenceMap:
             return CLS_CEILING
         return CLS_WALL
 
-    def first_occupied(self, o, d, length: float):
-        """(key, entry distance) of the first occupied voxel of a ray (d normalised like the kernel)."""
+    def first_occupied(self, o, d, length: float, near_m: float = 0.0):
+        """(key, entry distance) of the first occupied voxel of a ray entered at >= ``near_m`` (d normalised
+        like the kernel)."""
         dx, dy, dz = (float(v) for v in d)
         nrm = math.sqrt(dx * dx + dy * dy + dz * dz)
         if not nrm > 0.0:
@@ -198,7 +199,7 @@ class ReferenceMap:
         e = (o[0] + dx * length, o[1] + dy * length, o[2] + dz * length)
         path, tt = dda_voxels_ref(o, e, self.voxel_size_m, self.inv)
         for key, t in zip(path, tt, strict=True):
-            if self.state(key) == 2:
+            if self.state(key) == 2 and max(t, 0.0) * length >= near_m:
                 return key, max(t, 0.0) * length
         return None
 
@@ -219,7 +220,8 @@ class ReferenceMap:
                     return True
         return False
 
-    def mark_inspected(self, origins, dirs, max_dist, d_sensed, camera_idx, count_only=False, near_n=0) -> int:
+    def mark_inspected(self, origins, dirs, max_dist, d_sensed, camera_idx, count_only=False, near_n=0,
+                       near_m=0.0) -> int:
         O = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
         D = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
         C = np.asarray(camera_idx).reshape(-1)
@@ -227,7 +229,7 @@ class ReferenceMap:
         length = d_sensed + 0.001 if (count_only and d_sensed + 0.001 < max_dist) else max_dist
         gain, seen = 0, set()
         for r in range(D.shape[0]):
-            res = self.first_occupied(O[r if O.shape[0] > 1 else 0], D[r], length)
+            res = self.first_occupied(O[r if O.shape[0] > 1 else 0], D[r], length, near_m)
             if res is None:
                 continue
             key, d = res

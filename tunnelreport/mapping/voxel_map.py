@@ -531,7 +531,7 @@ _NO_DIST = np.zeros(0)
 
 def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_dist: float, d_sensed: float,
                    camera_idx: int | np.ndarray, count_only: bool = False, hits: bool = False,
-                   sensed_near_m: float = 0.0) -> int | tuple[int, RaycastResult]:
+                   sensed_near_m: float = 0.0, near_m: float = 0.0) -> int | tuple[int, RaycastResult]:
     """Inspection gain of a set of camera rays (paper Eq. 5-6) and, unless ``count_only``, record it.
 
     Parameters
@@ -547,6 +547,11 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     sensed_near_m : with ``count_only``, a hit voxel gives no gain either when a voxel within this distance
         of it along the ray (rounded to whole voxels) was sensed: the same wall mapped again a little
         off by drifting odometry (see :func:`near_steps`). 0: the paper's Eq. 6.
+    near_m : occupied voxels that a ray enters nearer than this (m) are passed through as if free: nothing
+        is sensed nearer than the airframe allows (``Rig.inspection_near_m``). A camera centre inside an
+        occupied voxel is then not counted as sensing it at 0 m (drifting odometry maps an old pass's wall
+        where the drone flies later). 0: every hit counts, as in the paper. The hits returned with ``hits``
+        follow the same rule.
 
     Returns
     -------
@@ -558,6 +563,7 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     md = _positive(max_dist, "mark_inspected: max_dist")
     ds = _positive(d_sensed, "mark_inspected: d_sensed")
     c = _camera_idx(camera_idx, D.shape[0], "mark_inspected")
+    nm = _near(near_m, min(md, ds), "mark_inspected")
     vmap.refresh_classes()
     sk, su = vmap._scratch(D.shape[0])
     if hits and count_only:
@@ -567,7 +573,7 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     ijk, dist = (np.full((n, 3), -1, np.int64), np.full(n, np.inf)) if hits else (_NO_IJK, _NO_DIST)
     gain = int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
                                 O, D, c, md, ds, bool(count_only), vmap.voxel_size_m, vmap.inv_voxel, sk, su, ijk,
-                                dist, near))
+                                dist, near, nm))
     return (gain, RaycastResult(ijk, dist, np.isfinite(dist))) if hits else gain
 
 
@@ -587,6 +593,15 @@ def near_steps(vmap: VoxelMap, sensed_near_m: float) -> int:
     return int(round(r / vmap.voxel_size_m))
 
 
+def _near(near_m: float, max_dist: float, what: str) -> float:
+    """A ray's near limit (m), checked: finite, >= 0 and below ``max_dist`` (the ray length or d_sensed)."""
+    r = float(near_m)
+    if not (math.isfinite(r) and 0.0 <= r < max_dist):
+        raise BadInput(f"{what}: near_m must be >= 0 and below the ray length and d_sensed ({max_dist:g} m), "
+                       f"got {near_m!r}")
+    return r
+
+
 def _camera_idx(camera_idx: int | np.ndarray, n_rays: int, what: str) -> np.ndarray:
     """Camera of each ray as the kernel wants it: contiguous int64, one value or one per ray, in [0, 254]."""
     c = np.ascontiguousarray(np.asarray(camera_idx, dtype=np.int64).reshape(-1))
@@ -598,16 +613,17 @@ def _camera_idx(camera_idx: int | np.ndarray, n_rays: int, what: str) -> np.ndar
 
 class _RigRays:
     """A rig's base_link rays, validated once (origins_base / dirs_base (R, 3), camera_idx, max_dist,
-    d_sensed) for the per-pose markers below."""
+    d_sensed, near_m as in :func:`mark_inspected`) for the per-pose markers below."""
 
     def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray, max_dist: float,
-                 d_sensed: float, what: str):
+                 d_sensed: float, near_m: float, what: str):
         O, D = _rays(origins_base, dirs_base, what)
         self.origins_base = np.ascontiguousarray(np.broadcast_to(O, D.shape), dtype=np.float64)
         self.dirs_base = D
         self.camera_idx = _camera_idx(camera_idx, D.shape[0], what)
         self.max_dist = _positive(max_dist, f"{what}: max_dist")
         self.d_sensed = _positive(d_sensed, f"{what}: d_sensed")
+        self.near_m = _near(near_m, min(self.max_dist, self.d_sensed), what)
 
 
 class YawedGain(_RigRays):
@@ -616,9 +632,9 @@ class YawedGain(_RigRays):
     preallocated buffers and runs the ray walk (no per-call checks or allocations)."""
 
     def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray,
-                 max_dist: float, d_sensed: float, near_n: int = 0):
+                 max_dist: float, d_sensed: float, near_n: int = 0, near_m: float = 0.0):
         """``near_n``: voxel steps of the drift-aware check (:func:`near_steps`; 0: Eq. 6 as in the paper)."""
-        super().__init__(origins_base, dirs_base, camera_idx, max_dist, d_sensed, "YawedGain")
+        super().__init__(origins_base, dirs_base, camera_idx, max_dist, d_sensed, near_m, "YawedGain")
         self._O = np.empty_like(self.origins_base)
         self._D = np.empty_like(self.dirs_base)
         self.near_n = int(near_n)
@@ -632,7 +648,7 @@ class YawedGain(_RigRays):
         return K.yawed_gain(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
                             self.origins_base, self.dirs_base, self.camera_idx, float(p[0]), float(p[1]),
                             float(p[2]), float(yaw), self._O, self._D, self.max_dist, self.d_sensed,
-                            vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.near_n)
+                            vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.near_n, self.near_m)
 
 
 class PosedMarks(_RigRays):
@@ -641,8 +657,8 @@ class PosedMarks(_RigRays):
     them in one kernel, into buffers that the next call overwrites."""
 
     def __init__(self, origins_base: np.ndarray, dirs_base: np.ndarray, camera_idx: np.ndarray,
-                 max_dist: float, d_sensed: float):
-        super().__init__(origins_base, dirs_base, camera_idx, max_dist, d_sensed, "PosedMarks")
+                 max_dist: float, d_sensed: float, near_m: float = 0.0):
+        super().__init__(origins_base, dirs_base, camera_idx, max_dist, d_sensed, near_m, "PosedMarks")
         n = self.dirs_base.shape[0]
         self.origins = np.empty_like(self.origins_base)  # the last call's rays, map frame
         self.dirs = np.empty_like(self.dirs_base)
@@ -661,7 +677,8 @@ class PosedMarks(_RigRays):
         return int(K.posed_marks(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
                                  self.origins_base, self.dirs_base, self.camera_idx, np.ascontiguousarray(T[:3, :3]),
                                  np.ascontiguousarray(T[:3, 3]), self.origins, self.dirs, self.max_dist,
-                                 self.d_sensed, vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.ijk, self.distance_m))
+                                 self.d_sensed, vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.ijk, self.distance_m,
+                                 self.near_m))
 
 
 # --- walls ----------------------------------------------------------------------------------------------

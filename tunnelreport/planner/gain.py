@@ -19,12 +19,14 @@ from tunnelreport.rig import CameraSpec
 
 @dataclass(frozen=True)
 class RayBundle:
-    """All inspection rays of a rig in base_link: origins (R,3), unit dirs (R,3), camera index (R,)."""
+    """All inspection rays of a rig in base_link: origins (R,3), unit dirs (R,3), camera index (R,), and
+    the near limit (m) within which they count no hit (``Rig.inspection_near_m``)."""
 
     origins_base: np.ndarray
     dirs_base: np.ndarray
     camera_idx: np.ndarray
     names: tuple[str, ...]
+    near_m: float = 0.0
 
 
 def camera_rays_optical(cam: CameraSpec, nx: int, ny: int) -> np.ndarray:
@@ -37,7 +39,8 @@ def camera_rays_optical(cam: CameraSpec, nx: int, ny: int) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def make_bundle(cameras: tuple[CameraSpec, ...], rays_x: int = 16, rays_y: int = 12) -> RayBundle:
+def make_bundle(cameras: tuple[CameraSpec, ...], rays_x: int = 16, rays_y: int = 12,
+                near_m: float = 0.0) -> RayBundle:
     origins, dirs, idx = [], [], []
     for i, cam in enumerate(cameras):
         T = cam.mount.T_base_from_optical()
@@ -46,7 +49,7 @@ def make_bundle(cameras: tuple[CameraSpec, ...], rays_x: int = 16, rays_y: int =
         origins.append(np.broadcast_to(T[:3, 3], d.shape))
         idx.append(np.full(len(d), i, dtype=np.int64))
     return RayBundle(np.ascontiguousarray(np.vstack(origins)), np.ascontiguousarray(np.vstack(dirs)),
-                     np.concatenate(idx), tuple(c.name for c in cameras))
+                     np.concatenate(idx), tuple(c.name for c in cameras), float(near_m))
 
 
 # Marking rays per voxel footprint: spacing on a facing surface at d_sensed of voxel / 1.5, so that every
@@ -93,7 +96,7 @@ class InspectionGain:
             fast = self._fast[vmap.voxel_size_m] = YawedGain(
                 self.bundle.origins_base, self.bundle.dirs_base, self.bundle.camera_idx,
                 self.d_sensed + vmap.voxel_size_m, self.d_sensed,
-                near_steps(vmap, self.sensed_near_m))
+                near_steps(vmap, self.sensed_near_m), self.bundle.near_m)
         self.evaluations += 1
         return self.p_sensed * float(fast(vmap, p, yaw))
 
@@ -113,7 +116,7 @@ class InspectionGain:
 
             b = self.bundle
             self._marks = PosedMarks(b.origins_base, b.dirs_base, b.camera_idx, max(4.0, self.d_sensed + 0.5),
-                                     self.d_sensed)
+                                     self.d_sensed, b.near_m)
         return self._marks
 
     def mark(self, vmap, T_map_from_base: np.ndarray) -> int:

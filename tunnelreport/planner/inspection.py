@@ -305,7 +305,7 @@ class InspectionPlanner:
         self.p = params or InspectionParams()
         self.limits = limits or Limits()
         self.rng = np.random.default_rng(self.p.seed)
-        self.bundle = make_bundle(rig.visual, self.p.rays_x, self.p.rays_y)
+        self.bundle = make_bundle(rig.visual, self.p.rays_x, self.p.rays_y, rig.inspection_near_m)
         self.gain = gain or InspectionGain(self.bundle, self.p.d_sensed, self.p.p_sensed, self.p.sensed_near_m)
         self.sampler = GuidedSampler(self.p)
         self.tree = Tree(self.p.max_nodes + 64)

@@ -501,7 +501,7 @@ class _Engine:
         self.vmap = VoxelMap(MapParams(voxel_size_m=ctx.voxel)) if has_depth else None
         self.visual = rig.visual
         self.cam_index = {c.name: i for i, c in enumerate(self.visual)}
-        self.bundle = make_bundle(self.visual, ctx.rays_x, ctx.rays_y)
+        self.bundle = make_bundle(self.visual, ctx.rays_x, ctx.rays_y, rig.inspection_near_m)
         self.gain = InspectionGain(self.bundle, ctx.d_sensed)
         self.T_base_from_depth = rig.depth.mount.T_base_from_optical()
         self.cov = VoxelCoverage()

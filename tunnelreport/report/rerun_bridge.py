@@ -226,7 +226,8 @@ def _scene_from_log(log: Path, image_stride: int = 1, rays: tuple[int, int] = (2
                     continue
                 dirs = ray_opt[cam] @ T[:3, :3].T
                 if cam != "thermal":
-                    sensed_total += mark_inspected(vmap, T[:3, 3], dirs, 3.0 * d_sensed, d_sensed, cam_idx[cam])
+                    sensed_total += mark_inspected(vmap, T[:3, 3], dirs, 3.0 * d_sensed, d_sensed, cam_idx[cam],
+                                                   near_m=fc.inspection_near_m)
                     cov_t.append(int(msg.stamp_ns))
                     cov_n.append(sensed_total)
                 scene.captures.append((cam, int(msg.stamp_ns), T))

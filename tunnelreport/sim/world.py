@@ -108,7 +108,7 @@ def build_world(cfg: SimConfig, rig_name: str = "paper") -> World:
     # enough to hit every voxel of each footprint (planner.gain.coverage_rays); the replay resolves the same
     # count from the logged config
     nx, ny = coverage_rays(rig.visual, cfg.d_sensed_m, cfg.voxel_size_m, cfg.coverage_rays_x, cfg.coverage_rays_y)
-    bundle = make_bundle(rig.visual, nx, ny)
+    bundle = make_bundle(rig.visual, nx, ny, rig.inspection_near_m)
     gain = InspectionGain(bundle, cfg.d_sensed_m)
     from tunnelreport.sim.defects import place_defects
 
