@@ -991,7 +991,7 @@ class _Engine:
     def _voxel_table(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         from tunnelreport.gsd.equation import gsd_mm, smallest_defect_mm
         from tunnelreport.mapping import kernels as K
-        from tunnelreport.mapping.voxel_map import to_arrays, voxel_index
+        from tunnelreport.mapping.voxel_map import to_arrays
 
         vmap = self.vmap
         self.cov.flush()
@@ -1085,7 +1085,6 @@ class _Engine:
                 "images": self.per_camera_images.get(c.name, 0),
             }
         voxels_sensed = int(sensed.sum())
-        _ = voxel_index
         summary = {
             "coverage_source": "map",
             "d_sensed_m": ds,
