@@ -527,3 +527,14 @@ def test_cached_layout_odometry_decoder_equals_the_long_way_and_rosbags(frames, 
                     fast[tp](raw)
                 continue
             assert repr(_plain(fast[tp](raw))) == repr(_plain(ref))
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(width=32, allow_nan=False) | st.floats(-3e38, 3e38))
+def test_f32_decimal_is_the_shortest_decimal_of_the_float32(x):
+    """A float32 field as the readers return it: the float32's value rounds back to itself, and it is
+    numpy's shortest round-trip repr of that float32 (what rosbags' float32 gives, printed as a decimal)."""
+    y = m.f32_decimal(x)
+    assert np.float32(y) == np.float32(x)
+    assert repr(y) == repr(float(np.format_float_positional(np.float32(x), unique=True, trim="-")))
+    assert m.f32_decimal(0.035) == 0.035 and m.f32_decimal(15.0) == 15.0

@@ -24,7 +24,7 @@ def f32_decimal(x: float) -> float:
     """A float32 message field as the readers return it: the shortest decimal that rounds to the
     float32 (0.035, not 0.03500000014901161). The simulator uses it for what it logs as float32, so
     replaying the log computes with exactly the values the onboard stack used."""
-    return float(repr(np.float32(x)).removeprefix("np.float32(").removesuffix(")"))
+    return float(str(np.float32(x)))  # (numpy's shortest round-trip repr; str skips repr's "np.float32(...)")
 
 
 @dataclass(frozen=True, slots=True)
