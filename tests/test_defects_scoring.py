@@ -51,3 +51,21 @@ def test_empty_prediction_and_truth():
     assert c.precision == 1.0 and c.recall == 1.0
     with pytest.raises(ValueError):
         tolerant_counts(np.zeros((3, 3)), np.zeros((3, 4)))
+
+
+def test_flight_evaluation_ratios_are_none_when_there_is_nothing_to_count():
+    """precision needs a detection, recall an observed ground-truth defect: 'recall 1.0' on a flight whose
+    images saw no defect was a number that measured nothing."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from tunnelreport.defects.pipeline import evaluate
+
+    crack = SimpleNamespace(id=1, polyline_su=np.array([[1.0, 1.0], [1.2, 1.0], [1.4, 1.0]]), length_m=0.4,
+                            width_mm=np.array([0.5]))
+    gt = SimpleNamespace(cracks=[crack], inlets=[])
+    ev = evaluate([], gt, lambda s, u: False)  # nothing detected, the crack not seen
+    assert (ev["precision"], ev["recall"], ev["f1"], ev["gt_observed"]) == (None, None, None, 0)
+    ev = evaluate([], gt, lambda s, u: True)  # seen but missed
+    assert (ev["precision"], ev["recall"], ev["f1"], ev["gt_observed"]) == (None, 0.0, None, 1)

@@ -89,6 +89,19 @@ def test_corrupt_chunk_is_reported_with_its_offset(tmp_path):
         for t, _ in open_log(bad).messages():
             got.append(t)
     assert ei.value.offset <= i and got and ei.value.last_good_ns == got[-1]
+    # info reads only the index: it does not see the damage; info --check reads every record and does
+    from typer.testing import CliRunner
+
+    from tunnelreport.cli import app
+
+    assert CliRunner().invoke(app, ["info", str(bad), "--json"]).exit_code == 0
+    r = CliRunner().invoke(app, ["info", str(bad), "--check", "--json"])
+    assert isinstance(r.exception, LogDamageError) and r.exception.exit_code == 2
+    assert f"at byte {ei.value.offset}" in str(r.exception)
+    r = CliRunner().invoke(app, ["info", str(p), "--check", "--json"])
+    import json
+
+    assert r.exit_code == 0 and json.loads(r.output)["check"] == {"records_read": 2000 + 500, "damage": None}
 
 
 def test_unknown_types_are_counted_and_nan_poses_skipped(tmp_path):

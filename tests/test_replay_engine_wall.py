@@ -96,6 +96,8 @@ def test_coverage_of_a_known_wall(tmp_path):
     s = r.summary
     assert s["voxels_sensed"] == int((cov["sensed"]).sum()) and s["voxels_observed"] == int(seen.sum())
     assert s["cumulative_pct_by_distance"][-1][1] == 100.0
+    at_ds = dict((round(d, 3), p) for d, p in s["cumulative_pct_by_distance"])[round(s["d_sensed_m"], 3)]
+    assert at_ds == s["sensed_pct"]  # the curve at d_sensed is the sensed share (both compared in mm)
     assert len(r.captures) == 10 and r.captures[0].T_map_from_optical_true is not None
     np.testing.assert_allclose(r.captures[0].T_map_from_optical, r.captures[0].T_map_from_optical_true, atol=1e-12)
     out = tmp_path / "out"

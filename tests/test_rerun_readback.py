@@ -126,3 +126,11 @@ def test_view_replay_folder_with_log(flight, tmp_path):
     assert static["/world/map/sensing_distance"] == 1
     assert temporal["/world/drone"] == _counts(flight)["/odometry"]
     assert temporal["/world/cameras/right"] > 0 and "/world/trajectory/true" in paths
+    # --image-stride applies to a replay folder's images too (it was ignored there)
+    out3 = tmp_path / "d3.rrd"
+    r = subprocess.run([sys.executable, "-m", "tunnelreport.cli", "view", str(d), "--log", str(flight), "--save",
+                        str(out3), "--image-stride", "3"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    n_img = _counts(flight)["/cameras/right/image_raw/compressed"]
+    dropped = n_img - len(range(0, n_img, 3))
+    assert dropped > 0 and _rows(out3)[2]["/world/cameras/right"] == temporal["/world/cameras/right"] - dropped

@@ -3,15 +3,53 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
 
 
+def out_dir(path: Path, option: str = "-o") -> Path:
+    """An output folder, checked before any work: BadInput (exit 2) if it exists and is not a folder."""
+    from tunnelreport.errors import BadInput
+
+    if path.exists() and not path.is_dir():
+        raise BadInput(f"{option}: {path} exists and is not a folder; give a folder (new or existing)")
+    return path
+
+
+def out_file(path: Path, option: str = "-o") -> Path:
+    """An output file, checked before any work: BadInput (exit 2) if it is an existing folder or its parent
+    exists as a file."""
+    from tunnelreport.errors import BadInput
+
+    if path.is_dir():
+        raise BadInput(f"{option}: {path} is a folder; give a file name")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise BadInput(f"{option}: cannot write {path}: {parent} is a file, not a folder")
+            break
+    return path
+
+
+def finite_json(x: Any) -> Any:
+    """``x`` with every non-finite float (NaN, +-inf) replaced by None, so that it is valid JSON."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: finite_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [finite_json(v) for v in x]
+    return x
+
+
 def emit_summary(summary: dict[str, Any], out_path: Path | None, as_json: bool) -> None:
-    """Write ``summary`` to ``out_path`` (atomically) and print it as JSON when ``as_json``."""
+    """Write ``summary`` to ``out_path`` (atomically) and print it as JSON when ``as_json``; non-finite
+    numbers become null (JSON has none)."""
     from tunnelreport.atomic import write_json
 
+    summary = finite_json(summary)
     if out_path is not None:
         write_json(out_path, summary)
     if as_json:

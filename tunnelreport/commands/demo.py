@@ -22,12 +22,12 @@ def demo(
 ) -> None:
     """Simulate a short wall-following flight in rome-sim, replay it (coverage, GSD, Figure 11 plots), run
     detection into the HTML inspection report and the defect register, and write a Rerun recording."""
-    from tunnelreport.commands._common import progress
+    from tunnelreport.commands._common import out_dir, progress
     from tunnelreport.planner.base import Limits
     from tunnelreport.sim.run import simulate_to_log
     from tunnelreport.sim.world import SimConfig
 
-    out.mkdir(parents=True, exist_ok=True)
+    out_dir(out).mkdir(parents=True, exist_ok=True)
     flight = out / "flight.mcap"
     cfg = SimConfig(tunnel="rome-sim", planner="wall-following", duration_s=duration, seed=seed,
                     image_scale=image_scale, image_rate_hz=image_rate, limits=Limits())

@@ -39,32 +39,35 @@ def detect(
     OUT/crops/. With --images DIR: writes OUT/<image stem>.png (255 = crack) for every image in
     DIR and OUT/cracks.json (per image: cracks with length and width, in px and, with --gsd-mm, mm).
     Unreadable or oversized inputs are reported and skipped; the others are still written (exit 2)."""
+    from tunnelreport.commands._common import out_dir
     from tunnelreport.errors import BadInput
 
+    out_dir(out)
     if images is None:
         if flight is None:
             raise BadInput("give a flight log, or --images DIR (a folder of images)")
-        from tunnelreport.commands._common import emit_summary
+        from tunnelreport.commands._common import emit_summary, progress
         from tunnelreport.defects.pipeline import DetectOptions, detect_flight
 
         if not flight.exists():
             raise BadInput(f"flight log not found: {flight}")
-        summary = detect_flight(flight, out, DetectOptions(method=method))
+        opt = DetectOptions(method=method)
+        with progress() as bar:
+            task = bar.add_task(f"detect {flight.name}", total=None)
+            summary = detect_flight(flight, out, opt, lambda k, n: bar.update(task, completed=k, total=n))
         summary.pop("_defects", None)
         emit_summary(summary, None, json_out)
+        if not summary.get("images_present"):
+            raise BadInput(f"{flight}: no camera images in the log, nothing to detect (summary written to {out})")
         if not json_out:
             counts = summary.get("counts", {})
             typer.echo(f"{flight}: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + f" -> {out}")
         return
     if not images.is_dir():
         raise BadInput(f"--images: not a folder: {images}")
-    from tunnelreport.defects.cracks import Method
+    from tunnelreport.defects.cracks import parse_method
 
-    try:
-        m = Method(method)
-    except ValueError:
-        raise BadInput(f"--method: unknown {method!r}; choose from {', '.join(x.value for x in Method)}") from None
-    _detect_folder(images, out, m, gsd_mm, max_pixels, json_out)
+    _detect_folder(images, out, parse_method(method), gsd_mm, max_pixels, json_out)
 
 
 def _read_image(path: Path, max_pixels: int):

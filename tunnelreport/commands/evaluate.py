@@ -61,11 +61,12 @@ def evaluate(
     """Run the simulation protocol (skipping finished runs) and write tables, Figure 7 and Table 5."""
     import dataclasses
 
-    from tunnelreport.commands._common import emit_summary, progress
+    from tunnelreport.commands._common import emit_summary, out_dir, progress
     from tunnelreport.errors import BadInput
     from tunnelreport.evaluate.experiment import Protocol, collect, connect, execute, pending, plan_runs
     from tunnelreport.evaluate.report import format_table5, write_outputs
 
+    out_dir(out)
     if workers is not None and scheduler is not None:
         raise BadInput("--workers and --scheduler are exclusive: --workers starts a local cluster")
     proto = Protocol(methods=tuple(m.strip() for m in methods.split(",") if m.strip()),

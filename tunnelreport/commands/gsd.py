@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -14,7 +13,7 @@ def register(app: typer.Typer) -> None:
 
 def gsd(
     rig: Annotated[str, typer.Option(help="Rig preset name (paper) or a rig TOML file.")] = "paper",
-    distance: Annotated[float, typer.Option(help="Observation distance d in metres.", min=0.0)] = 2.0,
+    distance: Annotated[float, typer.Option(help="Observation distance d in metres (> 0).")] = 2.0,
     incidence: Annotated[
         float, typer.Option(help="Incidence angle from the surface normal, degrees (0 = fronto-parallel).")
     ] = 0.0,
@@ -27,6 +26,8 @@ def gsd(
     from tunnelreport.gsd.equation import table1_rows
     from tunnelreport.rig import load_rig
 
+    if not (math.isfinite(distance) and distance > 0.0):
+        raise BadInput(f"--distance must be a finite distance > 0 m, got {distance}")
     if not 0.0 <= incidence < 90.0:
         raise BadInput(f"--incidence must be in [0, 90) degrees, got {incidence}")
     rows = table1_rows(load_rig(rig), distance, math.radians(incidence))
@@ -47,5 +48,3 @@ def gsd(
                   f"{row['gsd_oblique_mm']:.3f}", f"{row['smallest_defect_mm']:.2f}")
     Console().print(t)
 
-
-_ = Path  # keep the import for type checkers of other command modules

@@ -17,8 +17,11 @@ def info(
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON instead of tables.")] = False,
     topics: Annotated[
         Path | None,
-        typer.Option("--topics", help='TOML topic map: [topics] "/file/topic" = "/contract/topic".'),
+        typer.Option("--topics", help='TOML topic map: \\[topics] "/file/topic" = "/contract/topic".'),
     ] = None,
+    check: Annotated[bool, typer.Option("--check", help="Also read every record (decompressing each chunk and "
+                                                        "checking its CRC) and fail (exit 2) on damage, with its "
+                                                        "byte offset. Without it only the index is read.")] = False,
 ) -> None:
     """Show the topics (type, count, rate), duration, start/end, metadata and attachments of a flight log."""
     from tunnelreport.replay.contract import load_topic_map
@@ -27,12 +30,22 @@ def info(
     tmap = load_topic_map(topics) if topics is not None else None
     with open_log(flight, tmap) as log:
         summary = log_summary(log)
+        if check:
+            summary["check"] = check_records(log)
     if json_out:
         from tunnelreport.commands._common import emit_summary
 
         emit_summary(summary, None, True)
         return
     _print_tables(summary)
+
+
+def check_records(log: Any) -> dict[str, Any]:
+    """Read every message record of ``log`` without decoding it; LogDamageError (exit 2) on damage."""
+    never = {t.name: (lambda _t: False) for t in log.topics()}
+    for _ in log.messages(None, keep=never):
+        pass
+    return {"records_read": log.stats.thinned, "damage": None}
 
 
 def log_summary(log: Any) -> dict[str, Any]:
@@ -100,3 +113,5 @@ def _print_tables(s: dict[str, Any]) -> None:
         for a in s["attachments"]:
             at.add_row(escape(a["name"]), escape(a["media_type"]), str(a["size"]))
         con.print(at)
+    if "check" in s:
+        con.print(f"checked: {s['check']['records_read']} message records read, no damage")

@@ -36,10 +36,14 @@ def measure(
     json_out: Annotated[bool, typer.Option("--json", help="Print the row as JSON.")] = False,
 ) -> None:
     """Measure an element in an image with the paper's method (Eq. 1) and by 3D back-projection."""
-    if not element:
-        from tunnelreport.errors import BadInput
+    import math
 
+    from tunnelreport.errors import BadInput
+
+    if not element:
         raise BadInput("--element is required: 'u1,v1 u2,v2' or a reference element name")
+    if reference is not None and not (math.isfinite(reference) and reference > 0):
+        raise BadInput(f"--reference must be a length > 0 m, got {reference}")
     from tunnelreport.gsd.flight import measure_flight
 
     res = measure_flight(flight, image=image, element=element, reference_m=reference, poses_file=poses,

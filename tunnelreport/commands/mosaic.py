@@ -44,9 +44,10 @@ def mosaic(
     json_out: Annotated[bool, typer.Option("--json", help="Print the georeference as JSON.")] = False,
 ) -> None:
     """Project the images onto the tunnel model unrolled to chainage x ring: tiled PNGs (visual, thermal) + JSON."""
-    from tunnelreport.commands._common import emit_summary
+    from tunnelreport.commands._common import emit_summary, out_dir
     from tunnelreport.photogrammetry.mosaic import MosaicOptions, mosaic_from_reconstruction
 
+    out_dir(out)
     tun = None
     if tunnel:
         from tunnelreport.geometry.tunnel import Tunnel

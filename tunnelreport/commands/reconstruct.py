@@ -52,13 +52,14 @@ def reconstruct(
     """Reconstruct the lining from a flight's images with pycolmap: COLMAP model, PLY, TUM trajectory, summary."""
     import dataclasses
 
-    from tunnelreport.commands._common import emit_summary, progress
+    from tunnelreport.commands._common import emit_summary, out_dir, progress
     from tunnelreport.errors import BadInput
     from tunnelreport.photogrammetry.colmap import FeatureOptions, MapperOptions, MatchOptions
     from tunnelreport.photogrammetry.frames import FrameOptions
     from tunnelreport.photogrammetry.pipeline import AlignOptions, ReconstructOptions
     from tunnelreport.photogrammetry.pipeline import reconstruct as run
 
+    out_dir(out)
     if mode not in ("poses", "sfm"):
         raise BadInput(f"--mode must be poses or sfm, got '{mode}'")
     if pose_source not in ("odometry", "ground_truth"):

@@ -43,9 +43,13 @@ def replay_cmd(
     """Rebuild the map, per-voxel coverage and GSD of a flight; write coverage.parquet, summary.json, plots."""
     import sys
 
-    from tunnelreport.commands._common import emit_summary, progress
+    from tunnelreport.commands._common import emit_summary, out_dir, out_file, progress
     from tunnelreport.errors import BadInput
     from tunnelreport.replay.contract import load_topic_map
+
+    out_dir(out)
+    if rerun is not None:
+        out_file(rerun, "--rerun")
     from tunnelreport.replay.engine import ReplayOptions, replay
     from tunnelreport.replay.engine_outputs import write_outputs
 
@@ -75,12 +79,19 @@ def replay_cmd(
         written.append(rerun)
     result.summary["outputs"] = [str(p) for p in written]
     emit_summary(result.summary, out / "summary.json", json_out)
+    fatal = result.damage is not None and not allow_partial
     for w in result.summary.get("warnings", []):
+        if fatal and (w == str(result.damage) or w.startswith("outputs cover the flight")):
+            continue  # said once, by the error below
         print(f"tunnelreport: warning: {w}", file=sys.stderr)
     if not json_out:
         s = result.summary
         print(f"{flight}: {s['duration_s']} s, {s['path_length_m']} m; {s['voxels_sensed']} of "
               f"{s['voxels_observed']} observed surface voxels sensed within {s['d_sensed_m']} m "
               f"({s['sensed_pct']} %); replay {s['real_time_factor']}x real time -> {out}")
-    if result.damage is not None and not allow_partial:
-        raise result.damage
+    if fatal:
+        from tunnelreport.replay.reader import LogDamageError
+
+        d = result.damage
+        raise LogDamageError(d.path, d.offset, d.last_good_ns, d.what,
+                             f"the outputs in {out} cover the flight up to it (--allow-partial accepts this)")

@@ -14,8 +14,8 @@ def register(app: typer.Typer) -> None:
 
 def report(
     flight: Annotated[Path, typer.Argument(help="Flight log (.mcap, ROS 1 .bag or ROS 2 bag folder).")],
-    out: Annotated[Path, typer.Option("-o", "--out", help="Output directory (report.html, exports, replay/, "
-                                                          "detect/).")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="Output directory (report.html, exports, summary.json, "
+                                                          "replay/, detect/).")],
     db: Annotated[str, typer.Option("--db", help="Defect register: a SQLite path or any SQLAlchemy URL.")
                   ] = "register.sqlite",
     reconstruct: Annotated[bool, typer.Option("--reconstruct/--no-reconstruct",
@@ -26,18 +26,26 @@ def report(
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Run the whole chain on a flight and write a self-contained DIR/report.html (+ defects.csv / .geojson)."""
-    from tunnelreport.commands._common import emit_summary
+    from tunnelreport.commands._common import emit_summary, out_dir, progress
 
-    summary = report_flight(flight, out, db=db, reconstruct=reconstruct, tunnel=tunnel, method=method)
-    emit_summary(summary, None, json_out)  # type: ignore[arg-type]
+    with progress() as bar:
+        task = bar.add_task("replay", total=1.0)
+
+        def stage(name: str, frac: float) -> None:
+            bar.update(task, description=name, completed=frac)
+
+        summary = report_flight(flight, out_dir(out), db=db, reconstruct=reconstruct, tunnel=tunnel, method=method,
+                                progress=stage)
+    emit_summary(summary, out / "summary.json", json_out)  # type: ignore[arg-type]
     if not json_out:
         print(f"report: {summary['report']}")
 
 
 def report_flight(flight: str | Path, out: str | Path, db: str | None = "register.sqlite", reconstruct: bool = False,
                   tunnel: str | None = None, method: str = "auto", replay_shadow: bool = False,
-                  detect_options: Any = None) -> dict[str, Any]:
-    """The ``report`` chain as a function; returns a summary (paths, counts, changes). ``db=None``: no register."""
+                  detect_options: Any = None, progress: Any = None) -> dict[str, Any]:
+    """The ``report`` chain as a function; returns a summary (paths, counts, changes). ``db=None``: no register.
+    ``progress(stage, fraction)`` is told the stage running (replay, reconstruct, detect) and how far it is."""
     import dataclasses
 
     from tunnelreport.defects.pipeline import DetectOptions, detect_flight
@@ -45,10 +53,18 @@ def report_flight(flight: str | Path, out: str | Path, db: str | None = "registe
     from tunnelreport.replay.engine_outputs import write_outputs
     from tunnelreport.report.html import PLOT_TITLES, render_report, write_report
 
+    def tell(stage: str, frac: float) -> None:
+        if progress is not None:
+            progress(stage, frac)
+
     flight, out = Path(flight), Path(out)
+    opt = detect_options or DetectOptions(method=method)  # (checks the method before any work)
+    if detect_options is None:
+        opt = dataclasses.replace(opt, method=method)
     out.mkdir(parents=True, exist_ok=True)
     warnings: list[str] = []
-    res = replay(flight, ReplayOptions(tunnel=tunnel, shadow=replay_shadow, allow_partial=True))
+    res = replay(flight, ReplayOptions(tunnel=tunnel, shadow=replay_shadow, allow_partial=True),
+                 lambda t, d: tell("replay", t / d if d > 0 else 1.0))
     write_outputs(res, out / "replay")
     plots = {n: (out / "replay" / n).read_bytes() for n in PLOT_TITLES if (out / "replay" / n).exists()}
     rec_note = "not run (--no-reconstruct, the default: it takes minutes)"
@@ -56,15 +72,13 @@ def report_flight(flight: str | Path, out: str | Path, db: str | None = "registe
         try:
             from tunnelreport.photogrammetry.pipeline import reconstruct as run_reconstruct
 
+            tell("reconstruct", 0.0)
             rs = run_reconstruct(flight, out / "reconstruction")
             rec_note = f"written to reconstruction/ ({_short(rs)})"
         except Exception as e:  # noqa: BLE001 - the report still stands without the model
             rec_note = f"failed: {e}"
             warnings.append(f"reconstruction failed: {e}")
-    opt = detect_options or DetectOptions(method=method)
-    if detect_options is None:
-        opt = dataclasses.replace(opt, method=method)
-    det = detect_flight(flight, out / "detect", opt)
+    det = detect_flight(flight, out / "detect", opt, lambda k, n: tell("detect", k / n if n else 1.0))
     defects = det.pop("_defects")
     tname = det.get("tunnel") or (res.tunnel.spec.name if res.tunnel is not None else "unknown tunnel")
     thumbs = {}

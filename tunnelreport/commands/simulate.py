@@ -51,14 +51,14 @@ def simulate(
     = "front,left,up,right,thermal",
     depth_resolution: Annotated[str, typer.Option(help="Depth camera resolution WxH (64x48 matches the "
                                                   "0.2 m map at 6 m).")] = "64x48",
-    max_speed: Annotated[float | None, typer.Option(help="Maximum speed (m/s). Default: the tunnel's [limits] "
+    max_speed: Annotated[float | None, typer.Option(help="Maximum speed (m/s). Default: the tunnel's \\[limits] "
                                                     "(italy-real: 0.5, the real test), else Table 3: 2.0.",
                                                     min=0.05)] = None,
     max_height: Annotated[float | None, typer.Option(help="Maximum flight height above the floor (m). Default: "
-                                                     "the tunnel's [limits] (italy-real: 5.0, under the "
+                                                     "the tunnel's \\[limits] (italy-real: 5.0, under the "
                                                      "catenary), else none.")] = None,
     safety_distance: Annotated[float | None, typer.Option(help="Collision radius / safety distance to obstacles "
-                                                          "(m). Default: the tunnel's [limits] (italy-real: "
+                                                          "(m). Default: the tunnel's \\[limits] (italy-real: "
                                                           "1.5), else Table 3: 1.0.", min=0.3)] = None,
     mpc_rate: Annotated[float, typer.Option(help="MPC rate (Hz), 50-100.", min=10, max=200)] = 50.0,
     drift: Annotated[bool, typer.Option("--drift/--no-drift", help="Odometry drift (T265-like) on/off.")]
@@ -69,8 +69,8 @@ def simulate(
                                               "against the onboard map before it is integrated; map -> odom on "
                                               "/tf) or off. Needs a planner with an onboard map.")] = "off",
     planner_config: Annotated[str, typer.Option(help="Tree planner parameters: a planner preset name (ours) or a "
-                                                "TOML file with an [inspection] table (see presets/planner/ours.toml)."
-                                                )] = "ours",
+                                                "TOML file with an \\[inspection] table (see "
+                                                     "presets/planner/ours.toml).")] = "ours",
     initial_turn: Annotated[bool, typer.Option("--initial-turn", help="Tree planners: turn 360 deg after take-off "
                                                "so the depth camera maps both walls early.")] = False,
     goal_distance: Annotated[float, typer.Option(help="goal-return missions: the goal's distance ahead (m).")]
@@ -83,9 +83,11 @@ def simulate(
     import dataclasses
     import json
 
-    from tunnelreport.commands._common import emit_summary, progress
+    from tunnelreport.commands._common import emit_summary, out_file, progress
     from tunnelreport.errors import BadInput
     from tunnelreport.planner.base import Limits
+
+    out_file(out)
     from tunnelreport.sim.sensors import OdometryDrift
     from tunnelreport.sim.world import MISSIONS, SimConfig
 
@@ -112,6 +114,11 @@ def simulate(
     max_speed = max_speed if max_speed is not None else (site.max_speed_m_s or 2.0)
     max_height = max_height if max_height is not None else (site.max_height_m or 100.0)
     safety_distance = safety_distance if safety_distance is not None else (site.safety_distance_m or 1.0)
+    start_h = SimConfig.start_height_m
+    if not max_height > start_h:
+        raise BadInput(f"--max-height must be above the take-off height ({start_h:g} m), got {max_height:g}")
+    if not (max_speed > 0 and safety_distance > 0):
+        raise BadInput(f"--max-speed and --safety-distance must be > 0, got {max_speed:g} and {safety_distance:g}")
     from tunnelreport.planner.inspection import load_inspection_params
 
     load_inspection_params(planner_config)  # a bad file or key fails here, before the flight

@@ -31,6 +31,10 @@ def view(
 
     if not target.exists():
         raise BadInput(f"{target}: not found")
+    if save is not None:
+        from tunnelreport.commands._common import out_file
+
+        out_file(save, "--save")
     display = sys.platform == "darwin" or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
     if target.suffix == ".rrd":
         rrd = target

@@ -43,6 +43,16 @@ class Method(enum.StrEnum):
     LEARNED = "learned"
 
 
+def parse_method(method: str | Method) -> Method:
+    """A crack method from its name; BadInput (exit 2) naming the valid ones otherwise."""
+    try:
+        return Method(method)
+    except ValueError:
+        from tunnelreport.errors import BadInput
+
+        raise BadInput(f"--method: unknown {method!r}; choose from {', '.join(x.value for x in Method)}") from None
+
+
 @dataclass(frozen=True)
 class ClassicalParams:
     """Parameters of the classical chain (defaults tuned on CrackForest 001-072, 2 px tolerance).

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -60,6 +61,11 @@ class DetectOptions:
     thumbnails: bool = True
     pair_tolerance_s: float = 0.02
     inlets: InletParams = field(default_factory=InletParams)
+
+    def __post_init__(self) -> None:
+        from tunnelreport.defects.cracks import parse_method
+
+        parse_method(self.method)  # an unknown method fails here, before any image is read
 
 
 def crack_class(width_mm: float | None, table: tuple[tuple[str, float], ...] = CRACK_WIDTH_CLASSES) -> str:
@@ -208,7 +214,8 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
     true polyline; a detected inlet matches when its centre is within the patch radii + ``inlet_tol_m``.
     Recall counts only ground-truth defects whose centre (cracks: middle vertex; inlets: centre or any
     point of the patch edge) lies on lining the images saw (``observed(s, u)``): an unseen defect
-    cannot be found.
+    cannot be found. A ratio with nothing to count is None: precision without detections, recall without
+    an observed ground-truth defect (and then F1).
     """
     def seg_dist(p: np.ndarray, pl: np.ndarray) -> float:
         a, b = pl[:-1], pl[1:]
@@ -245,9 +252,11 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
     seen_i = [w for w in gt.inlets if any(observed(*q) for q in [w.centre_su, *w.outline_su(16)])]
     n_gt = len(seen_c) + len(seen_i)
     rec_hits = sum(c.id in found_c for c in seen_c) + sum(w.id in found_i for w in seen_i)
-    precision = tp / len(defects) if defects else (1.0 if n_gt == 0 else 0.0)
-    recall = rec_hits / n_gt if n_gt else 1.0
-    f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
+    precision = tp / len(defects) if defects else None
+    recall = rec_hits / n_gt if n_gt else None
+    f1 = None
+    if precision is not None and recall is not None:
+        f1 = 2 * precision * recall / (precision + recall) if precision + recall > 0 else 0.0
     len_err, w_err = [], []
     by_id = {c.id: c for c in gt.cracks}
     for cid, d in found_c.items():
@@ -261,15 +270,20 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
         a = np.asarray(e)
         return {"n": len(e), "mean_abs": round(float(np.abs(a).mean()), 2), "median": round(float(np.median(a)), 2)}
 
-    return {"precision": round(precision, 4), "recall": round(recall, 4), "f1": round(f1, 4),
+    def r4(x: float | None) -> float | None:
+        return None if x is None else round(x, 4)
+
+    return {"precision": r4(precision), "recall": r4(recall), "f1": r4(f1),
             "detections": len(defects), "true_positives": tp, "gt_observed": n_gt,
             "gt_cracks_observed": len(seen_c), "gt_inlets_observed": len(seen_i),
             "crack_length_error_mm": stats(len_err), "crack_width_error_mm": stats(w_err)}
 
 
 def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
-                  options: DetectOptions | None = None) -> dict[str, Any]:
+                  options: DetectOptions | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Run detection on a flight log; write ``out_dir/summary.json`` and crops (if ``out_dir``); return the summary.
+    ``progress(images_read, images_in_log)`` is called after every image.
 
     The summary: ``counts`` per type, ``defects`` (see :func:`defect_rows`), ``images`` processed per
     camera, ``crack_classes``, ``warnings``, and ``evaluation`` in simulation. A log without images
@@ -318,6 +332,7 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
             T = pose(cam, stamp)
             if T is None:
                 skipped += 1
+                no_pose[cam] = no_pose.get(cam, 0) + 1
                 return
             geom = image_geometry(tunnel, fc.cameras[cam], T, opt.geometry_step_px)
             fin = np.isfinite(geom.chainage_m)
@@ -338,6 +353,7 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
                 dets.extend(_inlets_in(img, cam, stamp, geom, th, fc, opt))
 
         th_stamp = [0]
+        no_pose: dict[str, int] = {}
 
         def flush(now: int) -> None:
             for st in sorted(pend_vis):
@@ -356,7 +372,12 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
         with open_log(log_path) as log:
             img_topics = [t.name for t in log.topics()
                           if t.name.startswith("/cameras/") and "/image_raw" in t.name]
+            n_total = sum(t.count for t in log.topics() if t.name in img_topics)
+            n_read = 0
             for _, msg in log.messages(img_topics):
+                n_read += 1
+                if progress is not None:
+                    progress(n_read, n_total)
                 cam = msg.camera
                 if cam not in fc.cameras:
                     continue
@@ -379,6 +400,9 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
                     run_visual(cam, int(msg.stamp_ns), img, None)
                 flush(int(msg.stamp_ns))
             flush(-1)
+        if no_pose:
+            warnings.append("images skipped, no pose at their stamp (before the first odometry sample or in a "
+                            "gap): " + ", ".join(f"{c} {n}" for c, n in sorted(no_pose.items())))
     defects = merge_detections(dets, opt.merge_gap_m)
     rows = defect_rows(defects, opt)
     counts: dict[str, int] = {"crack": 0, "water_inlet": 0}

@@ -50,13 +50,25 @@ class Protocol:
     map_matching: bool = False  # onboard scan-to-map x, y, yaw correction (localization/mapmatch.py); not the oracle's
 
 
-def validate(methods: Iterable[str], d_sensed: Iterable[float]) -> None:
-    """Unknown method or scenario: BadInput listing the valid ones."""
+def validate(methods: Iterable[str], d_sensed: Iterable[float], tunnel: str | None = None) -> None:
+    """Unknown method or scenario, none given, one given twice (its runs would count twice in the tables), or
+    an unknown tunnel: BadInput listing the valid ones."""
     from tunnelreport.evaluate.runner import _load_planners
     from tunnelreport.planner.base import planner_names
 
     _load_planners()
     valid = [m for m in planner_names() if m != "sysid"]
+    methods, d_sensed = list(methods), list(d_sensed)
+    if not methods:
+        raise BadInput(f"--methods is empty; valid methods: {', '.join(valid)}")
+    for what, vals in (("--methods", methods), ("--d-sensed", [round(d, 9) for d in d_sensed])):
+        twice = sorted({str(v) for v in vals if vals.count(v) > 1})
+        if twice:
+            raise BadInput(f"{what}: {', '.join(twice)} given more than once")
+    if tunnel is not None:
+        from tunnelreport.geometry.tunnel import load_tunnel_spec
+
+        load_tunnel_spec(tunnel)  # an unknown preset or a bad file fails here, before any run
     for m in methods:
         if m not in valid:
             raise BadInput(f"unknown method '{m}'; valid methods: {', '.join(valid)}")
@@ -67,7 +79,7 @@ def validate(methods: Iterable[str], d_sensed: Iterable[float]) -> None:
 
 
 def plan_runs(p: Protocol) -> list[RunSpec]:
-    validate(p.methods, p.d_sensed)
+    validate(p.methods, p.d_sensed, p.tunnel)
     if p.runs < 1:
         raise BadInput(f"--runs must be >= 1, got {p.runs}")
     if not p.duration_s > 0:
@@ -175,9 +187,25 @@ def _run_pool(specs, out_dir, processes, keep_logs, done) -> None:
 
 
 def connect(scheduler: str, timeout_s: float = 5.0):
-    """A Dask client on ``scheduler``; an unreachable address is BadInput naming it."""
+    """A Dask client on ``scheduler``; a malformed, unresolvable or unreachable address is BadInput naming it
+    (checked before a Client exists: a failed Client's clean-up would wait and print a traceback)."""
+    import socket
+    from urllib.parse import urlsplit
+
     from distributed import Client
 
+    u = urlsplit(scheduler if "://" in scheduler else f"tcp://{scheduler}")
+    try:
+        port = u.port
+    except ValueError:
+        port = None
+    if u.scheme not in ("tcp", "tls", "ws", "wss") or not u.hostname or port is None:
+        raise BadInput(f"--scheduler: expected an address like tcp://HOST:PORT, got '{scheduler}'")
+    try:
+        socket.getaddrinfo(u.hostname, port)
+    except OSError as e:
+        raise BadInput(f"cannot reach the Dask scheduler at {scheduler}: cannot resolve '{u.hostname}' "
+                       f"({e.strerror or e})") from None
     try:
         return Client(scheduler, timeout=f"{timeout_s}s", set_as_default=False)
     except (OSError, TimeoutError, ValueError) as e:

@@ -71,7 +71,7 @@ class ReplayOptions:
     tunnel : tunnel preset / TOML [--tunnel]; else the log's ``tunnel_spec.json`` attachment.
     topics_map : ``{file_topic: contract_topic}`` [--topics].
     poses_file : TUM trajectory (``t x y z qx qy qz qw``, seconds) replacing /odometry poses [--poses].
-    z_correction : ``off`` | ``range`` | ``apriltag`` [--z-correction].
+    z_correction : ``auto`` (what the flight used, from its log) | ``off`` | ``range`` | ``apriltag`` [--z-correction].
     lateral_correction : ``off`` | ``model``: each depth frame against the tunnel model pins the estimate
         across the tunnel (localization/lateral.py) [--lateral-correction].
     map_matching : ``auto`` (as the log's simulator ran, else off) | ``on`` | ``off``: each depth cloud
@@ -109,7 +109,7 @@ class ReplayOptions:
 
     def __post_init__(self) -> None:
         if self.z_correction not in (*Z_MODES, "auto"):
-            raise BadInput(f"--z-correction must be one of {', '.join(Z_MODES)}, got {self.z_correction!r}")
+            raise BadInput(f"--z-correction must be one of auto, {', '.join(Z_MODES)}, got {self.z_correction!r}")
         if self.lateral_correction not in LATERAL_MODES:
             raise BadInput(f"--lateral-correction must be one of {', '.join(LATERAL_MODES)}, "
                            f"got {self.lateral_correction!r}")
@@ -1071,8 +1071,9 @@ class _Engine:
         obs = not_floor & np.isfinite(d)
         n_obs = int(obs.sum())
         cum = []
+        d_mm = np.floor(np.where(obs, d, 0.0) * 1000.0 + 0.5)  # compared in mm, as sensing is (Eq. 6)
         for dd in np.arange(0.25, 6.0 + 1e-9, 0.25):
-            pct = 100.0 * float((obs & (d <= dd)).sum()) / n_obs if n_obs else 0.0
+            pct = 100.0 * float((obs & (d_mm <= round(dd * 1000.0))).sum()) / n_obs if n_obs else 0.0
             cum.append([round(float(dd), 3), round(pct, 3)])
         per_cam = {}
         for i, c in enumerate(self.visual):

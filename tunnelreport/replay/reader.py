@@ -43,12 +43,13 @@ class LogDamageError(LogError):
     path : the file.
     offset : byte offset of the first damaged record (None when the bag library does not say).
     last_good_ns : log time of the last message read before the damage (None if none was).
+    note : appended to the message (what the command did about it).
     """
 
-    def __init__(self, path: Path, offset: int | None, last_good_ns: int | None, what: str) -> None:
+    def __init__(self, path: Path, offset: int | None, last_good_ns: int | None, what: str, note: str = "") -> None:
         where = f" at byte {offset}" if offset is not None else ""
         good = f"; last good message at log time {last_good_ns} ns" if last_good_ns is not None else ""
-        super().__init__(f"{path}: {what}{where}{good}")
+        super().__init__(f"{path}: {what}{where}{good}" + (f"; {note}" if note else ""))
         self.path = path
         self.offset = offset
         self.last_good_ns = last_good_ns

@@ -88,7 +88,7 @@ def _colormap(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
 # Sources
 
 
-def _scene_from_result(res: Any, log: Path | None) -> Scene:
+def _scene_from_result(res: Any, log: Path | None, image_stride: int = 1) -> Scene:
     cov = getattr(res, "coverage", None) or {}
     if cov and "x_m" in cov:
         c = np.column_stack([np.asarray(cov["x_m"], float), np.asarray(cov["y_m"], float),
@@ -123,7 +123,7 @@ def _scene_from_result(res: Any, log: Path | None) -> Scene:
     if log is not None and not len(pt):
         _add_log_poses(scene, log)  # a replay folder has no poses: take them (and the frusta) from the log
     if log is not None:
-        _add_log_images(scene, log, {(c, s) for c, s, _ in scene.captures} or None)
+        _add_log_images(scene, log, {(c, s) for c, s, _ in scene.captures} or None, image_stride)
     return scene
 
 
@@ -299,7 +299,7 @@ def write_recording(source: Any, path: str | Path, *, log: str | Path | None = N
     if isinstance(source, (str, Path)):
         scene = _scene_from_log(Path(source), image_stride, d_sensed_m=d_sensed_m)
     else:
-        scene = _scene_from_result(source, Path(log) if log is not None else None)
+        scene = _scene_from_result(source, Path(log) if log is not None else None, image_stride)
         if d_sensed_m:
             scene.d_sensed_m = float(d_sensed_m)
     path = Path(path)
