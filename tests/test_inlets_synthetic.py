@@ -113,6 +113,35 @@ def test_thin_dark_lines_are_not_wet_patches():
     assert detect_inlets(img, 2.0) == []
 
 
+def test_floor_and_portal_beside_a_dry_wall_are_not_wet_patches():
+    """A side camera at a portal: a lit dry wall (radial fall-off of the drone's light, texture), a dimmer
+    floor below it and the black world beyond the portal on one side. The illumination is fitted to the
+    lining only: no wet patch on the wall (fitted to the whole image, the floor and the black region bent
+    the fit and up to half the plain wall read as wet). A real wet patch on that wall is still found."""
+    rng = np.random.default_rng(3)
+    H, W = 300, 400
+    yy, xx = np.mgrid[:H, :W]
+    light = 190 * np.exp(-(((xx - 180) / 330.0) ** 2 + ((yy - 110) / 260.0) ** 2))
+    img = light * (1 + 0.06 * rng.standard_normal((H, W)))
+    floor = yy >= 230
+    outside = xx >= 340
+    img[floor] *= 0.45
+    img[outside] = 0
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    gsd = np.where(floor | outside, np.nan, 4.0)  # the pipeline's lining mask: floor and off-lining are NaN
+    lining = np.isfinite(gsd)
+    from tunnelreport.defects.inlets import wet_mask
+
+    assert wet_mask(img, InletParams())[1][lining].mean() > 0.05  # the whole-image fit: wall read as wet
+    assert not wet_mask(img, InletParams(), lining)[1][lining].any()
+    assert detect_inlets(img, gsd) == []
+    wet = img.copy()
+    disc = (xx - 150) ** 2 + (yy - 120) ** 2 <= 30 ** 2
+    wet[disc] = (wet[disc] * 0.6).astype(np.uint8)
+    found = detect_inlets(wet, gsd)
+    assert len(found) == 1 and found[0].area_m2 == pytest.approx(np.pi * 30 ** 2 * 16e-6, rel=0.15)
+
+
 def _det(kind, s0, u0, s1, u1, gsd, **kw):
     return Detection(kind=kind, camera="right", stamp_ns=int(gsd * 1e9), bbox_px=(0, 0, 1, 1),
                      chainage_m=(s0 + s1) / 2, ring_m=(u0 + u1) / 2, point_map=(0.0, 0.0, 0.0),

@@ -103,23 +103,34 @@ def local_median(img: np.ndarray, window_px: int) -> np.ndarray:
     return cv2.resize(med, (W, H), interpolation=cv2.INTER_LINEAR)
 
 
-def illumination_fit(img: np.ndarray, degree: int = 3, iterations: int = 3, reject: float = 0.12) -> np.ndarray:
+def illumination_fit(img: np.ndarray, degree: int = 3, iterations: int = 3, reject: float = 0.12,
+                     mask: np.ndarray | None = None) -> np.ndarray:
     """Smooth illumination of a grey image: a polynomial of ``degree`` in (x, y) fitted to log intensity
     on a 64-px-wide copy, refitted ``iterations`` times without the pixels more than ``reject`` (log)
     below the fit (dark patches, cracks). The drone's own light falls off smoothly towards the image
-    edges; a median window replicates the border and leaves those edges looking dark."""
+    edges; a median window replicates the border and leaves those edges looking dark.
+
+    ``mask`` (H, W) bool: fit only where True (the lining). Floor, track bed and the world beyond a portal
+    are lit and textured otherwise; left in, they bend the fit, and a plain wall beside them then reads
+    as darkened. None (or too few lining pixels): the whole image."""
     H, W = img.shape
     f = 64.0 / W
-    small = cv2.resize(img, (64, max(2, round(H * f))), interpolation=cv2.INTER_AREA).astype(float)
+    size = (64, max(2, round(H * f)))
+    small = cv2.resize(img, size, interpolation=cv2.INTER_AREA).astype(float)
     h, w = small.shape
     yy, xx = np.mgrid[:h, :w]
     x, y = (xx.ravel() / (w - 1)) * 2 - 1, (yy.ravel() / max(h - 1, 1)) * 2 - 1
     A = np.column_stack([x ** i * y ** j for i in range(degree + 1) for j in range(degree + 1 - i)])
     z = np.log(np.maximum(small.ravel(), 1.0))
-    keep = np.ones(len(z), bool)
+    base = np.ones(len(z), bool)
+    if mask is not None:
+        inside = cv2.resize(np.asarray(mask, np.float32), size, interpolation=cv2.INTER_AREA).ravel() > 0.99
+        if inside.sum() >= 4 * A.shape[1]:  # enough cells for the polynomial's coefficients
+            base = inside
+    keep = base
     for _ in range(iterations):
         coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
-        keep = z >= A @ coef - reject
+        keep = base & (z >= A @ coef - reject)
     Y, X = np.mgrid[:H, :W]
     Xf, Yf = (X / (W - 1)) * 2 - 1, (Y / max(H - 1, 1)) * 2 - 1
     k, fit = 0, np.zeros((H, W))
@@ -140,11 +151,17 @@ def thermal_anomaly(thermal_ck: np.ndarray, p: InletParams = InletParams()) -> t
     return delta, delta <= -p.threshold_k
 
 
-def wet_mask(visual: np.ndarray, p: InletParams = InletParams()) -> tuple[np.ndarray, np.ndarray]:
-    """Relative darkening (H, W) float32 and wet mask of a visual image (grey or RGB uint8)."""
-    g = visual if visual.ndim == 2 else cv2.cvtColor(visual, cv2.COLOR_RGB2GRAY)
-    g = cv2.GaussianBlur(g.astype(np.float32), (0, 0), 1.5)
-    bg = illumination_fit(g)
+def wet_mask(visual: np.ndarray, p: InletParams = InletParams(),
+             lining: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Relative darkening (H, W) float32 and wet mask of a visual image (grey or RGB uint8); ``lining``
+    (H, W) bool: the pixels on the lining, the only ones the illumination is fitted to."""
+    g = (visual if visual.ndim == 2 else cv2.cvtColor(visual, cv2.COLOR_RGB2GRAY)).astype(np.float32)
+    if lining is None:
+        g = cv2.GaussianBlur(g, (0, 0), 1.5)
+    else:  # normalised: pixels at the lining's edge average lining pixels only (not the floor beside them)
+        m = np.asarray(lining, np.float32)
+        g = cv2.GaussianBlur(g * m, (0, 0), 1.5) / np.maximum(cv2.GaussianBlur(m, (0, 0), 1.5), 1e-6)
+    bg = illumination_fit(g, mask=lining)
     dark = (bg - g) / np.maximum(bg, 1.0)
     m = (dark >= p.wet_darkening).astype(np.uint8)
     m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _disc(5))  # thin dark lines (cracks, joints) are not wet patches
@@ -190,7 +207,7 @@ def detect_inlets(visual: np.ndarray, gsd_mm: np.ndarray | float, delta_k_in_vis
     H, W = visual.shape[:2]
     g = np.broadcast_to(np.asarray(gsd_mm, float), (H, W))
     on = np.isfinite(g)
-    _, wet = wet_mask(visual, p)
+    _, wet = wet_mask(visual, p, on if not on.all() else None)
     wet &= on
     if delta_k_in_visual is not None:
         d = np.asarray(delta_k_in_visual, np.float32)
