@@ -46,8 +46,6 @@ def report_flight(flight: str | Path, out: str | Path, db: str | None = "registe
                   detect_options: Any = None, progress: Any = None) -> dict[str, Any]:
     """The ``report`` chain as a function; returns a summary (paths, counts, changes). ``db=None``: no register.
     ``progress(stage, fraction)`` is told the stage running (replay, reconstruct, detect) and how far it is."""
-    import dataclasses
-
     from tunnelreport.defects.pipeline import DetectOptions, detect_flight
     from tunnelreport.replay.engine import ReplayOptions, replay
     from tunnelreport.replay.engine_outputs import write_outputs
@@ -59,8 +57,6 @@ def report_flight(flight: str | Path, out: str | Path, db: str | None = "registe
 
     flight, out = Path(flight), Path(out)
     opt = detect_options or DetectOptions(method=method)  # (checks the method before any work)
-    if detect_options is None:
-        opt = dataclasses.replace(opt, method=method)
     out.mkdir(parents=True, exist_ok=True)
     warnings: list[str] = []
     res = replay(flight, ReplayOptions(tunnel=tunnel, shadow=replay_shadow, allow_partial=True),
