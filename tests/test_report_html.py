@@ -69,6 +69,7 @@ def test_report_of_a_tiny_flight_has_the_key_sections(tiny_report):
     assert "data:image/png;base64," in html  # Figure 11 plots inlined
     assert "http://" not in html and "https://" not in html  # nothing to fetch
     assert "rome-sim" in html
+    assert "Images analysed" in html and "images logged" in html and ">None<" not in html  # no Python None shown
     summ = json.loads((out / "r1" / "detect" / "summary.json").read_text())
     assert set(summ["counts"]) >= {"crack", "water_inlet"} and summ["images_present"]
     for d in summ["defects"]:
