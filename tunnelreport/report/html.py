@@ -38,8 +38,9 @@ def _b64(data: bytes | None) -> str | None:
 def _env():
     import jinja2
 
+    # a missing value (None) prints as a dash, never as Python's "None"
     return jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATES)), autoescape=True,
-                              keep_trailing_newline=True)
+                              keep_trailing_newline=True, finalize=lambda v: "–" if v is None else v)
 
 
 def render_report(*, tunnel: str, flight: str, detect: dict[str, Any] | None = None,
