@@ -87,3 +87,10 @@ def test_detect_on_a_log_without_images_says_so_and_keeps_its_summary(tmp_path, 
     assert "no camera images" in _err(r)
     s = json.loads((tmp_path / "d" / "summary.json").read_text())
     assert s["images_present"] is False and s["defects"] == []
+
+
+def test_view_refuses_a_file_that_is_not_a_recording(tmp_path):
+    bad = tmp_path / "bad.rrd"
+    bad.write_text("not a recording")
+    r = CliRunner().invoke(app, ["view", str(bad), "--save", str(tmp_path / "copy.rrd")])
+    assert "not a Rerun recording" in _err(r) and not (tmp_path / "copy.rrd").exists()

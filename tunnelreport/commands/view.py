@@ -37,6 +37,10 @@ def view(
         out_file(save, "--save")
     display = sys.platform == "darwin" or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
     if target.suffix == ".rrd":
+        with open(target, "rb") as f:
+            magic = f.read(4)
+        if magic not in (b"RRF2", b"RRF1", b"RRF0"):  # Rerun's file header
+            raise BadInput(f"{target}: not a Rerun recording (expected an .rrd written by Rerun)")
         rrd = target
         if save is not None:
             from tunnelreport.atomic import atomic_path
