@@ -47,6 +47,9 @@ def reconstruct(
                                               "when the log has depth clouds) instead of the rig's lever arms or "
                                               "the odometry.")] = True,
     threads: Annotated[int, typer.Option(help="pycolmap threads.", min=1)] = 2,
+    colmap_log: Annotated[bool, typer.Option("--colmap-log/--no-colmap-log",
+                                             help="Show COLMAP's own progress log (info level) on stderr; by "
+                                                  "default only its warnings and errors.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Reconstruct the lining from a flight's images with pycolmap: COLMAP model, PLY, TUM trajectory, summary."""
@@ -84,6 +87,9 @@ def reconstruct(
         alignment=dataclasses.replace(AlignOptions(), register=register, tunnel=tunnel,
                                       depth_scale=depth_scale),  # type: ignore[arg-type]
     )
+    import pycolmap
+
+    pycolmap.logging.minloglevel = int(pycolmap.logging.INFO if colmap_log else pycolmap.logging.WARNING)
     stages = ("frames", "features", "matching", mode, "outputs")
     with progress() as bar:
         task = bar.add_task("reconstruct", total=len(stages))
