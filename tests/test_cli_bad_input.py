@@ -94,3 +94,20 @@ def test_view_refuses_a_file_that_is_not_a_recording(tmp_path):
     bad.write_text("not a recording")
     r = CliRunner().invoke(app, ["view", str(bad), "--save", str(tmp_path / "copy.rrd")])
     assert "not a Rerun recording" in _err(r) and not (tmp_path / "copy.rrd").exists()
+
+
+def test_a_damaged_replay_says_so_once_and_keeps_its_outputs(tmp_path):
+    from tunnelreport.sim.run import simulate_to_log
+    from tunnelreport.sim.world import SimConfig
+
+    log = tmp_path / "six.mcap"
+    simulate_to_log(SimConfig(duration_s=6.0, images=False), log)  # 4 chunks of about 1.5 s
+    data = log.read_bytes()
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(data[: len(data) * 8 // 10])  # truncated in the third of four chunks (after 544 kB of attachments)
+    r = CliRunner().invoke(app, ["replay", str(bad), "-o", str(tmp_path / "r"), "--no-shadow"])
+    msg = _err(r)
+    assert "at byte" in msg and f"the outputs in {tmp_path / 'r'} cover the flight up to it" in msg
+    assert "warning" not in r.output  # the damage is not repeated as warnings
+    s = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert s["input"]["damage"] is not None and (tmp_path / "r" / "coverage.parquet").exists()

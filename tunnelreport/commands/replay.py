@@ -50,7 +50,7 @@ def replay_cmd(
     out_dir(out)
     if rerun is not None:
         out_file(rerun, "--rerun")
-    from tunnelreport.replay.engine import ReplayOptions, replay
+    from tunnelreport.replay.engine import DAMAGE_WARNING, ReplayOptions, replay
     from tunnelreport.replay.engine_outputs import write_outputs
 
     write_recording = None
@@ -81,7 +81,7 @@ def replay_cmd(
     emit_summary(result.summary, out / "summary.json", json_out)
     fatal = result.damage is not None and not allow_partial
     for w in result.summary.get("warnings", []):
-        if fatal and (w == str(result.damage) or w.startswith("outputs cover the flight")):
+        if fatal and w in (str(result.damage), DAMAGE_WARNING):
             continue  # said once, by the error below
         print(f"tunnelreport: warning: {w}", file=sys.stderr)
     if not json_out:

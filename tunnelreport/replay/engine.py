@@ -57,6 +57,7 @@ from tunnelreport.replay.coverage import VoxelCoverage
 
 _NS = 1_000_000_000
 Z_MODES = ("off", "range", "apriltag")
+DAMAGE_WARNING = "outputs cover the flight up to the damage"  # (a summary warning of a damaged log's replay)
 
 
 # =============================================================================================
@@ -891,7 +892,7 @@ class _Engine:
                     coverage_rays_y=ctx.rays_y, triggers=ctx.trigger_mode,
                     tunnel=self.opt.tunnel or (ctx.tunnel.spec.name if ctx.tunnel is not None else None))
         if self.damage is not None:
-            self.warnings.append("outputs cover the flight up to the damage")
+            self.warnings.append(DAMAGE_WARNING)
         summary = {
             **summary_cov,
             "path_length_m": round(self.path_len, 3),
