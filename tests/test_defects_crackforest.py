@@ -16,8 +16,9 @@ from tunnelreport.defects.scoring import score_split
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "crackforest"
 # Measured 2026-12-13: classical F1 0.7924 (P 0.849, R 0.743); learned (U-Net fused with the classical
-# evidence, models/crack_unet.json) F1 0.8538 (P 0.866, R 0.842).
-FLOOR = {"classical": 0.7924 - 0.01, "learned": 0.8538 - 0.01}
+# evidence, models/crack_unet.json) F1 0.8538 (P 0.866, R 0.842); 2026-12-23, with the centre-line support
+# rule against chains of aggregate pits (crack_unet.json centre_support 0.15): F1 0.8489 (P 0.870, R 0.828).
+FLOOR = {"classical": 0.7924 - 0.01, "learned": 0.8489 - 0.01}
 
 pytestmark = pytest.mark.skipif(not (DATA / "images").is_dir(), reason="CrackForest data not present")
 

@@ -129,3 +129,43 @@ def test_thin_kernel_matches_reference(seed, h, w, fill):
     m = (rng.random((h, w)) < fill).astype(np.uint8)
     m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     assert (thin(m) == thin_reference(m)).all()
+
+
+def test_joint_stubs_and_strips_rejected_crack_across_joint_kept():
+    """Wide joints meeting in a T: the stub past the junction (shorter than a joint run) and the
+    joint's own edges are not cracks; a crack crossing the vertical joint still is one."""
+    rng = np.random.default_rng(11)
+    h, w = 360, 480
+    img = _surface(rng, h, w)
+    img = _render(img, np.array([[0.0, 125.0], [w - 1.0, 128.0]]), 5.0, 60.0)
+    img = _render(img, np.array([[240.0, 0.0], [242.0, h - 1.0]]), 5.0, 60.0)
+    t = np.linspace(0, 1, 600)
+    crack = np.stack([60 + 360 * t, 260 + 25 * np.sin(2 * np.pi * 1.5 * t) + 6 * np.sin(2 * np.pi * 7 * t)], 1)
+    img = _render(img, crack, 3.0, 60.0).astype(np.uint8)
+    true_len = float(np.hypot(*np.diff(crack, axis=0).T).sum())
+    for method in ("classical", "learned"):
+        if method == "learned" and not C.model_available():
+            continue
+        res = C.detect_cracks(img, method=method)
+        ys, xs = np.nonzero(res.mask)
+        on_joint = (np.abs(ys - (125 + 3 * xs / (w - 1))) <= 8) | ((np.abs(xs - (240 + 2 * ys / (h - 1))) <= 8)
+                                                                  & (ys < 200))
+        assert on_joint.sum() == 0, f"{method}: joint pieces left as cracks"
+        # the crack, cut in two by the joint's band (the classical chain also marks two noise blobs
+        # in the top rows of this surface, away from both)
+        found = sum(c.length_px for c in C.measure_cracks(res, 1.0) if c.bbox[1] > 200)
+        assert found == pytest.approx(true_len, rel=0.1), method
+
+
+def test_support_filter_drops_components_with_sparse_strong_evidence():
+    mask = np.zeros((60, 200), bool)
+    mask[10, 20:180] = True  # a crack: strong evidence along its whole centre-line
+    mask[40, 20:180] = True  # a chain of pits: strong at 5 % of its centre-line
+    ev = np.zeros(mask.shape, np.float32)
+    ev[10, 20:180] = 0.8
+    ev[40, 20:180] = 0.15
+    ev[40, 20:180:20] = 0.9  # 8 of 160 pixels
+    keep = C.support_filter(mask, ev, 0.3, C.ShapeParams(centre_support=0.15))
+    assert keep[10, 20:180].all() and not keep[40].any()
+    assert (C.support_filter(mask, ev, 0.3, C.ShapeParams(centre_support=0.0)) == mask).all()
+    assert (C.support_filter(mask, ev, 0.3, C.ShapeParams(centre_support=0.04)) == mask).all()

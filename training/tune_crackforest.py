@@ -19,7 +19,6 @@ import sys
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -36,13 +35,6 @@ def load():
     imgs = [to_gray(cv2.imread(str(DATA / "images" / f"{i:03d}.jpg"))) for i in TUNE]
     truths = [cv2.imread(str(DATA / "masks" / f"{i:03d}.png"), cv2.IMREAD_GRAYSCALE) for i in TUNE]
     return imgs, truths
-
-
-def post(raw: np.ndarray, shape: C.ShapeParams) -> np.ndarray:
-    m = C.shape_filter(raw, shape)
-    m, _ = C.reject_joints(m, shape)
-    m = C.shape_filter(m, shape)
-    return C.finish_mask(m, shape)
 
 
 def main() -> None:
@@ -77,7 +69,8 @@ def main() -> None:
             resp = responses(p["blackhat_sizes_px"], p["smooth_sigma_px"], p["line_length_px"])
             shape = C.ShapeParams(min_length_px=p["min_length_px"], max_fill=p["max_fill"], grow_px=p["grow_px"],
                                   centreline_px=p["centreline_px"])
-            preds = [post(C.hysteresis(r, p["lo_k"], max(p["hi_k"], p["lo_k"])), shape) for r in resp]
+            hi = max(p["hi_k"], p["lo_k"])
+            preds = [C.post_process(C.hysteresis(r, p["lo_k"], hi), r, hi, shape) for r in resp]
             return score_split(zip(preds, truths, strict=True))
     else:
         probs = [C.learned_probability(g, a.model) for g in imgs]
@@ -86,15 +79,20 @@ def main() -> None:
                 "lo_prob": [0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6],
                 "min_length_px": [0.0, 10.0, 20.0, 30.0, 45.0], "max_fill": [0.12, 0.25, 0.5, 1.0],
                 "grow_px": [0, 1, 2], "centreline_px": [-1, 0, 1, 2], "classical_weight": [0.0, 0.2, 0.35, 0.5, 0.65]}
+        # centre_support is held (not searched): CrackForest has no aggregate-pit chains, the false
+        # cracks it is there for (models/crack_unet.json, centre_support_chosen_on)
         params = {"hi_prob": 0.6, "lo_prob": 0.6, "min_length_px": 45.0, "max_fill": 0.25, "grow_px": 0,
-                  "centreline_px": -1, "classical_weight": 0.0}
+                  "centreline_px": -1, "classical_weight": 0.0, "centre_support": 0.15}
 
         def evaluate(p):
             shape = C.ShapeParams(min_length_px=p["min_length_px"], max_fill=p["max_fill"], grow_px=p["grow_px"],
-                                  centreline_px=p["centreline_px"])
+                                  centreline_px=p["centreline_px"], centre_support=p["centre_support"])
             wc = p["classical_weight"]
-            preds = [post(C.hysteresis((1 - wc) * pr + wc * pc, min(p["lo_prob"], p["hi_prob"]), p["hi_prob"]), shape)
-                     for pr, pc in zip(probs, pcls, strict=True)]
+            preds = []
+            for pr, pc in zip(probs, pcls, strict=True):
+                ev = (1 - wc) * pr + wc * pc
+                preds.append(C.post_process(C.hysteresis(ev, min(p["lo_prob"], p["hi_prob"]), p["hi_prob"]), ev,
+                                            p["hi_prob"], shape))
             return score_split(zip(preds, truths, strict=True))
 
     if a.quick:

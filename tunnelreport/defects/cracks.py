@@ -86,6 +86,13 @@ class ShapeParams:
     grow_px : dilation of the final mask, px (0 = none).
     centreline_px : if >= 0, the output mask is the skeleton dilated by this radius, px, instead of
         the thresholded region (whose frayed edges follow the aggregate, not the crack).
+    centre_support : at least this fraction of a component's centre-line pixels must exceed the high
+        hysteresis threshold (0 = off: hysteresis alone needs one such pixel). A crack is evidence along
+        its length; a chain of aggregate pits that the low threshold joins peaks at a few of them only.
+        Off for the classical chain (it costs it 0.003-0.007 F1 on CrackForest); the learned model's
+        value is stored beside it (``crack_unet.json``: 0.15). In simulated tunnel images such chains
+        have 5-8 % of their centre-line above the network's threshold, a 0.7 mm crack at 1.4 mm GSD
+        85 %; on CrackForest 001-072, 95 % of the true components have more than 17.6 %.
     """
 
     min_length_px: float = 40.0
@@ -96,6 +103,7 @@ class ShapeParams:
     joint_band_px: int = 3
     grow_px: int = 0
     centreline_px: int = -1
+    centre_support: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -235,6 +243,12 @@ def reject_joints(mask: np.ndarray, p: ShapeParams = ShapeParams()) -> tuple[np.
     probabilistic Hough transform of the skeleton; a candidate is a joint when at least
     ``joint_min_support`` of its length lies on the skeleton (within the offset).
 
+    The band cut around a joint is as wide as the mask is there (at least ``joint_band_px`` each
+    side), so no strips of the joint's own edges are left. A joint runs on beyond the run that was
+    found, across the lining: pieces left that lie mostly (70 %) within the band of a joint's line
+    extended to the image borders go too. These are the stubs past a T-junction of two joints, or
+    by the image border, too short to be found as joints themselves.
+
     Returns
     -------
     mask : (H, W) bool with joint bands removed.
@@ -256,19 +270,57 @@ def reject_joints(mask: np.ndarray, p: ShapeParams = ShapeParams()) -> tuple[np.
     if lines is None or len(lines) == 0:
         return m, []
     lines = np.asarray(lines).reshape(-1, 4)  # OpenCV 4 gives (N, 1, 4), OpenCV 5 (N, 4)
+    dist = cv2.distanceTransform(m.astype(np.uint8), cv2.DIST_L2, 3)
     band = np.zeros(m.shape, np.uint8)
+    ext = np.zeros(m.shape, np.uint8)
     joints = []
     h, w = m.shape
+    reach = 2.0 * (h + w)
     for x0, y0, x1, y1 in lines:
         n = int(np.hypot(x1 - x0, y1 - y0)) + 1
         xs = np.clip(np.round(np.linspace(x0, x1, n)).astype(int), 0, w - 1)
         ys = np.clip(np.round(np.linspace(y0, y1, n)).astype(int), 0, h - 1)
-        if near[ys, xs].mean() >= p.joint_min_support:
-            cv2.line(band, (int(x0), int(y0)), (int(x1), int(y1)), 1, 2 * p.joint_band_px + 1)
-            joints.append(np.array([[x0, y0], [x1, y1]], float))
+        if near[ys, xs].mean() < p.joint_min_support:
+            continue
+        half = max(p.joint_band_px, int(np.ceil(np.percentile(dist[ys, xs], 90))) + 1)
+        cv2.line(band, (int(x0), int(y0)), (int(x1), int(y1)), 1, 2 * half + 1)
+        d = np.array([x1 - x0, y1 - y0], float)
+        d *= reach / max(float(np.hypot(*d)), 1e-9)
+        a = (int(round(x0 - d[0])), int(round(y0 - d[1])))
+        b = (int(round(x1 + d[0])), int(round(y1 + d[1])))
+        ok, a, b = cv2.clipLine((0, 0, w, h), a, b)
+        if ok:
+            cv2.line(ext, a, b, 1, 2 * (half + int(np.ceil(p.joint_max_offset_px))) + 1)
+        joints.append(np.array([[x0, y0], [x1, y1]], float))
     if not joints:
         return m, []
-    return m & (band == 0), joints
+    m = m & (band == 0)
+    n_c, lab = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
+    if n_c > 1:
+        inside = np.bincount(lab[ext > 0], minlength=n_c)
+        total = np.bincount(lab.ravel(), minlength=n_c)
+        drop = inside >= 0.7 * np.maximum(total, 1)
+        drop[0] = False
+        m = m & ~drop[lab]
+    return m, joints
+
+
+def support_filter(mask: np.ndarray, evidence: np.ndarray, hi: float, p: ShapeParams = ShapeParams()) -> np.ndarray:
+    """Keep the components of which at least ``p.centre_support`` of the centre-line pixels have
+    ``evidence > hi`` (the high hysteresis threshold, in the evidence's units), (H, W) bool."""
+    from tunnelreport.defects.kernels import thin
+
+    m = mask.astype(bool)
+    if p.centre_support <= 0 or not m.any():
+        return m
+    n, lab = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
+    sk = thin(m) > 0
+    lab_sk = lab[sk]
+    total = np.bincount(lab_sk, minlength=n)
+    strong = np.bincount(lab_sk[evidence[sk] > hi], minlength=n)
+    keep = strong >= p.centre_support * np.maximum(total, 1)
+    keep[0] = False
+    return keep[lab]
 
 
 # ---------------------------------------------------------------------------------------------- model
@@ -357,6 +409,7 @@ def detect_cracks(
     gray = to_gray(image)
     if method is Method.CLASSICAL:
         resp = classical_response(gray, classical)
+        evidence, hi = resp, classical.hi_k
         raw = hysteresis(resp, classical.lo_k, classical.hi_k)
         prob = classical_probability(resp, classical)
         shape = shape if shape is not None else ShapeParams()
@@ -369,12 +422,9 @@ def detect_cracks(
         if learned.classical_weight > 0:
             pc = classical_probability(classical_response(gray, classical), classical)
             prob = (1.0 - learned.classical_weight) * prob + learned.classical_weight * pc
+        evidence, hi = prob, learned.hi_prob
         raw = hysteresis(prob, learned.lo_prob, learned.hi_prob)
-    m = shape_filter(raw, shape)
-    m, _ = reject_joints(m, shape)
-    m = shape_filter(m, shape)  # pieces left after cutting a joint out must still look like cracks
-    m = finish_mask(m, shape)
-    mask = m.astype(np.uint8) * 255
+    mask = post_process(raw, evidence, hi, shape).astype(np.uint8) * 255
     return CrackResult(mask=mask, polylines=trace_polylines(mask), probability=prob.astype(np.float32),
                        method=method, darkness=darkness(gray))
 
@@ -408,6 +458,17 @@ def classical_probability(resp: np.ndarray, p: ClassicalParams = ClassicalParams
     return (1.0 / (1.0 + np.exp(-(resp - p.hi_k) / max(p.hi_k - p.lo_k, 1e-3)))).astype(np.float32)
 
 
+def post_process(raw: np.ndarray, evidence: np.ndarray, hi: float, shape: ShapeParams) -> np.ndarray:
+    """Both methods' chain after hysteresis (``raw``): shape filter, joint rejection, shape filter again
+    (pieces left after cutting a joint out must still look like cracks), centre-line support of
+    ``evidence`` above ``hi``, then the output mask (:func:`finish_mask`); (H, W) bool."""
+    m = shape_filter(raw, shape)
+    m, _ = reject_joints(m, shape)
+    m = shape_filter(m, shape)
+    m = support_filter(m, evidence, hi, shape)
+    return finish_mask(m, shape)
+
+
 def finish_mask(m: np.ndarray, shape: ShapeParams) -> np.ndarray:
     """Optional centre-line output and dilation of a filtered crack mask, (H, W) bool."""
     from tunnelreport.defects.kernels import thin
@@ -428,7 +489,7 @@ def tuned_learned_params(model_path: Path = MODEL_PATH) -> tuple[LearnedParams, 
     meta = _model_meta(str(Path(model_path).with_suffix(".json")))
     t = meta.get("thresholds", {})
     lp = LearnedParams(**{k: float(t[k]) for k in ("hi_prob", "lo_prob", "classical_weight") if k in t})
-    keys = ("min_length_px", "max_fill", "grow_px", "centreline_px")
+    keys = ("min_length_px", "max_fill", "grow_px", "centreline_px", "centre_support")
     sp = dataclasses.replace(ShapeParams(), **{k: type(getattr(ShapeParams(), k))(t[k]) for k in keys if k in t})
     return lp, sp
 
@@ -500,13 +561,17 @@ def _trace_skeleton(skel: np.ndarray) -> list[list[tuple[int, int]]]:
     return paths
 
 
-def trace_polylines(mask: np.ndarray, min_branch_px: float = 3.0) -> list[np.ndarray]:
+def trace_polylines(mask: np.ndarray, min_branch_px: float = 3.0, spur_px: float = 15.0) -> list[np.ndarray]:
     """Centre-line polylines of a crack mask.
 
     Parameters
     ----------
     mask : (H, W), non-zero = crack.
-    min_branch_px : spurs shorter than this (skeleton noise) are dropped unless they are all there is.
+    min_branch_px : branches shorter than this (skeleton noise) are dropped unless they are all there is.
+    spur_px : terminal branches (from a free end to a junction) shorter than this are dropped: the
+        skeleton's spurs at the frayed edges of a thresholded crack (pits and aggregate beside it).
+        On a simulated 1.07 m crack at 1.7 mm GSD, thirty such spurs of 2-34 px added 20 % to its
+        length. A crack's own ends lose at most this much; 0 keeps every spur.
 
     Returns
     -------
@@ -516,13 +581,24 @@ def trace_polylines(mask: np.ndarray, min_branch_px: float = 3.0) -> list[np.nda
     from tunnelreport.defects.kernels import thin
 
     skel = thin(mask)
+    paths = [p for p in _trace_skeleton(skel) if not (1 < len(p) < min_branch_px)]
+    if spur_px > 0 and len(paths) > 1:
+        ends: dict[tuple[int, int], int] = {}
+        for path in paths:
+            for q in (path[0], path[-1]):
+                ends[q] = ends.get(q, 0) + 1
+
+        def spur(path: list[tuple[int, int]]) -> bool:
+            a, b = ends[path[0]], ends[path[-1]]
+            return len(path) < spur_px and min(a, b) == 1 and max(a, b) >= 3 and path[0] != path[-1]
+
+        kept = [p for p in paths if not spur(p)]
+        paths = kept or paths
     out = []
-    for path in _trace_skeleton(skel):
+    for path in paths:
         a = np.array([[x, y] for y, x in path], np.float32)
         if len(a) >= 2:
             a = cv2.approxPolyDP(a[:, None, :], 0.75, False)[:, 0, :]
-        if len(path) < min_branch_px and len(path) > 1:
-            continue
         out.append(a.astype(float))
     return out
 
