@@ -2,9 +2,12 @@
 
 Simulates a short flight (seeded; images at ``--scale`` of the sensors' resolution), runs
 ``defects.pipeline.detect_flight`` and scores the merged defects against the log's
-``ground_truth_defects.json`` (``pipeline.evaluate``: a crack matches when its centre is within
-0.15 m of the true polyline, an inlet when within the patch radii + 0.3 m; recall over the true
-defects whose centre lies on lining the images saw). Prints figures; the last line is JSON.
+``ground_truth_defects.json`` (``pipeline.evaluate``: each defect is placed where its pixels land with
+the true poses; a crack matches when that centre is within 0.15 m of the true polyline, an inlet when
+within the patch radii + 0.3 m; recall over the true defects whose centre lies on lining the images
+saw, and ``recall_resolvable`` over those of them a camera saw at least 1/3 px wide and 45 px long;
+``localisation_error_m``: how far the logged, drifting poses put the defects). Prints figures; the last
+line is JSON.
 
     .venv/bin/python benchmarks/defects_sim.py [--duration 15] [--scale 0.25] [--rate 2]
 """
@@ -47,9 +50,13 @@ def main() -> None:
           f"simulate {t1 - t0:.1f} s, detect {t2 - t1:.1f} s")
     print(f"detections {s['counts']}; ground truth observed: {ev.get('gt_cracks_observed')} cracks, "
           f"{ev.get('gt_inlets_observed')} inlets")
-    print(f"precision {ev.get('precision')}, recall {ev.get('recall')}, F1 {ev.get('f1')}")
+    print(f"precision {ev.get('precision')}, recall {ev.get('recall')}, F1 {ev.get('f1')}; "
+          f"recall over resolvable defects {ev.get('recall_resolvable')} "
+          f"({ev.get('gt_cracks_resolvable')} resolvable cracks); localisation error {ev.get('localisation_error_m')}")
     print(f"crack length error {ev.get('crack_length_error_mm')}, width error {ev.get('crack_width_error_mm')}")
     out = {"precision": ev.get("precision"), "recall": ev.get("recall"), "f1": ev.get("f1"),
+           "recall_resolvable": ev.get("recall_resolvable"), "gt_cracks_resolvable": ev.get("gt_cracks_resolvable"),
+           "localisation_error_m": ev.get("localisation_error_m"),
            "crack_length_error_mm": ev.get("crack_length_error_mm"),
            "crack_width_error_mm": ev.get("crack_width_error_mm"),
            "counts": s["counts"], "gt_observed": ev.get("gt_observed"), "images": s["images"],

@@ -69,3 +69,33 @@ def test_flight_evaluation_ratios_are_none_when_there_is_nothing_to_count():
     assert (ev["precision"], ev["recall"], ev["f1"], ev["gt_observed"]) == (None, None, None, 0)
     ev = evaluate([], gt, lambda s, u: True)  # seen but missed
     assert (ev["precision"], ev["recall"], ev["f1"], ev["gt_observed"]) == (None, 0.0, None, 1)
+
+
+def test_flight_evaluation_with_true_locations_and_resolvable_cracks():
+    """Drift moves a detection 0.5 m along from its crack: matched at its true-pose location, with the
+    0.5 m reported as localisation error; a crack too thin for the GSD that saw it is observed but not resolvable."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from tunnelreport.defects.pipeline import evaluate
+
+    wide = SimpleNamespace(id=1, polyline_su=np.array([[1.0, 1.0], [1.2, 1.0], [1.4, 1.0]]), length_m=0.4,
+                           width_mm=np.array([0.6, 0.9, 0.6]))
+    thin = SimpleNamespace(id=2, polyline_su=np.array([[5.0, 1.0], [5.2, 1.0], [5.4, 1.0]]), length_m=0.4,
+                           width_mm=np.array([0.2, 0.3, 0.2]))
+    gt = SimpleNamespace(cracks=[wide, thin], inlets=[])
+    det = SimpleNamespace(kind="crack", chainage_m=1.7, ring_m=1.0, length_mm=380.0, max_width_mm=0.8)
+    seen = lambda s, u: 1.5  # noqa: E731 - every cell seen at 1.5 mm/px
+    ev = evaluate([det], gt, lambda s, u: True, seen_gsd=seen)  # logged pose: 0.3 m off, no match
+    assert (ev["true_positives"], ev["recall"], ev["located_with"]) == (0, 0.0, "logged poses")
+    ev = evaluate([det], gt, lambda s, u: True, true_location=lambda d: (1.2, 1.02), seen_gsd=seen)
+    assert (ev["true_positives"], ev["precision"], ev["recall"]) == (1, 1.0, 0.5)
+    assert ev["localisation_error_m"] == {"n": 1, "median": pytest.approx(0.5004, abs=1e-3),
+                                          "max": pytest.approx(0.5004, abs=1e-3)}
+    # 0.3 mm at 1.5 mm/px is a fifth of a pixel: not resolvable; 0.9 mm is 0.6 px, 400 mm is 267 px
+    assert (ev["gt_cracks_resolvable"], ev["recall_resolvable"]) == (1, 1.0)
+    assert ev["crack_length_error_mm"]["median"] == pytest.approx(-20.0)
+    # off the lining with the true pose: the detection matches nothing but still counts as one
+    ev = evaluate([det], gt, lambda s, u: True, true_location=lambda d: None)
+    assert (ev["true_positives"], ev["precision"], ev["localisation_error_m"]["n"]) == (0, 0.0, 0)

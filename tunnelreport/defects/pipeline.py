@@ -68,6 +68,10 @@ class DetectOptions:
         parse_method(self.method)  # an unknown method fails here, before any image is read
 
 
+SEEN_STEP_PX = 16  # pixel grid of the evaluation's observed-lining cells
+RESOLVABLE_CRACK = (1.0 / 3.0, 45.0)  # (min width px, min length px) in the sharpest view, for recall_resolvable
+
+
 def crack_class(width_mm: float | None, table: tuple[tuple[str, float], ...] = CRACK_WIDTH_CLASSES) -> str:
     if width_mm is None or not math.isfinite(width_mm):
         return "unknown"
@@ -118,6 +122,12 @@ def _su_extent(geom: Any, xs: np.ndarray, ys: np.ndarray) -> tuple[tuple[float, 
             float(np.median(u)), tuple(float(v) for v in P[k]), float(np.median(g)))
 
 
+def _some(uv: np.ndarray, n: int = 64) -> np.ndarray:
+    """At most ``n`` of the (N, 2) pixels, evenly spread: a detection's pixels, kept to re-locate it with
+    other poses (the evaluation's true poses)."""
+    return uv[np.linspace(0, len(uv) - 1, min(n, len(uv))).astype(int)] if len(uv) else uv
+
+
 def _cracks_in(img: np.ndarray, cam: str, stamp: int, geom: Any, opt: DetectOptions) -> list[Detection]:
     from tunnelreport.defects.cracks import detect_cracks, measure_cracks
 
@@ -141,6 +151,7 @@ def _cracks_in(img: np.ndarray, cam: str, stamp: int, geom: Any, opt: DetectOpti
         d = Detection(kind="crack", camera=cam, stamp_ns=stamp, bbox_px=c.bbox, chainage_m=s, ring_m=u,
                       point_map=P, extent_m=ext, gsd_mm=gm, length_mm=c.length_mm, max_width_mm=c.max_width_mm,
                       mean_width_mm=c.mean_width_mm)
+        d.extra["uv_px"] = _some(pts)
         d.extra["crop_png"] = _png(_crop(img, c.bbox))
         out.append(d)
     return out
@@ -171,6 +182,7 @@ def _inlets_in(img: np.ndarray, cam_name: str, stamp: int, geom: Any, thermal: t
         d = Detection(kind="water_inlet", camera=cam_name, stamp_ns=stamp, bbox_px=inl.bbox_px, chainage_m=s,
                       ring_m=u, point_map=P, extent_m=ext, gsd_mm=gm, area_m2=inl.area_m2,
                       delta_t_k=inl.delta_t_k, extra={"thermal_confirmed": inl.thermal_confirmed})
+        d.extra["uv_px"] = _some(np.column_stack([xs, ys]).astype(float))
         d.extra["crop_png"] = _png(_crop(img, inl.bbox_px))
         if delta_v is not None:
             d.extra["thermal_png"] = _png(_crop(_thermal_colour(delta_v), inl.bbox_px))
@@ -207,7 +219,8 @@ def defect_rows(defects: list[Defect], opt: DetectOptions) -> list[dict[str, Any
 
 
 def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float = 0.15,
-             inlet_tol_m: float = 0.3) -> dict[str, Any]:
+             inlet_tol_m: float = 0.3, true_location: Any = None, seen_gsd: Any = None,
+             resolvable: tuple[float, float] = RESOLVABLE_CRACK) -> dict[str, Any]:
     """Object-level precision / recall against ground truth, plus size errors of the matched cracks.
 
     A detected crack matches a ground-truth crack when its centre lies within ``crack_tol_m`` of the
@@ -216,6 +229,13 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
     point of the patch edge) lies on lining the images saw (``observed(s, u)``): an unseen defect
     cannot be found. A ratio with nothing to count is None: precision without detections, recall without
     an observed ground-truth defect (and then F1).
+
+    ``true_location(defect)`` -> (s, u) or None: where the defect's own pixels land with the true poses.
+    When given, matching uses it, so the scores measure detection, and ``localisation_error_m`` reports
+    how far the logged (drifting) poses put each defect from there. ``seen_gsd(s, u)`` -> the smallest
+    GSD (mm/px) of the images that saw (s, u), inf if none. When given, ``recall_resolvable`` counts only
+    the cracks that were resolvable: in their sharpest view at least ``resolvable[0]`` px wide (widest
+    point) and ``resolvable[1]`` px long. A 0.3 mm crack seen at 15 mm GSD is observed, not findable.
     """
     def seg_dist(p: np.ndarray, pl: np.ndarray) -> float:
         a, b = pl[:-1], pl[1:]
@@ -226,8 +246,15 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
     tp = 0
     found_c: dict[int, Defect] = {}
     found_i: set[int] = set()
+    loc_err: list[float] = []
     for d in defects:
         p = np.array([d.chainage_m, d.ring_m])
+        if true_location is not None:
+            q = true_location(d)
+            if q is None:
+                continue  # off the lining with the true pose: matches nothing
+            loc_err.append(float(math.hypot(p[0] - q[0], p[1] - q[1])))
+            p = np.array(q, float)
         hit = False
         if d.kind == "crack":
             best = None
@@ -273,10 +300,29 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
     def r4(x: float | None) -> float | None:
         return None if x is None else round(x, 4)
 
-    return {"precision": r4(precision), "recall": r4(recall), "f1": r4(f1),
-            "detections": len(defects), "true_positives": tp, "gt_observed": n_gt,
-            "gt_cracks_observed": len(seen_c), "gt_inlets_observed": len(seen_i),
-            "crack_length_error_mm": stats(len_err), "crack_width_error_mm": stats(w_err)}
+    out: dict[str, Any] = {
+        "precision": r4(precision), "recall": r4(recall), "f1": r4(f1),
+        "detections": len(defects), "true_positives": tp, "gt_observed": n_gt,
+        "gt_cracks_observed": len(seen_c), "gt_inlets_observed": len(seen_i),
+        "crack_length_error_mm": stats(len_err), "crack_width_error_mm": stats(w_err),
+        "located_with": "true poses" if true_location is not None else "logged poses"}
+    if true_location is not None:
+        a = np.asarray(loc_err)
+        out["localisation_error_m"] = {"n": len(a), **({"median": round(float(np.median(a)), 3),
+                                                         "max": round(float(a.max()), 3)} if len(a) else
+                                                        {"median": None, "max": None})}
+    if seen_gsd is not None:
+        def resolvable_crack(c: Any) -> bool:
+            g = seen_gsd(*c.polyline_su[len(c.polyline_su) // 2])
+            return bool(math.isfinite(g) and float(np.max(c.width_mm)) >= resolvable[0] * g
+                        and c.length_m * 1000.0 >= resolvable[1] * g)
+
+        res_c = [c for c in seen_c if resolvable_crack(c)]
+        n_res = len(res_c) + len(seen_i)
+        hits = sum(c.id in found_c for c in res_c) + sum(w.id in found_i for w in seen_i)
+        out["gt_cracks_resolvable"] = len(res_c)
+        out["recall_resolvable"] = r4(hits / n_res) if n_res else None
+    return out
 
 
 def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
@@ -290,7 +336,7 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
     gives an empty defect list and ``images_present: false`` (a coverage-only report follows).
     Returned ``_defects`` (not written): the merged :class:`locate.Defect` objects, for the report.
     """
-    from tunnelreport.defects.locate import image_geometry, merge_detections
+    from tunnelreport.defects.locate import cast_pixels, image_geometry, merge_detections, pixel_grid
     from tunnelreport.errors import LogError
     from tunnelreport.gsd.flight import camera_pose, load_flight, load_tunnel
     from tunnelreport.replay.reader import decode_image, open_log
@@ -308,8 +354,9 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
     dets: list[Detection] = []
     n_img: dict[str, int] = {}
     skipped = 0
-    observed_cells: set[tuple[int, int]] = set()
+    seen_cells: dict[tuple[int, int], float] = {}  # (s, u) cell -> sharpest GSD seen (evaluation only)
     cell = 0.25
+    sim_eval = fc is not None and "ground_truth_defects.json" in fc.attachments
     tunnel = load_tunnel(fc, None) if fc is not None else None
     if fc is not None and tunnel is None:
         warnings.append("no tunnel model (tunnel_spec.json attachment): detections cannot be located; skipped")
@@ -335,12 +382,8 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
                 no_pose[cam] = no_pose.get(cam, 0) + 1
                 return
             geom = image_geometry(tunnel, fc.cameras[cam], T, opt.geometry_step_px)
-            fin = np.isfinite(geom.chainage_m)
-            if fin.any():
-                ss = geom.chainage_m[fin][::7]
-                uu = geom.ring_m[fin][::7]
-                observed_cells.update(zip(np.floor(ss / cell).astype(int).tolist(),
-                                          np.floor(uu / cell).astype(int).tolist(), strict=True))
+            if sim_eval:
+                seen_by(cam, stamp, geom)
             n_img[cam] = n_img.get(cam, 0) + 1
             if cam in crack_cams:
                 dets.extend(_cracks_in(img, cam, stamp, geom, opt))
@@ -354,6 +397,31 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
 
         th_stamp = [0]
         no_pose: dict[str, int] = {}
+
+        def true_pose(cam: str, stamp: int) -> np.ndarray | None:
+            if fc.gt is None:
+                return None
+            T, ok = camera_pose(fc, cam, np.array([stamp], np.int64), which="gt")
+            return T[0] if ok[0] else None
+
+        def seen_by(cam: str, stamp: int, geom: Any) -> None:
+            """Cells of the lining this image saw, with their sharpest GSD: cast from the true pose when
+            the log has one (what the image really saw), else read from the logged pose's geometry."""
+            T = true_pose(cam, stamp)
+            if T is not None:
+                xs, ys = pixel_grid(int(fc.cameras[cam].width_px), int(fc.cameras[cam].height_px), SEEN_STEP_PX)
+                X, Y = np.meshgrid(xs, ys)
+                h = cast_pixels(tunnel, fc.cameras[cam], T, np.column_stack([X.ravel(), Y.ravel()]))
+                ss, uu, gg = h.chainage_m, h.ring_m, h.gsd_mm
+            else:
+                ss, uu, gg = (a[::SEEN_STEP_PX, ::SEEN_STEP_PX].ravel() for a in (geom.chainage_m, geom.ring_m,
+                                                                                   geom.gsd_mm))
+            fin = np.isfinite(ss) & np.isfinite(uu) & np.isfinite(gg)
+            for key, g in zip(zip(np.floor(ss[fin] / cell).astype(int).tolist(),
+                                  np.floor(uu[fin] / cell).astype(int).tolist(), strict=True),
+                              gg[fin].tolist(), strict=True):
+                if g < seen_cells.get(key, math.inf):
+                    seen_cells[key] = g
 
         def flush(now: int) -> None:
             for st in sorted(pend_vis):
@@ -420,10 +488,22 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
 
         gt = DefectSet.from_json(fc.attachments["ground_truth_defects.json"])
 
-        def observed(s: float, u: float) -> bool:
-            return (math.floor(s / cell), math.floor(u / cell)) in observed_cells
+        def seen_gsd(s: float, u: float) -> float:
+            return seen_cells.get((math.floor(s / cell), math.floor(u / cell)), math.inf)
 
-        summary["evaluation"] = evaluate(defects, gt, observed)
+        def true_location(d: Defect) -> tuple[float, float] | None:
+            b = d.best
+            T = true_pose(b.camera, b.stamp_ns)
+            uv = b.extra.get("uv_px")
+            if T is None or uv is None or not len(uv):
+                return (d.chainage_m, d.ring_m)
+            h = cast_pixels(tunnel, fc.cameras[b.camera], T, uv)
+            ok = np.isfinite(h.chainage_m) & np.isfinite(h.ring_m)
+            return (float(np.median(h.chainage_m[ok])), float(np.median(h.ring_m[ok]))) if ok.any() else None
+
+        summary["evaluation"] = evaluate(defects, gt, lambda s, u: math.isfinite(seen_gsd(s, u)),
+                                         true_location=true_location if fc.gt is not None else None,
+                                         seen_gsd=seen_gsd)
     if out_dir is not None:
         from tunnelreport.atomic import atomic_path, write_json
 
