@@ -169,3 +169,37 @@ def test_support_filter_drops_components_with_sparse_strong_evidence():
     assert keep[10, 20:180].all() and not keep[40].any()
     assert (C.support_filter(mask, ev, 0.3, C.ShapeParams(centre_support=0.0)) == mask).all()
     assert (C.support_filter(mask, ev, 0.3, C.ShapeParams(centre_support=0.04)) == mask).all()
+
+
+def test_subpixel_crack_width_is_photometric():
+    """A 0.5 px wide crack shows the blur's width at half depth (~1.5 px); its width comes from the darkness
+    it adds instead, given the contrast it was drawn with, and is flagged unresolved. A 4 px crack is
+    measured at half depth, whatever the contrast parameter says."""
+    rng = np.random.default_rng(7)
+    pts, _ = _wavy()
+    base = _surface(rng)
+    img = cv2.GaussianBlur(_render(base.copy(), pts, 0.5, 0.8 * 128), (0, 0), 0.8).astype(np.uint8)
+    res = C.detect_cracks(img, method="classical")
+    cracks = C.measure_cracks(res, 0.2, crack_contrast=0.8)
+    assert cracks and not cracks[0].width_resolved
+    assert cracks[0].mean_width_px == pytest.approx(0.5, abs=0.2)
+    assert cracks[0].mean_width_mm == pytest.approx(0.2 * cracks[0].mean_width_px)
+    # the same image under a lighter-crack assumption gives a proportionally wider crack
+    wider = C.measure_cracks(res, 0.2, crack_contrast=0.4)[0]
+    assert wider.mean_width_px == pytest.approx(2 * cracks[0].mean_width_px, rel=0.05)
+    img = _render(base.copy(), pts, 4.0, 70.0).astype(np.uint8)
+    res = C.detect_cracks(img, method="classical")
+    wide = C.measure_cracks(res, 0.2, crack_contrast=0.3)[0]
+    assert wide.width_resolved and abs(wide.mean_width_px - 4.0) <= 1.0
+    with pytest.raises(ValueError):
+        C.measure_cracks(res, 0.2, crack_contrast=0.0)
+
+
+def test_detect_defaults_share_the_crack_contrast():
+    import inspect
+
+    from tunnelreport.commands.detect import detect
+    from tunnelreport.defects.pipeline import DetectOptions
+
+    assert DetectOptions().crack_contrast == C.CRACK_CONTRAST
+    assert inspect.signature(detect).parameters["crack_contrast"].default == C.CRACK_CONTRAST

@@ -31,6 +31,10 @@ def detect(
     ] = None,
     max_pixels: Annotated[int, typer.Option(help="Reject images that declare more pixels than this.")] = (
         DEFAULT_MAX_PIXELS),
+    crack_contrast: Annotated[float, typer.Option(
+        help="Share of the lining's brightness a crack's interior takes away, in (0, 1]: it sets the width of "
+             "cracks narrower than a pixel (from the darkness they add). 0.88 is the simulator's; calibrate it "
+             "for a real lining against a crack measured with a gauge.")] = 0.88,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Detect cracks and water inlets on a flight log (FLIGHT), or cracks on a folder of images.
@@ -43,6 +47,8 @@ def detect(
     from tunnelreport.errors import BadInput
 
     out_dir(out)
+    if not 0.0 < crack_contrast <= 1.0:
+        raise BadInput(f"--crack-contrast must be in (0, 1], got {crack_contrast:g}")
     if images is None:
         if flight is None:
             raise BadInput("give a flight log, or --images DIR (a folder of images)")
@@ -51,7 +57,7 @@ def detect(
 
         if not flight.exists():
             raise BadInput(f"flight log not found: {flight}")
-        opt = DetectOptions(method=method)
+        opt = DetectOptions(method=method, crack_contrast=crack_contrast)
         with progress() as bar:
             task = bar.add_task(f"detect {flight.name}", total=None)
             summary = detect_flight(flight, out, opt, lambda k, n: bar.update(task, completed=k, total=n))
@@ -67,7 +73,7 @@ def detect(
         raise BadInput(f"--images: not a folder: {images}")
     from tunnelreport.defects.cracks import parse_method
 
-    _detect_folder(images, out, parse_method(method), gsd_mm, max_pixels, json_out)
+    _detect_folder(images, out, parse_method(method), gsd_mm, max_pixels, json_out, crack_contrast)
 
 
 def _read_image(path: Path, max_pixels: int):
@@ -93,7 +99,8 @@ def _read_image(path: Path, max_pixels: int):
     return img
 
 
-def _detect_folder(images: Path, out: Path, method, gsd_mm: float | None, max_pixels: int, json_out: bool) -> None:
+def _detect_folder(images: Path, out: Path, method, gsd_mm: float | None, max_pixels: int, json_out: bool,
+                   crack_contrast: float) -> None:
     import cv2
 
     from tunnelreport.atomic import atomic_path, write_json
@@ -125,7 +132,7 @@ def _detect_folder(images: Path, out: Path, method, gsd_mm: float | None, max_pi
             ok, buf = cv2.imencode(".png", res.mask)
             with atomic_path(out / f"{path.stem}.png") as tmp:
                 tmp.write_bytes(buf.tobytes())
-            cracks = measure_cracks(res, gsd_mm if gsd_mm is not None else 1.0)
+            cracks = measure_cracks(res, gsd_mm if gsd_mm is not None else 1.0, crack_contrast)
             per_image.append({
                 "image": path.name, "mask": f"{path.stem}.png", "method": res.method.value,
                 "crack_pixels": int((res.mask > 0).sum()),
@@ -142,7 +149,7 @@ def _detect_folder(images: Path, out: Path, method, gsd_mm: float | None, max_pi
 
 def _crack_json(c, in_mm: bool) -> dict:
     d = {"length_px": round(c.length_px, 2), "max_width_px": round(c.max_width_px, 2),
-         "mean_width_px": round(c.mean_width_px, 2), "bbox_px": list(c.bbox),
+         "mean_width_px": round(c.mean_width_px, 2), "width_resolved": c.width_resolved, "bbox_px": list(c.bbox),
          "polyline_px": [[round(float(x), 1), round(float(y), 1)] for x, y in c.polyline_px]}
     if in_mm:
         d.update(length_mm=round(c.length_mm, 2), max_width_mm=round(c.max_width_mm, 3),

@@ -130,6 +130,8 @@ class CrackResult:
     method : the method that produced it.
     darkness : (H, W) float32, how much darker than its closed (crack-free) surroundings each pixel
         is, grey levels; used to measure width at half depth (None: width from the mask alone).
+    background : (H, W) float32, that crack-free surroundings' grey level (the closing); with
+        ``darkness`` it gives the photometric width of cracks narrower than the blur.
     """
 
     mask: np.ndarray
@@ -137,6 +139,7 @@ class CrackResult:
     probability: np.ndarray
     method: Method = Method.CLASSICAL
     darkness: np.ndarray | None = field(default=None, repr=False)
+    background: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -148,6 +151,8 @@ class Crack:
     polyline_px : (K, 2) (x_px, y_px) of its longest branch.
     branches_px : every branch of its centre-line.
     bbox : (x0, y0, x1, y1) px, inclusive-exclusive.
+    width_resolved : False when the crack is narrower than the image resolves (its half-depth width
+        is at the blur's floor): its widths are then photometric (see :func:`measure_cracks`).
     """
 
     length_mm: float
@@ -159,6 +164,7 @@ class Crack:
     length_px: float = 0.0
     max_width_px: float = 0.0
     mean_width_px: float = 0.0
+    width_resolved: bool = True
 
 
 # ---------------------------------------------------------------------------------------------- stages
@@ -425,17 +431,23 @@ def detect_cracks(
         evidence, hi = prob, learned.hi_prob
         raw = hysteresis(prob, learned.lo_prob, learned.hi_prob)
     mask = post_process(raw, evidence, hi, shape).astype(np.uint8) * 255
+    bg = background(gray)
     return CrackResult(mask=mask, polylines=trace_polylines(mask), probability=prob.astype(np.float32),
-                       method=method, darkness=darkness(gray))
+                       method=method, darkness=bg - np.asarray(gray, np.float32), background=bg)
 
 
 WIDTH_CLOSING_PX = 21  # closing wider than the widest crack we measure (~19 px), so it fills cracks
 
 
-def darkness(gray: np.ndarray) -> np.ndarray:
-    """Grey-level depth below the morphological closing (a crack-free surface estimate), (H, W)."""
+def background(gray: np.ndarray) -> np.ndarray:
+    """The morphological closing: a crack-free estimate of the surface's grey level, (H, W) float32."""
     k = cv2.getStructuringElement(cv2.MORPH_RECT, (WIDTH_CLOSING_PX, WIDTH_CLOSING_PX))
-    return cv2.morphologyEx(np.asarray(gray, np.float32), cv2.MORPH_BLACKHAT, k)
+    return cv2.morphologyEx(np.asarray(gray, np.float32), cv2.MORPH_CLOSE, k)
+
+
+def darkness(gray: np.ndarray) -> np.ndarray:
+    """Grey-level depth below the morphological closing (:func:`background`), (H, W) float32."""
+    return background(gray) - np.asarray(gray, np.float32)
 
 
 def half_depth_mask(mask: np.ndarray, dark: np.ndarray, skel: np.ndarray, reach_px: int = 10) -> np.ndarray:
@@ -614,7 +626,37 @@ def _gsd_at(gsd: float | np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarr
     return g[np.clip(ys, 0, g.shape[0] - 1), np.clip(xs, 0, g.shape[1] - 1)]
 
 
-def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray) -> list[Crack]:
+UNRESOLVED_PX = 2.5  # mean half-depth width under this: at or near the blur's floor (1.3-1.9 px, 0.35-1.2 px lines)
+CRACK_CONTRAST = 0.88  # default share of the lining's brightness a crack's interior takes away
+PHOTOMETRIC_REACH_PX = 6  # band around the centre-line whose darkness a photometric width integrates
+WIDEST_QUANTILE = 90  # "max" width: this percentile of the widths along the centre-line
+
+
+def _photometric_width_px(comp_skel: np.ndarray, dark: np.ndarray, bg: np.ndarray, length_px: float,
+                          box: tuple[int, int, int, int], contrast: float) -> float | None:
+    """Mean width (px) of a crack from the darkness it adds: the integrated deficit of a band around its
+    centre-line (less the surface's own darkness, the median of a ring outside the band) divided by
+    length x contrast x the surface's grey level. None when the band has no surroundings to compare."""
+    R = PHOTOMETRIC_REACH_PX
+    h, w = dark.shape
+    x0, y0, x1, y1 = box
+    x0, y0, x1, y1 = max(0, x0 - 3 * R), max(0, y0 - 3 * R), min(w, x1 + 3 * R), min(h, y1 + 3 * R)
+    sk = comp_skel[y0:y1, x0:x1].astype(np.uint8)
+    band = cv2.dilate(sk, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * R + 1,) * 2)) > 0
+    ring = cv2.dilate(sk, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (6 * R + 1,) * 2)) > 0
+    ring &= ~(cv2.dilate(band.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))) > 0)
+    d, b = dark[y0:y1, x0:x1], bg[y0:y1, x0:x1]
+    if ring.sum() < 20 or length_px <= 0:
+        return None
+    level = float(np.median(b[band]))
+    if not level > 0:
+        return None
+    deficit = float((d[band] - np.median(d[ring])).sum())
+    return max(deficit, 0.0) / (length_px * contrast * level)
+
+
+def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray,
+                   crack_contrast: float = CRACK_CONTRAST) -> list[Crack]:
     """Length and width of each connected crack in mm.
 
     Length: the centre-line (skeleton) polylines, each segment scaled by the GSD at its midpoint.
@@ -623,11 +665,22 @@ def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray) -> li
     that pixel. The distance transform is taken of the half-depth mask (:func:`half_depth_mask`)
     when the result carries a darkness image, else of the mask itself; its maximum over a 5 x 5
     neighbourhood is used, so a skeleton pixel one off the true centre still sees the full width.
+    The maximum width is the 90th percentile along the centre-line (a pit or a junction next to it
+    sets the widest single pixel, not the crack).
+
+    A crack narrower than the image resolves shows the blur's width at half depth, not its own
+    (about 1.3-1.8 px here whether it is 0.35 or 1.2 px wide). When the mean half-depth width is under
+    ``UNRESOLVED_PX`` and the result carries its background, the widths are photometric instead: the
+    darkness the crack adds per unit length, divided by ``crack_contrast`` (the share of the lining's
+    brightness its interior takes away: 0.88 in the simulator; calibrate it for a real lining against
+    a crack measured with a gauge) and the lining's grey level; ``width_resolved`` is then False.
+    Both widths keep their ratio of maximum to mean.
 
     Parameters
     ----------
     result : from :func:`detect_cracks` (or any CrackResult with a mask).
     gsd_mm_per_px : scalar or (H, W) ground sampling distance in mm per pixel.
+    crack_contrast : in (0, 1].
 
     Returns
     -------
@@ -635,6 +688,8 @@ def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray) -> li
     """
     from tunnelreport.defects.kernels import thin
 
+    if not 0.0 < crack_contrast <= 1.0:
+        raise ValueError(f"crack_contrast must be in (0, 1], got {crack_contrast!r}")
     mask = (np.asarray(result.mask) != 0).astype(np.uint8)
     if np.ndim(gsd_mm_per_px) != 0 and np.shape(gsd_mm_per_px) != mask.shape:
         raise ValueError(f"GSD map {np.shape(gsd_mm_per_px)} does not match mask {mask.shape}")
@@ -656,7 +711,8 @@ def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray) -> li
     cracks = []
     for i in range(1, n):
         x, y, w, h = (int(v) for v in stats[i, :4])
-        sy, sx = np.nonzero((skel[y:y + h, x:x + w] > 0) & (lab[y:y + h, x:x + w] == i))
+        on_skel = (skel[y:y + h, x:x + w] > 0) & (lab[y:y + h, x:x + w] == i)
+        sy, sx = np.nonzero(on_skel)
         if len(sx) == 0:
             sy, sx = np.nonzero(lab[y:y + h, x:x + w] == i)
         sx, sy = sx + x, sy + y
@@ -674,9 +730,20 @@ def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray) -> li
                                                np.round(mid[:, 1]).astype(int))).sum())
             length_px += float(seg.sum())
         longest = max(branches, key=_polyline_length) if branches else np.stack([sx, sy], 1).astype(float)[:1]
-        cracks.append(Crack(length_mm=length_mm, max_width_mm=float((wpx * g).max()),
-                            mean_width_mm=float((wpx * g).mean()), polyline_px=longest,
+        resolved = True
+        if float(wpx.mean()) < UNRESOLVED_PX and result.darkness is not None and result.background is not None:
+            comp = np.zeros(mask.shape, bool)
+            comp[sy, sx] = True
+            wp = _photometric_width_px(comp, result.darkness, result.background, max(length_px, float(len(sx))),
+                                       (x, y, x + w, y + h), crack_contrast)
+            if wp is not None and wp < float(wpx.mean()):
+                wpx = wpx * (wp / float(wpx.mean()))
+                resolved = False
+        wmm = wpx * g
+        cracks.append(Crack(length_mm=length_mm, max_width_mm=float(np.percentile(wmm, WIDEST_QUANTILE)),
+                            mean_width_mm=float(wmm.mean()), polyline_px=longest,
                             bbox=(x, y, x + w, y + h), branches_px=tuple(branches), length_px=length_px,
-                            max_width_px=float(wpx.max()), mean_width_px=float(wpx.mean())))
+                            max_width_px=float(np.percentile(wpx, WIDEST_QUANTILE)), mean_width_px=float(wpx.mean()),
+                            width_resolved=resolved))
     cracks.sort(key=lambda c: -c.length_mm)
     return cracks

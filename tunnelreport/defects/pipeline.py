@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from tunnelreport.defects.cracks import CRACK_CONTRAST
 from tunnelreport.defects.inlets import InletParams
 from tunnelreport.defects.locate import Defect, Detection
 
@@ -43,6 +44,8 @@ class DetectOptions:
     crack_classes : (name, max width mm) ascending. min_crack_length_mm : shorter cracks are dropped.
     max_crack_width_mm : wider "cracks" are dropped: lining cracks wider than ~10 mm are open joints,
         edges or spalls (the widest class of the standards is > 2 mm; simulated cracks are 0.1-5 mm).
+    crack_contrast : share of the lining's brightness a crack's interior takes away; sets the width of
+        cracks narrower than the image resolves (``cracks.measure_cracks``).
     max_images : stop after this many visual images (None: all). thumbnails : write crops.
     pair_tolerance_s : thermal and visual images closer than this are one trigger.
     """
@@ -57,6 +60,7 @@ class DetectOptions:
     crack_classes: tuple[tuple[str, float], ...] = CRACK_WIDTH_CLASSES
     min_crack_length_mm: float = 30.0
     max_crack_width_mm: float = 10.0
+    crack_contrast: float = CRACK_CONTRAST
     max_images: int | None = None
     thumbnails: bool = True
     pair_tolerance_s: float = 0.02
@@ -66,6 +70,10 @@ class DetectOptions:
         from tunnelreport.defects.cracks import parse_method
 
         parse_method(self.method)  # an unknown method fails here, before any image is read
+        if not 0.0 < self.crack_contrast <= 1.0:
+            from tunnelreport.errors import BadInput
+
+            raise BadInput(f"crack_contrast must be in (0, 1], got {self.crack_contrast!r}")
 
 
 SEEN_STEP_PX = 16  # pixel grid of the evaluation's observed-lining cells
@@ -140,7 +148,7 @@ def _cracks_in(img: np.ndarray, cam: str, stamp: int, geom: Any, opt: DetectOpti
         return []
     g = np.where(fin, g, float(np.median(g[fin])))
     out = []
-    for c in measure_cracks(res, g):
+    for c in measure_cracks(res, g, opt.crack_contrast):
         if c.length_mm < opt.min_crack_length_mm or c.max_width_mm > opt.max_crack_width_mm:
             continue
         pts = np.concatenate(list(c.branches_px) or [c.polyline_px])
@@ -152,6 +160,7 @@ def _cracks_in(img: np.ndarray, cam: str, stamp: int, geom: Any, opt: DetectOpti
                       point_map=P, extent_m=ext, gsd_mm=gm, length_mm=c.length_mm, max_width_mm=c.max_width_mm,
                       mean_width_mm=c.mean_width_mm)
         d.extra["uv_px"] = _some(pts)
+        d.extra["width_resolved"] = c.width_resolved
         d.extra["crop_png"] = _png(_crop(img, c.bbox))
         out.append(d)
     return out
@@ -214,6 +223,7 @@ def defect_rows(defects: list[Defect], opt: DetectOptions) -> list[dict[str, Any
             "area_m2": _r(d.area_m2, 4), "delta_t_k": _r(d.delta_t_k, 2), "severity": _severity(d, opt),
             "source_image": f"{b.camera}@{b.stamp_ns}", "views": len(d.views), "gsd_mm": _r(b.gsd_mm, 3),
             "thermal_confirmed": b.extra.get("thermal_confirmed") if d.kind == "water_inlet" else None,
+            "width_resolved": b.extra.get("width_resolved") if d.kind == "crack" else None,
         })
     return rows
 
