@@ -73,6 +73,9 @@ def test_bad_values_are_one_line_and_exit_2(tmp_path, noimg_log):
     for c in ("0", "1.5", "nan"):
         assert "--crack-contrast" in _err(cli.invoke(app, ["detect", str(noimg_log), "--crack-contrast", c,
                                                            "-o", str(tmp_path / "d")]))
+    for g in ("0", "inf", "nan"):
+        assert "--max-crack-gsd" in _err(cli.invoke(app, ["detect", str(noimg_log), "--max-crack-gsd", g,
+                                                          "-o", str(tmp_path / "d")]))
     assert not (tmp_path / "rep").exists()  # checked before the replay
     assert "--max-height" in _err(cli.invoke(app, ["simulate", "--no-images", "--max-height", "-1",
                                                    "-o", str(tmp_path / "s.mcap")]))

@@ -95,6 +95,8 @@ def test_flight_evaluation_with_true_locations_and_resolvable_cracks():
                                           "max": pytest.approx(0.5004, abs=1e-3)}
     # 0.3 mm at 1.5 mm/px is a fifth of a pixel: not resolvable; 0.9 mm is 0.6 px, 400 mm is 267 px
     assert (ev["gt_cracks_resolvable"], ev["recall_resolvable"]) == (1, 1.0)
+    ev2 = evaluate([det], gt, lambda s, u: True, true_location=lambda d: (1.2, 1.02), seen_gsd=seen, max_gsd_mm=1.0)
+    assert (ev2["gt_cracks_resolvable"], ev2["recall_resolvable"]) == (0, None)  # not sought at 1.5 mm/px
     assert ev["crack_length_error_mm"]["median"] == pytest.approx(-20.0)
     # off the lining with the true pose: the detection matches nothing but still counts as one
     ev = evaluate([det], gt, lambda s, u: True, true_location=lambda d: None)

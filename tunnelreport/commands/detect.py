@@ -35,6 +35,10 @@ def detect(
         help="Share of the lining's brightness a crack's interior takes away, in (0, 1]: it sets the width of "
              "cracks narrower than a pixel (from the darkness they add). 0.88 is the simulator's; calibrate it "
              "for a real lining against a crack measured with a gauge.")] = 0.88,
+    max_crack_gsd: Annotated[float, typer.Option(
+        "--max-crack-gsd", help="With FLIGHT: seek cracks only where an image resolves at least this finely "
+                                "(mm/px); coarser images are not searched (joints and aggregate look like cracks "
+                                "there).")] = 5.0,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Detect cracks and water inlets on a flight log (FLIGHT), or cracks on a folder of images.
@@ -57,7 +61,9 @@ def detect(
 
         if not flight.exists():
             raise BadInput(f"flight log not found: {flight}")
-        opt = DetectOptions(method=method, crack_contrast=crack_contrast)
+        if not 0.0 < max_crack_gsd < float("inf"):
+            raise BadInput(f"--max-crack-gsd must be a finite number > 0, got {max_crack_gsd:g}")
+        opt = DetectOptions(method=method, crack_contrast=crack_contrast, max_crack_gsd_mm=max_crack_gsd)
         with progress() as bar:
             task = bar.add_task(f"detect {flight.name}", total=None)
             summary = detect_flight(flight, out, opt, lambda k, n: bar.update(task, completed=k, total=n))

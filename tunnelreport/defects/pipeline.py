@@ -46,6 +46,10 @@ class DetectOptions:
         edges or spalls (the widest class of the standards is > 2 mm; simulated cracks are 0.1-5 mm).
     crack_contrast : share of the lining's brightness a crack's interior takes away; sets the width of
         cracks narrower than the image resolves (``cracks.measure_cracks``).
+    max_crack_gsd_mm : cracks are sought only where an image resolves at least this finely (its median GSD
+        over the detection, mm/px); images coarser everywhere are not searched. At 5 mm/px a 2 mm crack
+        (the widest class) is under half a pixel, and at 15-30 mm/px formwork joints, aggregate and
+        cracks are the same faint one-pixel lines: in simulation every crack found there was a joint.
     max_images : stop after this many visual images (None: all). thumbnails : write crops.
     pair_tolerance_s : thermal and visual images closer than this are one trigger.
     """
@@ -61,6 +65,7 @@ class DetectOptions:
     min_crack_length_mm: float = 30.0
     max_crack_width_mm: float = 10.0
     crack_contrast: float = CRACK_CONTRAST
+    max_crack_gsd_mm: float = 5.0
     max_images: int | None = None
     thumbnails: bool = True
     pair_tolerance_s: float = 0.02
@@ -70,10 +75,12 @@ class DetectOptions:
         from tunnelreport.defects.cracks import parse_method
 
         parse_method(self.method)  # an unknown method fails here, before any image is read
-        if not 0.0 < self.crack_contrast <= 1.0:
-            from tunnelreport.errors import BadInput
+        from tunnelreport.errors import BadInput
 
+        if not 0.0 < self.crack_contrast <= 1.0:
             raise BadInput(f"crack_contrast must be in (0, 1], got {self.crack_contrast!r}")
+        if not 0.0 < self.max_crack_gsd_mm < math.inf:
+            raise BadInput(f"max_crack_gsd_mm must be a finite number > 0, got {self.max_crack_gsd_mm!r}")
 
 
 SEEN_STEP_PX = 16  # pixel grid of the evaluation's observed-lining cells
@@ -139,12 +146,12 @@ def _some(uv: np.ndarray, n: int = 64) -> np.ndarray:
 def _cracks_in(img: np.ndarray, cam: str, stamp: int, geom: Any, opt: DetectOptions) -> list[Detection]:
     from tunnelreport.defects.cracks import detect_cracks, measure_cracks
 
-    res = detect_cracks(img, method=opt.method)
-    if not res.mask.any():
-        return []
     g = geom.gsd_mm
     fin = np.isfinite(g)
-    if not fin.any():
+    if not fin.any() or not np.nanmin(g) <= opt.max_crack_gsd_mm:
+        return []  # off the lining, or nowhere fine enough to resolve a crack
+    res = detect_cracks(img, method=opt.method)
+    if not res.mask.any():
         return []
     g = np.where(fin, g, float(np.median(g[fin])))
     out = []
@@ -155,6 +162,8 @@ def _cracks_in(img: np.ndarray, cam: str, stamp: int, geom: Any, opt: DetectOpti
         try:
             ext, s, u, P, gm = _su_extent(geom, pts[:, 0], pts[:, 1])
         except ValueError:
+            continue
+        if not gm <= opt.max_crack_gsd_mm:
             continue
         d = Detection(kind="crack", camera=cam, stamp_ns=stamp, bbox_px=c.bbox, chainage_m=s, ring_m=u,
                       point_map=P, extent_m=ext, gsd_mm=gm, length_mm=c.length_mm, max_width_mm=c.max_width_mm,
@@ -230,7 +239,7 @@ def defect_rows(defects: list[Defect], opt: DetectOptions) -> list[dict[str, Any
 
 def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float = 0.15,
              inlet_tol_m: float = 0.3, true_location: Any = None, seen_gsd: Any = None,
-             resolvable: tuple[float, float] = RESOLVABLE_CRACK) -> dict[str, Any]:
+             resolvable: tuple[float, float] = RESOLVABLE_CRACK, max_gsd_mm: float = math.inf) -> dict[str, Any]:
     """Object-level precision / recall against ground truth, plus size errors of the matched cracks.
 
     A detected crack matches a ground-truth crack when its centre lies within ``crack_tol_m`` of the
@@ -244,8 +253,9 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
     When given, matching uses it, so the scores measure detection, and ``localisation_error_m`` reports
     how far the logged (drifting) poses put each defect from there. ``seen_gsd(s, u)`` -> the smallest
     GSD (mm/px) of the images that saw (s, u), inf if none. When given, ``recall_resolvable`` counts only
-    the cracks that were resolvable: in their sharpest view at least ``resolvable[0]`` px wide (widest
-    point) and ``resolvable[1]`` px long. A 0.3 mm crack seen at 15 mm GSD is observed, not findable.
+    the cracks that were resolvable: in their sharpest view, at most ``max_gsd_mm`` (the finest GSD cracks
+    are sought at), at least ``resolvable[0]`` px wide (widest point) and ``resolvable[1]`` px long. A
+    0.3 mm crack seen at 15 mm GSD is observed, not findable.
     """
     def seg_dist(p: np.ndarray, pl: np.ndarray) -> float:
         a, b = pl[:-1], pl[1:]
@@ -324,7 +334,7 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
     if seen_gsd is not None:
         def resolvable_crack(c: Any) -> bool:
             g = seen_gsd(*c.polyline_su[len(c.polyline_su) // 2])
-            return bool(math.isfinite(g) and float(np.max(c.width_mm)) >= resolvable[0] * g
+            return bool(g <= max_gsd_mm and math.isfinite(g) and float(np.max(c.width_mm)) >= resolvable[0] * g
                         and c.length_m * 1000.0 >= resolvable[1] * g)
 
         res_c = [c for c in seen_c if resolvable_crack(c)]
@@ -513,7 +523,7 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
 
         summary["evaluation"] = evaluate(defects, gt, lambda s, u: math.isfinite(seen_gsd(s, u)),
                                          true_location=true_location if fc.gt is not None else None,
-                                         seen_gsd=seen_gsd)
+                                         seen_gsd=seen_gsd, max_gsd_mm=opt.max_crack_gsd_mm)
     if out_dir is not None:
         from tunnelreport.atomic import atomic_path, write_json
 
