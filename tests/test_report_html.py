@@ -114,3 +114,16 @@ def test_report_renders_in_headless_chromium_without_errors(tiny_report, tmp_pat
     console = [ln for ln in p.stderr.splitlines() if "CONSOLE" in ln or "Refused to" in ln
                or "Failed to load" in ln or "net::ERR" in ln]
     assert not console, "\n".join(console)
+
+
+def test_subpixel_crack_width_is_shown_as_approximate():
+    row = {"id": 1, "type": "crack", "chainage_m": 1.0, "ring_m": 2.0, "length_mm": 300.0, "area_m2": None,
+           "delta_t_k": None, "severity": "fine", "source_image": "right@1", "views": 1}
+    det = {"images_present": True, "images": {"right": 1}, "counts": {"crack": 1}, "warnings": [],
+           "crack_classes": [["fine", 1.0]]}
+    html = render_report(tunnel="t", flight="f", detect={**det, "defects": [{**row, "width_mm": 0.62,
+                                                                            "width_resolved": False}]})
+    assert "width ≈ 0.62 mm (narrower than a pixel" in html
+    html = render_report(tunnel="t", flight="f", detect={**det, "defects": [{**row, "width_mm": 2.4,
+                                                                            "width_resolved": True}]})
+    assert "width 2.4 mm" in html and "≈" not in html
