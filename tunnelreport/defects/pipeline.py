@@ -253,7 +253,7 @@ def evaluate(defects: list[Defect], gt: Any, observed: Any, crack_tol_m: float =
     When given, matching uses it, so the scores measure detection, and ``localisation_error_m`` reports
     how far the logged (drifting) poses put each defect from there. ``seen_gsd(s, u)`` -> the smallest
     GSD (mm/px) of the images that saw (s, u), inf if none. When given, ``recall_resolvable`` counts only
-    the cracks that were resolvable: in their sharpest view, at most ``max_gsd_mm`` (the finest GSD cracks
+    the cracks that were resolvable: in their sharpest view, at most ``max_gsd_mm`` (the coarsest GSD cracks
     are sought at), at least ``resolvable[0]`` px wide (widest point) and ``resolvable[1]`` px long. A
     0.3 mm crack seen at 15 mm GSD is observed, not findable.
     """
