@@ -628,8 +628,19 @@ def _gsd_at(gsd: float | np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarr
 
 UNRESOLVED_PX = 2.5  # mean half-depth width under this: at or near the blur's floor (1.3-1.9 px, 0.35-1.2 px lines)
 CRACK_CONTRAST = 0.88  # default share of the lining's brightness a crack's interior takes away
+RESOLVED_PEAK = 0.55  # a centre-line less dark than this x the contrast does not fill its pixels
 PHOTOMETRIC_REACH_PX = 6  # band around the centre-line whose darkness a photometric width integrates
 WIDEST_QUANTILE = 90  # "max" width: this percentile of the widths along the centre-line
+
+
+def _peak_ratio(result: CrackResult, sx: np.ndarray, sy: np.ndarray) -> float:
+    """Median darkness of a crack's centre-line (best of each pixel's 3 x 3) / the lining's grey level."""
+    h, w = result.darkness.shape
+    ys = np.clip(sy[:, None] + np.array([-1, -1, -1, 0, 0, 0, 1, 1, 1]), 0, h - 1)
+    xs = np.clip(sx[:, None] + np.array([-1, 0, 1, -1, 0, 1, -1, 0, 1]), 0, w - 1)
+    peak = float(np.median(result.darkness[ys, xs].max(axis=1)))
+    level = float(np.median(result.background[sy, sx]))
+    return peak / level if level > 0 else 0.0
 
 
 def _photometric_width_px(comp_skel: np.ndarray, dark: np.ndarray, bg: np.ndarray, length_px: float,
@@ -669,8 +680,11 @@ def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray,
     sets the widest single pixel, not the crack).
 
     A crack narrower than the image resolves shows the blur's width at half depth, not its own
-    (about 1.3-1.8 px here whether it is 0.35 or 1.2 px wide). When the mean half-depth width is under
-    ``UNRESOLVED_PX`` and the result carries its background, the widths are photometric instead: the
+    (about 1.3-1.8 px here whether it is 0.35 or 1.2 px wide, more with motion blur), and its centre-line
+    is not as dark as a crack's interior. When the mean half-depth width is under ``UNRESOLVED_PX`` or
+    the centre-line's darkness is under ``RESOLVED_PEAK`` x ``crack_contrast`` of the lining's grey level
+    (a 0.7 mm crack at 2 mm GSD in a flight image: 0.25, against 0.48), and the result carries its
+    background, the widths are photometric instead (when that is the narrower reading): the
     darkness the crack adds per unit length, divided by ``crack_contrast`` (the share of the lining's
     brightness its interior takes away: 0.88 in the simulator; calibrate it for a real lining against
     a crack measured with a gauge) and the lining's grey level; ``width_resolved`` is then False.
@@ -731,7 +745,9 @@ def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray,
             length_px += float(seg.sum())
         longest = max(branches, key=_polyline_length) if branches else np.stack([sx, sy], 1).astype(float)[:1]
         resolved = True
-        if float(wpx.mean()) < UNRESOLVED_PX and result.darkness is not None and result.background is not None:
+        if result.darkness is not None and result.background is not None and (
+                float(wpx.mean()) < UNRESOLVED_PX
+                or _peak_ratio(result, sx, sy) < RESOLVED_PEAK * crack_contrast):
             comp = np.zeros(mask.shape, bool)
             comp[sy, sx] = True
             wp = _photometric_width_px(comp, result.darkness, result.background, max(length_px, float(len(sx))),
