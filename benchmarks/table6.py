@@ -67,6 +67,23 @@ def corrected(flight: Path, lateral: str = "off", map_matching: str = "off"):
             np.asarray(P.corrected_quat_xyzw, float)), info
 
 
+def lateral_consistency(est: tuple, gt: tuple, lag_s: float = 3.0) -> dict:
+    """Lateral (map y) error of poses ``est`` against ``gt`` (stamps, positions, quats): its rms, and the rms /
+    p90 of its change over ``lag_s`` (about the time between mapping a wall spot with the forward depth camera
+    and imaging it with the side camera: the 3D method sees that change, not the absolute error)."""
+    from tunnelreport.gsd.flight import interp_poses
+
+    t, p = np.asarray(est[0], np.int64), np.asarray(est[1], float)
+    P, _, ok = interp_poses(t, *gt)
+    ey, tt = (p - P)[ok, 1], t[ok]
+    j = np.searchsorted(tt, tt + int(lag_s * 1e9))
+    v = j < len(tt)
+    d = ey[j[v]] - ey[v]
+    r = lambda x: round(float(x), 4)  # noqa: E731
+    return {"y_rms_m": r(np.sqrt(np.mean(ey ** 2))), f"dy_{lag_s:g}s_rms_m": r(np.sqrt(np.mean(d ** 2))),
+            f"dy_{lag_s:g}s_p90_m": r(np.percentile(np.abs(d), 90))}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--log", type=Path, default=None, help="reuse a flight simulated with SIM_ARGS")
@@ -151,6 +168,9 @@ def main() -> None:
     print(f"z correction: {json.dumps(zinfo['z'])}")
     print(f"lateral correction (zlat rows: z + lateral against the tunnel model): {json.dumps(linfo['lateral'])}")
     print(f"map matching (zmm rows: z + scan-to-map x / y / yaw, no model): {json.dumps(minfo['map_matching'])}")
+    consistency = {k: lateral_consistency(f.est, fc.gt) for k, f in sources.items() if k != "gt"}
+    for k, v in consistency.items():
+        print(f"lateral error of the {k} poses: {json.dumps(v)}")
     print()
     print("Table 6 (paper: Basler image, d_sensed 2.52 m, GSD 1.084 mm; element 1: 1.5 m, 2.0 %; "
           "element 2: 0.8 m, 1.65 %)")
@@ -170,6 +190,7 @@ def main() -> None:
               f"{v['gsd_max_abs_pct']} %; 3D |err| mean {v['3d_mean_abs_pct']} % max {v['3d_max_abs_pct']} %")
     out = {"paper": PAPER, "chosen": chosen, "rows": rows, "band_stats": stats,
            "z_correction": zinfo["z"], "lateral_correction": linfo["lateral"], "map_matching": minfo["map_matching"],
+           "lateral_consistency": consistency,
            "wall_s": round(time.perf_counter() - t0, 1), "flight": str(flight)}
     for name in ("1", "2"):
         by = {r["poses"]: r for r in rows if r["element"] == name}
