@@ -252,8 +252,9 @@ def reject_joints(mask: np.ndarray, p: ShapeParams = ShapeParams()) -> tuple[np.
     The band cut around a joint is as wide as the mask is there (at least ``joint_band_px`` each
     side), so no strips of the joint's own edges are left. A joint runs on beyond the run that was
     found, across the lining: pieces left that lie mostly (70 %) within the band of a joint's line
-    extended to the image borders go too. These are the stubs past a T-junction of two joints, or
-    by the image border, too short to be found as joints themselves.
+    continued to the image borders go too (the band widening by ``JOINT_FAN`` px per px there, for a
+    joint that curves over the arch). These are the stubs past a T-junction of two joints, or by the
+    image border, too short or too curved to be found as joints themselves.
 
     Returns
     -------
@@ -290,13 +291,8 @@ def reject_joints(mask: np.ndarray, p: ShapeParams = ShapeParams()) -> tuple[np.
             continue
         half = max(p.joint_band_px, int(np.ceil(np.percentile(dist[ys, xs], 90))) + 1)
         cv2.line(band, (int(x0), int(y0)), (int(x1), int(y1)), 1, 2 * half + 1)
-        d = np.array([x1 - x0, y1 - y0], float)
-        d *= reach / max(float(np.hypot(*d)), 1e-9)
-        a = (int(round(x0 - d[0])), int(round(y0 - d[1])))
-        b = (int(round(x1 + d[0])), int(round(y1 + d[1])))
-        ok, a, b = cv2.clipLine((0, 0, w, h), a, b)
-        if ok:
-            cv2.line(ext, a, b, 1, 2 * (half + int(np.ceil(p.joint_max_offset_px))) + 1)
+        _joint_wedges(ext, np.array([x0, y0], float), np.array([x1, y1], float),
+                      half + float(np.ceil(p.joint_max_offset_px)), reach)
         joints.append(np.array([[x0, y0], [x1, y1]], float))
     if not joints:
         return m, []
@@ -309,6 +305,24 @@ def reject_joints(mask: np.ndarray, p: ShapeParams = ShapeParams()) -> tuple[np.
         drop[0] = False
         m = m & ~drop[lab]
     return m, joints
+
+
+JOINT_FAN = 0.05  # half-width growth (px per px) of a joint's band beyond the run found: curved continuations
+
+
+def _joint_wedges(ext: np.ndarray, a: np.ndarray, b: np.ndarray, half: float, reach: float) -> None:
+    """Fill into ``ext`` the band of the joint run a -> b continued past both ends to ``reach`` px: ``half`` px
+    either side at the run's ends, widening by ``JOINT_FAN`` px per px beyond them (a joint continued over
+    the arch curves away from the straight line of its run on the wall)."""
+    u = b - a
+    u /= max(float(np.hypot(*u)), 1e-9)
+    nrm = np.array([-u[1], u[0]])
+    cv2.line(ext, tuple(int(round(v)) for v in a), tuple(int(round(v)) for v in b), 1, 2 * int(round(half)) + 1)
+    for p0, direction in ((b, u), (a, -u)):
+        far = p0 + direction * reach
+        w_far = half + JOINT_FAN * reach
+        poly = np.array([p0 + nrm * half, far + nrm * w_far, far - nrm * w_far, p0 - nrm * half])
+        cv2.fillConvexPoly(ext, np.round(poly).astype(np.int32), 1)
 
 
 def support_filter(mask: np.ndarray, evidence: np.ndarray, hi: float, p: ShapeParams = ShapeParams()) -> np.ndarray:
