@@ -74,8 +74,11 @@ def test_bad_values_are_one_line_and_exit_2(tmp_path, noimg_log):
         assert "--crack-contrast" in _err(cli.invoke(app, ["detect", str(noimg_log), "--crack-contrast", c,
                                                            "-o", str(tmp_path / "d")]))
     for g in ("0", "inf", "nan"):
-        assert "--max-crack-gsd" in _err(cli.invoke(app, ["detect", str(noimg_log), "--max-crack-gsd", g,
-                                                          "-o", str(tmp_path / "d")]))
+        for cmd in ("detect", "report"):
+            assert "--max-crack-gsd" in _err(cli.invoke(app, [cmd, str(noimg_log), "--max-crack-gsd", g,
+                                                              "-o", str(tmp_path / cmd)]))
+    assert "--crack-contrast" in _err(cli.invoke(app, ["report", str(noimg_log), "--crack-contrast", "2",
+                                                       "-o", str(tmp_path / "rep")]))
     assert not (tmp_path / "rep").exists()  # checked before the replay
     assert "--max-height" in _err(cli.invoke(app, ["simulate", "--no-images", "--max-height", "-1",
                                                    "-o", str(tmp_path / "s.mcap")]))

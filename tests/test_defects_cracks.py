@@ -199,7 +199,11 @@ def test_detect_defaults_share_the_crack_contrast():
     import inspect
 
     from tunnelreport.commands.detect import detect
+    from tunnelreport.commands.report import report
     from tunnelreport.defects.pipeline import DetectOptions
 
     assert DetectOptions().crack_contrast == C.CRACK_CONTRAST
-    assert inspect.signature(detect).parameters["crack_contrast"].default == C.CRACK_CONTRAST
+    for cmd in (detect, report):
+        params = inspect.signature(cmd).parameters
+        assert params["crack_contrast"].default == C.CRACK_CONTRAST
+        assert params["max_crack_gsd"].default == DetectOptions().max_crack_gsd_mm

@@ -6,7 +6,29 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+
+import typer
+
+# detection options shared by ``detect`` and ``report`` (defaults: defects.cracks.CRACK_CONTRAST and
+# defects.pipeline.DetectOptions.max_crack_gsd_mm; a test keeps them equal)
+CrackContrast = Annotated[float, typer.Option(
+    help="Share of the lining's brightness a crack's interior takes away, in (0, 1]: it sets the width of cracks "
+         "narrower than a pixel (from the darkness they add). 0.88 is the simulator's; calibrate it for a real "
+         "lining against a crack measured with a gauge.")]
+MaxCrackGsd = Annotated[float, typer.Option(
+    "--max-crack-gsd", help="Seek cracks only where an image resolves at least this finely (mm/px); coarser images "
+                            "are not searched (joints and aggregate look like cracks there).")]
+
+
+def check_crack_options(crack_contrast: float, max_crack_gsd: float) -> None:
+    """BadInput (exit 2) naming the option, before any work."""
+    from tunnelreport.errors import BadInput
+
+    if not 0.0 < crack_contrast <= 1.0:
+        raise BadInput(f"--crack-contrast must be in (0, 1], got {crack_contrast:g}")
+    if not 0.0 < max_crack_gsd < math.inf:
+        raise BadInput(f"--max-crack-gsd must be a finite number > 0, got {max_crack_gsd:g}")
 
 
 def out_dir(path: Path, option: str = "-o") -> Path:

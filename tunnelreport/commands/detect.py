@@ -7,6 +7,8 @@ from typing import Annotated
 
 import typer
 
+from tunnelreport.commands._common import CrackContrast, MaxCrackGsd
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 # 100 MP: larger than any inspection camera we target (the paper's rig is 12-20 MP), small enough
 # that a float32 working copy stays well under 1 GB.
@@ -31,14 +33,8 @@ def detect(
     ] = None,
     max_pixels: Annotated[int, typer.Option(help="Reject images that declare more pixels than this.")] = (
         DEFAULT_MAX_PIXELS),
-    crack_contrast: Annotated[float, typer.Option(
-        help="Share of the lining's brightness a crack's interior takes away, in (0, 1]: it sets the width of "
-             "cracks narrower than a pixel (from the darkness they add). 0.88 is the simulator's; calibrate it "
-             "for a real lining against a crack measured with a gauge.")] = 0.88,
-    max_crack_gsd: Annotated[float, typer.Option(
-        "--max-crack-gsd", help="With FLIGHT: seek cracks only where an image resolves at least this finely "
-                                "(mm/px); coarser images are not searched (joints and aggregate look like cracks "
-                                "there).")] = 5.0,
+    crack_contrast: CrackContrast = 0.88,
+    max_crack_gsd: MaxCrackGsd = 5.0,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Detect cracks and water inlets on a flight log (FLIGHT), or cracks on a folder of images.
@@ -47,12 +43,11 @@ def detect(
     OUT/crops/. With --images DIR: writes OUT/<image stem>.png (255 = crack) for every image in
     DIR and OUT/cracks.json (per image: cracks with length and width, in px and, with --gsd-mm, mm).
     Unreadable or oversized inputs are reported and skipped; the others are still written (exit 2)."""
-    from tunnelreport.commands._common import out_dir
+    from tunnelreport.commands._common import check_crack_options, out_dir
     from tunnelreport.errors import BadInput
 
     out_dir(out)
-    if not 0.0 < crack_contrast <= 1.0:
-        raise BadInput(f"--crack-contrast must be in (0, 1], got {crack_contrast:g}")
+    check_crack_options(crack_contrast, max_crack_gsd)
     if images is None:
         if flight is None:
             raise BadInput("give a flight log, or --images DIR (a folder of images)")
@@ -61,8 +56,6 @@ def detect(
 
         if not flight.exists():
             raise BadInput(f"flight log not found: {flight}")
-        if not 0.0 < max_crack_gsd < float("inf"):
-            raise BadInput(f"--max-crack-gsd must be a finite number > 0, got {max_crack_gsd:g}")
         opt = DetectOptions(method=method, crack_contrast=crack_contrast, max_crack_gsd_mm=max_crack_gsd)
         with progress() as bar:
             task = bar.add_task(f"detect {flight.name}", total=None)

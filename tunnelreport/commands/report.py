@@ -7,6 +7,8 @@ from typing import Annotated, Any
 
 import typer
 
+from tunnelreport.commands._common import CrackContrast, MaxCrackGsd
+
 
 def register(app: typer.Typer) -> None:
     app.command("report")(report)
@@ -23,11 +25,16 @@ def report(
                                                    "by default).")] = False,
     tunnel: Annotated[str | None, typer.Option(help="Tunnel preset / TOML (default: the log's attachment).")] = None,
     method: Annotated[str, typer.Option(help="Crack method: auto, classical or learned.")] = "auto",
+    crack_contrast: CrackContrast = 0.88,
+    max_crack_gsd: MaxCrackGsd = 5.0,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Run the whole chain on a flight and write a self-contained DIR/report.html (+ defects.csv / .geojson)."""
-    from tunnelreport.commands._common import emit_summary, out_dir, progress
+    from tunnelreport.commands._common import check_crack_options, emit_summary, out_dir, progress
+    from tunnelreport.defects.pipeline import DetectOptions
 
+    check_crack_options(crack_contrast, max_crack_gsd)
+    opt = DetectOptions(method=method, crack_contrast=crack_contrast, max_crack_gsd_mm=max_crack_gsd)
     with progress() as bar:
         task = bar.add_task("replay", total=1.0)
 
@@ -35,7 +42,7 @@ def report(
             bar.update(task, description=name, completed=frac)
 
         summary = report_flight(flight, out_dir(out), db=db, reconstruct=reconstruct, tunnel=tunnel, method=method,
-                                progress=stage)
+                                detect_options=opt, progress=stage)
     emit_summary(summary, out / "summary.json", json_out)  # type: ignore[arg-type]
     if not json_out:
         print(f"report: {summary['report']}")
