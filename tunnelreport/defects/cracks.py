@@ -459,11 +459,6 @@ def background(gray: np.ndarray) -> np.ndarray:
     return cv2.morphologyEx(np.asarray(gray, np.float32), cv2.MORPH_CLOSE, k)
 
 
-def darkness(gray: np.ndarray) -> np.ndarray:
-    """Grey-level depth below the morphological closing (:func:`background`), (H, W) float32."""
-    return background(gray) - np.asarray(gray, np.float32)
-
-
 def half_depth_mask(mask: np.ndarray, dark: np.ndarray, skel: np.ndarray, reach_px: int = 10) -> np.ndarray:
     """Pixels near the crack at least half as dark as the crack's centre-line there (FWHM width).
 
@@ -657,16 +652,18 @@ def _peak_ratio(result: CrackResult, sx: np.ndarray, sy: np.ndarray) -> float:
     return peak / level if level > 0 else 0.0
 
 
-def _photometric_width_px(comp_skel: np.ndarray, dark: np.ndarray, bg: np.ndarray, length_px: float,
-                          box: tuple[int, int, int, int], contrast: float) -> float | None:
+def _photometric_width_px(sx: np.ndarray, sy: np.ndarray, dark: np.ndarray, bg: np.ndarray, length_px: float,
+                          contrast: float) -> float | None:
     """Mean width (px) of a crack from the darkness it adds: the integrated deficit of a band around its
-    centre-line (less the surface's own darkness, the median of a ring outside the band) divided by
-    length x contrast x the surface's grey level. None when the band has no surroundings to compare."""
+    centre-line pixels (``sx``, ``sy``), less the surface's own darkness (the median of a ring outside the
+    band), divided by length x contrast x the surface's grey level. None when the band has no surroundings
+    to compare."""
     R = PHOTOMETRIC_REACH_PX
     h, w = dark.shape
-    x0, y0, x1, y1 = box
-    x0, y0, x1, y1 = max(0, x0 - 3 * R), max(0, y0 - 3 * R), min(w, x1 + 3 * R), min(h, y1 + 3 * R)
-    sk = comp_skel[y0:y1, x0:x1].astype(np.uint8)
+    x0, y0 = max(0, int(sx.min()) - 3 * R), max(0, int(sy.min()) - 3 * R)
+    x1, y1 = min(w, int(sx.max()) + 1 + 3 * R), min(h, int(sy.max()) + 1 + 3 * R)
+    sk = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    sk[sy - y0, sx - x0] = 1
     band = cv2.dilate(sk, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * R + 1,) * 2)) > 0
     ring = cv2.dilate(sk, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (6 * R + 1,) * 2)) > 0
     ring &= ~(cv2.dilate(band.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))) > 0)
@@ -762,10 +759,8 @@ def measure_cracks(result: CrackResult, gsd_mm_per_px: float | np.ndarray,
         if result.darkness is not None and result.background is not None and (
                 float(wpx.mean()) < UNRESOLVED_PX
                 or _peak_ratio(result, sx, sy) < RESOLVED_PEAK * crack_contrast):
-            comp = np.zeros(mask.shape, bool)
-            comp[sy, sx] = True
-            wp = _photometric_width_px(comp, result.darkness, result.background, max(length_px, float(len(sx))),
-                                       (x, y, x + w, y + h), crack_contrast)
+            wp = _photometric_width_px(sx, sy, result.darkness, result.background, max(length_px, float(len(sx))),
+                                       crack_contrast)
             if wp is not None and wp < float(wpx.mean()):
                 wpx = wpx * (wp / float(wpx.mean()))
                 resolved = False

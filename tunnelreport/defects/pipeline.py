@@ -390,8 +390,12 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
         pend_th: dict[int, np.ndarray] = {}
         tol = int(opt.pair_tolerance_s * _NS)
 
-        def pose(cam: str, stamp: int) -> np.ndarray | None:
-            T, ok = camera_pose(fc, cam, np.array([stamp], np.int64))
+        def pose(cam: str, stamp: int, which: str = "est") -> np.ndarray | None:
+            """The camera's map-from-optical pose at ``stamp`` from the logged ("est") or true ("gt")
+            odometry; None outside it (or without ground truth)."""
+            if which == "gt" and fc.gt is None:
+                return None
+            T, ok = camera_pose(fc, cam, np.array([stamp], np.int64), which=which)
             return T[0] if ok[0] else None
 
         def run_visual(cam: str, stamp: int, img: np.ndarray, thermal_img: np.ndarray | None) -> None:
@@ -418,16 +422,10 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
         th_stamp = [0]
         no_pose: dict[str, int] = {}
 
-        def true_pose(cam: str, stamp: int) -> np.ndarray | None:
-            if fc.gt is None:
-                return None
-            T, ok = camera_pose(fc, cam, np.array([stamp], np.int64), which="gt")
-            return T[0] if ok[0] else None
-
         def seen_by(cam: str, stamp: int, geom: Any) -> None:
             """Cells of the lining this image saw, with their sharpest GSD: cast from the true pose when
             the log has one (what the image really saw), else read from the logged pose's geometry."""
-            T = true_pose(cam, stamp)
+            T = pose(cam, stamp, "gt")
             if T is not None:
                 xs, ys = pixel_grid(int(fc.cameras[cam].width_px), int(fc.cameras[cam].height_px), SEEN_STEP_PX)
                 X, Y = np.meshgrid(xs, ys)
@@ -513,7 +511,7 @@ def detect_flight(log_path: str | Path, out_dir: str | Path | None = None,
 
         def true_location(d: Defect) -> tuple[float, float] | None:
             b = d.best
-            T = true_pose(b.camera, b.stamp_ns)
+            T = pose(b.camera, b.stamp_ns, "gt")
             uv = b.extra.get("uv_px")
             if T is None or uv is None or not len(uv):
                 return (d.chainage_m, d.ring_m)
