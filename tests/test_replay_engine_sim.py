@@ -7,6 +7,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tunnelreport.config import to_dict
 from tunnelreport.mapping.voxel_map import maps_equal, to_arrays
@@ -141,3 +143,53 @@ def test_replay_reproduces_a_map_matched_flight_and_its_shadow(tmp_path):
     # replaying without matching gives another map: the option matters
     r_off = replay(p, ReplayOptions(map_matching="off", shadow=False))
     assert r_off.summary["map_matching"] is None and not maps_equal(r_off.map, world.onboard_map)
+
+
+def test_odometry_batches_replay_as_messages_one_by_one(sim_log, monkeypatch):
+    """The engine's batched odometry path (the reader's OdometryBatch per chunk) gives the replay of
+    odometry messages handled one at a time: the same map, coverage, pose table and shadow decisions."""
+    from tunnelreport.replay import reader
+
+    p, world, _ = sim_log
+    a = replay(p, ReplayOptions())
+    plain = reader.FlightLog.messages
+
+    def one_by_one(self, *args, odometry_batches=False, **kw):
+        return plain(self, *args, **kw)
+
+    monkeypatch.setattr(reader.FlightLog, "messages", one_by_one)
+    b = replay(p, ReplayOptions())
+    assert maps_equal(a.map, b.map) and maps_equal(b.map, world.onboard_map)
+    assert a.sensed_series == b.sensed_series
+    for k in a.coverage:
+        np.testing.assert_array_equal(a.coverage[k], b.coverage[k], err_msg=k)
+    for k in ("stamp_ns", "raw_position", "raw_quat_xyzw", "corrected_position", "corrected_quat_xyzw",
+              "true_position"):
+        np.testing.assert_array_equal(getattr(a.poses, k), getattr(b.poses, k), err_msg=k)
+    assert a.summary["path_length_m"] == b.summary["path_length_m"]
+    da, db = a.shadow["planner"]["decisions"], b.shadow["planner"]["decisions"]
+    assert [d["stamp_ns"] for d in da] == [d["stamp_ns"] for d in db] and len(da) > 0
+    assert [d["shadow_goal"] for d in da] == [d["shadow_goal"] for d in db]
+    assert a.shadow["mpc"]["command_rms_diff"] == b.shadow["mpc"]["command_rms_diff"]
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.integers(-50, 400), max_size=40), st.lists(st.integers(0, 40), max_size=4),
+       st.integers(1, 30))
+def test_vectorised_thinning_and_pose_acceptance_answer_as_one_by_one(ts, cuts, period):
+    """_FirstPerPeriod.mask over successive arrays answers as successive calls; PoseBuffer.accepted says
+    which stamps successive adds take (duplicates and late ones refused)."""
+    from tunnelreport.replay.engine import PoseBuffer, _FirstPerPeriod
+
+    t = np.array(ts, np.int64)
+    one, many = _FirstPerPeriod(period), _FirstPerPeriod(period)
+    want = [one(int(x)) for x in ts]
+    edges = sorted({0, len(ts), *[min(c, len(ts)) for c in cuts]})
+    got = np.concatenate([many.mask(t[a:b]) for a, b in zip(edges[:-1], edges[1:], strict=True)] or [[]])
+    assert got.tolist() == want
+    a, b = PoseBuffer(), PoseBuffer()
+    z = np.zeros(3)
+    want = [a.add(int(x), z, z) for x in ts]
+    acc = b.accepted(t)
+    b.add_many(t[acc], np.zeros((int(acc.sum()), 3)), np.zeros((int(acc.sum()), 4)))
+    assert acc.tolist() == want and b.t == a.t

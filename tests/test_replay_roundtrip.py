@@ -188,6 +188,62 @@ def test_reader_returns_written_internal_messages(flight):
             assert np.array_equal(decode_image(a), orig.pixels)
 
 
+def _flatten(got):
+    """Messages with each OdometryBatch expanded into its Odometry messages (log time = stamp)."""
+    out = []
+    for t, x in got:
+        if isinstance(x, m.OdometryBatch):
+            out += [(int(x.stamp_ns[i]), x.message(i)) for i in range(len(x))]
+        else:
+            out.append((t, x))
+    return out
+
+
+def test_odometry_batches_hold_the_messages_one_by_one(flight, tmp_path):
+    """odometry_batches=True: a chunk's odometry comes as OdometryBatch (after its other messages) with the
+    values the per-message path gives, the other messages unchanged and in order; a chunk whose odometry
+    changes layout (frame ids) and non-finite samples fall back / are dropped and counted as per message."""
+    path, _, _ = flight
+    for p in (path, _mixed_layout_log(tmp_path / "mixed.mcap")):
+        log = open_log(p)
+        want = list(log.messages())
+        s0 = dataclasses.replace(log.stats)
+        log2 = open_log(p)
+        got = list(log2.messages(odometry_batches=True))
+        batched = {x.topic for _, x in got if isinstance(x, m.OdometryBatch)}
+        assert batched == ({"/odometry"} if p == path else {"/ground_truth/odometry"})  # (mixed: one by one)
+        flat = _flatten(got)
+        odo = lambda xs: [(t, x) for t, x in xs if isinstance(x, m.Odometry)]  # noqa: E731
+        rest = lambda xs: [(t, x) for t, x in xs if not isinstance(x, m.Odometry)]  # noqa: E731
+        assert [t for t, _ in rest(flat)] == [t for t, _ in rest(want)]
+        for (_, x), (_, y) in zip(rest(flat), rest(want), strict=True):
+            _same(x, y)
+        a, b = odo(flat), odo(want)
+        assert len(a) == len(b) > 0
+        for (ta, x), (tb, y) in zip(sorted(a, key=lambda e: (e[1].topic, e[0])),
+                                    sorted(b, key=lambda e: (e[1].topic, e[0])), strict=True):
+            assert ta == tb == x.stamp_ns == y.stamp_ns and x.topic == y.topic
+            assert (x.frame_id, x.child_frame_id) == (y.frame_id, y.child_frame_id)
+            for f in ("position", "quat_xyzw", "linear_velocity", "angular_velocity"):
+                assert getattr(x, f).tobytes() == getattr(y, f).tobytes()
+        assert (log2.stats.messages, log2.stats.nonfinite) == (s0.messages, s0.nonfinite)
+
+
+def _mixed_layout_log(p: Path) -> Path:
+    """Odometry whose frame ids change inside a chunk, ground truth with a NaN sample, and a range."""
+    z3 = np.zeros((6, 3))
+    q = np.tile([0, 0, 0, 1.0], (6, 1))
+    p3 = np.arange(18.0).reshape(6, 3)
+    with FlightLogWriter(p, {}) as w:
+        w.write(m.Odometry(T0, p3[0], q[0], z3[0], z3[0], "odom", "base_link"))
+        w.write(m.Odometry(T0 + 10, p3[1], q[1], z3[1], z3[1], "odom_other", "base_link"))
+        w.write(m.Range(T0 + 15, 1.0))
+        bad = p3.copy()
+        bad[2, 1] = np.nan
+        w.write_odometry_batch("/ground_truth/odometry", T0 + np.arange(6) * 20, bad, q, z3, z3)
+    return p
+
+
 def _log_time(x: m.Message) -> int:
     if isinstance(x, m.TFMessage):
         return max(tr.stamp_ns for tr in x.transforms)
@@ -339,7 +395,8 @@ def test_chunk_records_match_the_record_walk(records, cut, garble):
     want, why = _chunk_reference(data)
     recs, status = RK.chunk_records(data)
     got = [tuple(int(x) for x in r) for r in recs]
-    assert [(g[0], g[2], g[3], g[4]) for g in got] == want
+    # (log times as int64 bits: one of 2^63 ns or more, past the year 2262, comes out negative)
+    assert [(g[0], g[2], g[3], g[4] % 2**64) for g in got] == [(w[0], w[1], w[2], w[3] % 2**64) for w in want]
     # body offsets: each record's body follows its 9-byte header
     p = 0
     for g in got:
@@ -398,11 +455,19 @@ def test_failed_write_leaves_no_file(tmp_path):
        nd=st.integers(0, 9), rng_val=st.sampled_from([1.5, float("inf"), float("-inf"), float("nan"), 0.123]),
        seed=st.integers(0, 2**32 - 1))
 def test_fast_range_and_camera_info_decoders_equal_rosbags(frame, model, nd, rng_val, seed):
-    """The reader's hand-written Range / CameraInfo / AttitudeCommand decoders give the messages its rosbags path gives
+    """The reader's hand-written Range / CameraInfo / AttitudeCommand / PoseStamped decoders give the messages its
+    rosbags path gives
     (every alignment: frame ids and model names of each length mod 4 and 8, D of 0-9 coefficients), and
     hand bytes they do not take (truncated, padded wrong, big-endian) back to rosbags."""
-    from tunnelreport.replay.cdr import decode_attitude_command, decode_camera_info, decode_range
-    from tunnelreport.replay.reader import _conv_camera_info, _conv_command, _conv_range, _fast_decoder, _Skip
+    from tunnelreport.replay.cdr import decode_attitude_command, decode_camera_info, decode_pose_stamped, decode_range
+    from tunnelreport.replay.reader import (
+        _conv_camera_info,
+        _conv_command,
+        _conv_goal,
+        _conv_range,
+        _fast_decoder,
+        _Skip,
+    )
 
     ts = C.typestore()
     T = ts.types
@@ -419,11 +484,17 @@ def test_fast_range_and_camera_info_decoders_equal_rosbags(frame, model, nd, rng
                                                                 do_rectify=True))
     cmd = T[C.T_ATTITUDE_COMMAND](header=hdr, roll=float(rng.normal()), pitch=float(rng.normal()),
                                   yaw_rate=float(rng.normal()), vertical_velocity=rng_val)
+    q = rng.normal(size=4)
+    goal = T[C.T_POSE_STAMPED](header=hdr, pose=T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=float(rng.normal()), y=rng_val, z=1.0),
+        orientation=T["geometry_msgs/msg/Quaternion"](*(q / np.linalg.norm(q)))))
     for typ, msg, conv, dec in ((C.T_RANGE, r, _conv_range, decode_range),
                                 (C.T_CAMERA_INFO, ci, _conv_camera_info, decode_camera_info),
-                                (C.T_ATTITUDE_COMMAND, cmd, _conv_command, decode_attitude_command)):
+                                (C.T_ATTITUDE_COMMAND, cmd, _conv_command, decode_attitude_command),
+                                (C.T_POSE_STAMPED, goal, _conv_goal, decode_pose_stamped)):
         raw = bytes(ts.serialize_cdr(msg, typ))
-        topic = {C.T_RANGE: "/range", C.T_CAMERA_INFO: "/cameras/front/camera_info"}.get(typ, "/control/command")
+        topic = {C.T_RANGE: "/range", C.T_CAMERA_INFO: "/cameras/front/camera_info",
+                 C.T_POSE_STAMPED: "/planner/goal"}.get(typ, "/control/command")
         des = lambda b, typ=typ: ts.deserialize_cdr(b, typ)  # noqa: E731
         fast = _fast_decoder(typ, topic, conv, des)
         assert dec(raw) is not None
@@ -478,6 +549,18 @@ def test_pointcloud_xyz_reads_the_written_points(extra, xyz64, first, pad, h, w,
     got = _conv_cloud(ts.deserialize_cdr(raw, C.T_POINTCLOUD2), "/depth/points")[0]
     want = pts[np.isfinite(pts).all(axis=1)].astype(np.float32)
     assert got.points.dtype == np.float32 and np.array_equal(got.points, want)
+    # the hand-written CDR decoder: the same message, and bytes it does not take go to rosbags
+    from tunnelreport.replay.cdr import decode_pointcloud2
+    from tunnelreport.replay.reader import _fast_decoder
+
+    fast = _fast_decoder(C.T_POINTCLOUD2, "/depth/points", _conv_cloud,
+                         lambda b: ts.deserialize_cdr(b, C.T_POINTCLOUD2))
+    assert decode_pointcloud2(raw) is not None
+    f = fast(raw)[0]
+    assert (f.stamp_ns, f.frame_id, f.topic) == (got.stamp_ns, got.frame_id, got.topic)
+    assert f.points.dtype == np.float32 and np.array_equal(f.points, want)
+    for bad in (raw[:-5], raw + b"\x00" * 5, b"\x01" + raw[1:]):
+        assert decode_pointcloud2(bad) is None
 
 
 @settings(max_examples=40, deadline=None)

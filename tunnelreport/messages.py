@@ -155,7 +155,29 @@ class PlannerGoal:
     frame_id: str = "odom"  # "map" when the onboard stack corrects the odometry (map -> odom on /tf)
 
 
+@dataclass(frozen=True, slots=True)
+class OdometryBatch:
+    """Consecutive :class:`Odometry` messages of one topic as arrays (what ``FlightLog.messages(...,
+    odometry_batches=True)`` yields for a run of fixed-layout records, decoded at once): ``stamp_ns`` (n,)
+    int64, ``values`` (n, 13) float64 = position (3), quaternion xyzw (4), linear (3) and angular (3)
+    velocity, all finite. ``message(i)`` is row i as an :class:`Odometry` (views of ``values``)."""
+
+    stamp_ns: np.ndarray
+    values: np.ndarray
+    frame_id: str = "odom"
+    child_frame_id: str = "base_link"
+    topic: str = "/odometry"
+
+    def __len__(self) -> int:
+        return len(self.stamp_ns)
+
+    def message(self, i: int) -> Odometry:
+        a = self.values[i]
+        return Odometry(int(self.stamp_ns[i]), a[0:3], a[3:7], a[7:10], a[10:13], self.frame_id,
+                        self.child_frame_id, self.topic)
+
+
 Message = (
     Odometry | PointCloud | Range | CameraInfo | Image | TFMessage | AprilTagDetection
-    | AttitudeCommand | Reference | PlannerGoal
+    | AttitudeCommand | Reference | PlannerGoal | OdometryBatch
 )

@@ -17,6 +17,8 @@ import struct
 
 import numpy as np
 
+from tunnelreport import messages as m
+
 ENCAPSULATION_CDR_LE = b"\x00\x01\x00\x00"
 _NS = 1_000_000_000
 
@@ -235,6 +237,84 @@ def decode_range(raw: bytes | memoryview) -> tuple[int, str, int, float, float, 
     return (stamp, frame_id, mv[p], *_RANGE.unpack_from(mv, pf))
 
 
+class PointField:
+    """A sensor_msgs/PointField as :func:`decode_pointcloud2` returns it (the attributes rosbags' has)."""
+
+    __slots__ = ("count", "datatype", "name", "offset")
+
+    def __init__(self, name: str, offset: int, datatype: int, count: int) -> None:
+        self.name, self.offset, self.datatype, self.count = name, offset, datatype, count
+
+
+_PC_MAX_FIELDS = 64
+
+
+def decode_pointcloud2(raw: bytes | memoryview) -> tuple[int, str, int, int, list[PointField], bool, int, int,
+                                                           memoryview] | None:
+    """A little-endian CDR sensor_msgs/PointCloud2 without rosbags: ``(stamp_ns, frame_id, height, width,
+    fields, is_bigendian, point_step, row_step, data)`` (``data`` a view of ``raw``), or None when the bytes
+    do not have exactly that layout."""
+    mv = memoryview(raw)
+    h = _header(mv)
+    if h is None:
+        return None
+    stamp, frame_id, p = h
+    n = len(mv)
+    p = _at(p, 4)
+    if p + 12 > n:
+        return None
+    height, width, nf = struct.unpack_from("<III", mv, p)
+    p += 12
+    if nf > _PC_MAX_FIELDS:
+        return None
+    fields = []
+    for _ in range(nf):
+        s = _string(mv, p)
+        if s is None:
+            return None
+        name, p = s
+        p = _at(p, 4)
+        if p + 9 > n:
+            return None
+        (off,) = struct.unpack_from("<I", mv, p)
+        dt = mv[p + 4]
+        p = _at(p + 5, 4)
+        if p + 4 > n:
+            return None
+        (cnt,) = struct.unpack_from("<I", mv, p)
+        p += 4
+        fields.append(PointField(name, off, dt, cnt))
+    if p + 1 > n:
+        return None
+    big = mv[p] != 0
+    p = _at(p + 1, 4)
+    if p + 12 > n:
+        return None
+    point_step, row_step, nd = struct.unpack_from("<III", mv, p)
+    p += 12
+    end = p + nd + 1  # data, is_dense
+    if not end <= n <= end + 3:
+        return None
+    return stamp, frame_id, int(height), int(width), fields, big, int(point_step), int(row_step), mv[p:p + nd]
+
+
+_POSE7 = struct.Struct("<7d")
+
+
+def decode_pose_stamped(raw: bytes | memoryview) -> tuple[int, str, tuple] | None:
+    """A little-endian CDR geometry_msgs/PoseStamped without rosbags: ``(stamp_ns, frame_id, (x, y, z, qx, qy,
+    qz, qw))``, or None when the bytes do not have exactly that layout."""
+    mv = memoryview(raw)
+    h = _header(mv)
+    if h is None:
+        return None
+    stamp, frame_id, p = h
+    p = _at(p, 8)
+    if not p + 56 <= len(mv) <= p + 59:
+        return None
+    return stamp, frame_id, _POSE7.unpack_from(mv, p)
+
+
 _CMD = struct.Struct("<4d")
 
 
@@ -347,3 +427,33 @@ class OdometryDecoder:
         self._pre, self._p, self._need = bytes(mv[12:p]), p, p + 85 * 8
         self._st = struct.Struct(f"<iI{p - 12}x7d{36 * 8}x6d")
         return stamp, self._frame, self._child, self._st.unpack_from(mv, 4)[2:]
+
+    def batch(self, data: bytes, offsets: np.ndarray, lengths: np.ndarray,
+              topic: str) -> tuple[m.OdometryBatch, int] | None:
+        """The messages at ``offsets`` / ``lengths`` (int64 arrays into ``data``) decoded at once, when they
+        all have the layout of the last message decoded the long way (the first one is, if none was yet):
+        ``(OdometryBatch of the finite ones, number of non-finite ones dropped)``; None when they do not
+        (decode them one by one). The values are those of :meth:`__call__`, byte for byte."""
+        if len(offsets) == 0:
+            return None
+        if self._pre is None and self(memoryview(data)[int(offsets[0]):int(offsets[0] + lengths[0])]) is None:
+            return None
+        p = self._p
+        buf = np.frombuffer(data, np.uint8)
+        if int(offsets.min()) < 0 or int((offsets + lengths).max()) > len(buf) or int(lengths.min()) < self._need:
+            return None
+        o = offsets[:, None]
+        head = buf[o + np.arange(2)]
+        pre = buf[o + np.arange(12, p)]
+        if not ((head[:, 0] == 0) & (head[:, 1] == 1)).all() or \
+                not (pre == np.frombuffer(self._pre, np.uint8)).all():
+            return None
+        st = buf[o + np.arange(4, 12)].copy().view("<u4")  # sec (int32 bits), nanosec
+        stamp = st[:, 0].view("<i4").astype(np.int64) * _NS + st[:, 1].astype(np.int64)
+        cols = np.concatenate([p + np.arange(7 * 8), p + 43 * 8 + np.arange(6 * 8)])
+        v = buf[o + cols].view("<f8").astype(np.float64)
+        fin = np.isfinite(v).all(axis=1)
+        nbad = int(len(fin) - fin.sum())
+        if nbad:
+            v, stamp = v[fin], stamp[fin]
+        return m.OdometryBatch(stamp, v, self._frame, self._child, topic), nbad

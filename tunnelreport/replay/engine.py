@@ -25,6 +25,12 @@
 4. **Without a depth topic** (real logs with ``--tunnel``), coverage comes from the tunnel model
    (``gsd.coverage.observe``): cells instead of voxels.
 
+Events (clouds, triggers, ranges, planner and MPC ticks) are queued by stamp and processed once odometry
+newer than them has arrived; the odometry of an in-order MCAP chunk comes from the reader as one array
+per topic (``OdometryBatch``), added to the pose buffer at once, and the chunk's events are processed after
+it. What an event reads is looked up by its stamp (poses, z offset, map-matching and lateral corrections,
+the logged velocity and MPC reference), so the result does not depend on how the log was batched.
+
 Memory is bounded: poses are kept in a sliding buffer (plus a decimated table for the result), the
 coverage table holds one row per surface voxel, clouds are integrated and dropped.
 """
@@ -194,17 +200,44 @@ def _in_force(history: list[tuple], t: int) -> tuple | None:
     return history[i] if i >= 0 else None
 
 
-def _first_per_period(period_ns: int) -> Callable[[int], bool]:
-    """A reader ``keep`` predicate: True for the first record of each ``period_ns`` of log time."""
-    last = [None]
+class _FirstPerPeriod:
+    """A reader ``keep`` predicate: True for the first record of each ``period_ns`` of log time (asked in
+    file order; ``mask`` answers for an array of log times at once, as successive calls would)."""
 
-    def keep(t: int) -> bool:
-        b = t // period_ns
-        if b == last[0]:
+    def __init__(self, period_ns: int) -> None:
+        self.period = int(period_ns)
+        self.last: int | None = None
+
+    def __call__(self, t: int) -> bool:
+        b = t // self.period
+        if b == self.last:
             return False
-        last[0] = b
+        self.last = b
         return True
-    return keep
+
+    def mask(self, times: np.ndarray) -> np.ndarray:
+        b = np.asarray(times, np.int64) // self.period
+        out = np.ones(len(b), bool)
+        if len(b):
+            out[1:] = b[1:] != b[:-1]
+            out[0] = int(b[0]) != self.last
+            self.last = int(b[-1])
+        return out
+
+
+def _in_force_many(history: list[tuple], t: np.ndarray, ncols: int) -> np.ndarray:
+    """:func:`_in_force` for each stamp of ``t``: (len(t), ncols) values (zeros before the first entry)."""
+    ts = np.array([h[0] for h in history], np.int64)
+    vals = np.array([h[1:1 + ncols] for h in history], float).reshape(len(history), ncols)
+    i = np.searchsorted(ts, t, side="right") - 1
+    out = np.zeros((len(t), ncols))
+    ok = i >= 0
+    out[ok] = vals[i[ok]]
+    return out
+
+
+def _first_per_period(period_ns: int) -> _FirstPerPeriod:
+    return _FirstPerPeriod(period_ns)
 
 
 def _T(p: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -233,15 +266,34 @@ class PoseBuffer:
         self.t: list[int] = []
         self.p: list[np.ndarray] = []
         self.q: list[np.ndarray] = []
+        self.x: list[Any] = []  # per sample, what the owner adds (the estimate's linear velocity)
         self.before_first: tuple[np.ndarray, np.ndarray] | None = None  # pose for stamps before the first
 
-    def add(self, t: int, p: np.ndarray, q: np.ndarray) -> bool:
+    def add(self, t: int, p: np.ndarray, q: np.ndarray, x: Any = None) -> bool:
         if self.t and t <= self.t[-1]:
             return False  # duplicate or late: keep the first
         self.t.append(t)
         self.p.append(p)
         self.q.append(q)
+        self.x.append(x)
         return True
+
+    def accepted(self, t: np.ndarray) -> np.ndarray:
+        """Which of the stamps ``t`` (in arrival order) successive :meth:`add` calls would take."""
+        prev = np.maximum.accumulate(np.concatenate([[self.last], t]))[:-1]
+        return t > prev
+
+    def add_many(self, t: np.ndarray, P: np.ndarray, Q: np.ndarray, X: np.ndarray | None = None) -> None:
+        """Append samples already known to be accepted (:meth:`accepted`): stamps (n,), positions (n, 3),
+        quaternions (n, 4) and extras (n, ...) (the rows become the samples' arrays)."""
+        self.t.extend(t.tolist())
+        self.p.extend(P)
+        self.q.extend(Q)
+        self.x.extend(X if X is not None else [None] * len(t))
+
+    def index_at_or_before(self, t: int) -> int:
+        """Index of the last sample stamped <= t (0 when all are later; -1 when empty)."""
+        return max(0, bisect.bisect_right(self.t, t) - 1) if self.t else -1
 
     @property
     def last(self) -> int:
@@ -254,7 +306,7 @@ class PoseBuffer:
             return
         i = bisect.bisect_left(self.t, t_keep) - 1
         if i > 4096:
-            del self.t[:i], self.p[:i], self.q[:i]
+            del self.t[:i], self.p[:i], self.q[:i], self.x[:i]
 
     def at(self, t: int, max_gap_ns: int = _NS // 2) -> tuple[np.ndarray, np.ndarray] | None:
         """(p, q) at stamp t, or None if no bracketing samples within max_gap_ns."""
@@ -591,7 +643,10 @@ class _Engine:
             R = self.takeoff_R
         else:
             R = _quat_to_R(q)
-        T = _T(p, R)
+        return self._corrected(t, _T(p, R))
+
+    def _corrected(self, t: int, T: np.ndarray) -> np.ndarray:
+        """A source pose T (4, 4) at t with the corrections in force at t (z offset, map matching, lateral)."""
         if self.zc is not None:
             T[2, 3] += self._offset_at(t)
         if self.mm is not None:
@@ -648,9 +703,21 @@ class _Engine:
         next_prog = 0
         self.damage = None
         try:
-            for lt, msg in log.messages(want, keep=keep):
+            batch = M.OdometryBatch
+            batched: set[str] = set()  # topics of the batches since the last drain (one chunk's)
+            for lt, msg in log.messages(want, keep=keep, odometry_batches=True):
                 if self.t_first is None:
                     self.t_first = lt
+                if type(msg) is batch:
+                    if msg.topic in batched:  # the next chunk's
+                        batched.clear()
+                        self._drain_due()
+                    batched.add(msg.topic)
+                    self.handle_batch(msg)
+                    continue
+                if batched:
+                    batched.clear()
+                    self._drain_due()
                 self.handle(msg)
                 if self.progress is not None and lt >= next_prog:
                     self.progress((lt - (start or 0)) / 1e9, dur)
@@ -689,7 +756,7 @@ class _Engine:
             if not (math.isfinite(sum(pl)) and math.isfinite(qq)) or qq < 1e-12:
                 self.nan_poses += 1
                 return
-            if not self.est.add(msg.stamp_ns, p, q):
+            if not self.est.add(msg.stamp_ns, p, q, msg.linear_velocity):
                 self.pose_stamp_dropped += 1  # stamp not after the previous one (duplicate / out of order)
                 return
             self.t_last_odom = msg.stamp_ns
@@ -732,8 +799,69 @@ class _Engine:
             elif isinstance(msg, M.Reference | M.AttitudeCommand):
                 self.shadow.on_message(msg)
 
+    def handle_batch(self, b: M.OdometryBatch) -> None:
+        """What :meth:`handle` does for each message of an odometry batch, with the per-sample work in numpy
+        and Python only at pose-table rows, triggers and MPC ticks, but no drain: :meth:`run` drains once
+        the chunk's batches (estimate and ground truth) are all in (handle drains after each sample). Events
+        are processed by stamp, so the same events, in the same order, see the same poses."""
+        t = b.stamp_ns
+        if not len(t):
+            return
+        v = b.values
+        if b.topic == C.GROUND_TRUTH_ODOMETRY:
+            acc = self.gt.accepted(t)
+            ta, va = t[acc], v[acc]
+            self.gt.add_many(ta, va[:, 0:3], va[:, 3:7])
+            for i in self._new_periods(ta, "_last_kept_gt"):
+                self.gt_kept[int(ta[i])] = (va[i, 0:3], va[i, 3:7])
+            return
+        q = v[:, 3:7]
+        ok = (q * q).sum(axis=1) >= 1e-12  # (the reader drops non-finite samples)
+        self.nan_poses += int(len(ok) - ok.sum())
+        acc = ok.copy()
+        acc[ok] = self.est.accepted(t[ok])
+        self.pose_stamp_dropped += int(ok.sum() - acc.sum())
+        if not acc.any():
+            return
+        ia = np.flatnonzero(acc)
+        ta, va = t[ia], v[ia]
+        P = va[:, 0:3]
+        self.est.add_many(ta, P, va[:, 3:7], va[:, 7:10])
+        t_last = int(ta[-1])
+        self.t_last_odom = t_last
+        pl = P.tolist()
+        prev = self._prev_p
+        for x in pl:  # (as _keep_pose: math.dist, summed in order)
+            if prev is not None:
+                self.path_len += math.dist(x, prev)
+            prev = x
+        self._prev_p = prev
+        for i in self._new_periods(ta, "_last_kept"):
+            self.poses_kept.append((int(ta[i]), va[i, 0:3], va[i, 3:7]))
+        if self.shadow is not None:
+            self.shadow.on_odometry_batch(b, ia)
+        if self.trig_fn is not None:
+            while self.next_trig <= t_last:
+                self.push(self.next_trig, 0, "trigger", None)
+                self.n_trig += 1
+                self.next_trig = self.trig_fn(self.n_trig)
+
+    def _drain_due(self) -> None:
+        ev = self.events
+        if (ev and self.t_last_odom is not None and ev[0][0] < self.t_last_odom) or self.tum is not None:
+            self.drain()
+
+    def _new_periods(self, t: np.ndarray, attr: str) -> list[int]:
+        """Indices of the increasing stamps ``t`` that start a new pose-table period after ``self.<attr>``
+        (the last period kept), which is moved on; every index without a table rate."""
+        bk = t // self.keep_every if self.keep_every else t
+        last = getattr(self, attr)
+        new = bk > np.maximum.accumulate(np.concatenate([[last], bk]))[:-1]
+        if len(bk):
+            setattr(self, attr, max(last, int(bk[-1])))
+        return np.flatnonzero(new).tolist()
+
     def _keep_pose(self, msg: M.Odometry, pl: list[float]) -> None:
-        p = msg.position
         if self._prev_p is not None:
             self.path_len += math.dist(pl, self._prev_p)
         self._prev_p = pl
@@ -741,19 +869,7 @@ class _Engine:
         b = t // self.keep_every if self.keep_every else t
         if b > self._last_kept:
             self._last_kept = b
-            off = self.zc.offset_m if self.zc is not None else 0.0
-            if self.tum is not None:
-                pq = self.tum.at(t)
-                pc, qc = (pq if pq is not None else (np.full(3, np.nan), np.full(4, np.nan)))
-            else:
-                pc, qc = p, msg.quat_xyzw
-            pc = np.array(pc, float, copy=True)
-            if self.mm is not None and self._mbuf_T:
-                Tm = self._mbuf_T[-1]
-                pc = Tm[:3, :3] @ pc + Tm[:3, 3]
-                qc = matrix_to_quat_xyzw(Tm[:3, :3] @ _quat_to_R(np.asarray(qc, float)))
-            pc[2] += off
-            self.poses_kept.append((t, p, msg.quat_xyzw, pc, qc))
+            self.poses_kept.append((t, msg.position, msg.quat_xyzw))
 
     def _keep_gt(self, msg: M.Odometry) -> None:
         t = msg.stamp_ns
@@ -970,7 +1086,8 @@ class _Engine:
         return out
 
     def _pose_table(self) -> PoseTable:
-        # the decimated table is rebuilt from the kept raw poses
+        """The decimated pose table from the kept raw poses; the corrected ones with the corrections in force
+        at each stamp, as :meth:`pose` applies them (frames are integrated after the poses arrive)."""
         rows = self.poses_kept
         if not rows:
             z3, z4 = np.zeros((0, 3)), np.zeros((0, 4))
@@ -978,10 +1095,21 @@ class _Engine:
         t = np.array([r[0] for r in rows], np.int64)
         P = np.array([r[1] for r in rows])
         Q = np.array([r[2] for r in rows])
-        Pc = np.array([r[3] for r in rows])
-        Qc = np.array([r[4] for r in rows])
-        if self._lbuf:  # the lateral offset in force at each stamp (frames are integrated after the poses)
-            Pc[:, :2] += np.array([self._lateral_at(int(x)) for x in t])
+        Pc, Qc = P.copy(), Q.copy()
+        if self.tum is not None:
+            for i, x in enumerate(t.tolist()):
+                pq = self.tum.at(x)
+                Pc[i], Qc[i] = pq if pq is not None else (np.nan, np.nan)
+        if self._zbuf:
+            Pc[:, 2] += _in_force_many(self._zbuf, t, 1)[:, 0]
+        if self._mbuf_t:
+            for i, x in enumerate(t.tolist()):
+                Tm = self.match_T(x)
+                if Tm is not None:  # (applied after the z offset, as in pose())
+                    Pc[i] = Tm[:3, :3] @ Pc[i] + Tm[:3, 3]
+                    Qc[i] = matrix_to_quat_xyzw(Tm[:3, :3] @ _quat_to_R(Qc[i]))
+        if self._lbuf:
+            Pc[:, :2] += _in_force_many(self._lbuf, t, 2)
         Pt = Qt = None
         if self.gt_kept:
             nanp, nanq = np.full(3, np.nan), np.full(4, np.nan)
@@ -1196,7 +1324,7 @@ class _Shadow:
         self.have_goals = C.PLANNER_GOAL in eng.topics
         self.mpc = None
         self.mpc_error: str | None = None
-        self.ref: M.Reference | None = None
+        self.refs: list[tuple[int, M.Reference]] = []  # logged references (stamp, message), by stamp
         self.logged_cmd: dict[int, np.ndarray] = {}
         self.mpc_rows: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []  # (t, shadow cmd, logged, err)
         self.win_every = int(eng.opt.shadow_mpc_every_s * _NS)
@@ -1270,14 +1398,14 @@ class _Shadow:
         self.decisions.append(row)
 
     def _vel_at(self, t: int) -> np.ndarray:
-        od = self._last_odom
-        return od.linear_velocity if od is not None else np.zeros(3)
-
-    _last_odom: M.Odometry | None = None
+        """The logged linear velocity (child frame) of the last odometry sample stamped <= t."""
+        est = self.eng.est
+        i = est.index_at_or_before(t)
+        v = est.x[i] if i >= 0 else None
+        return np.asarray(v, float) if v is not None else np.zeros(3)
 
     # ---- MPC ------------------------------------------------------------------------------
     def on_odometry(self, msg: M.Odometry) -> None:
-        self._last_odom = msg
         t = msg.stamp_ns
         if not self.have_goals:
             if self.next_plan is None:
@@ -1290,6 +1418,9 @@ class _Shadow:
         # MPC ticks: the first odometry sample at or after each period (the grid itself on simulated logs)
         if self.win_len <= 0 or (self._next_tick is not None and t < self._next_tick):
             return
+        self._tick(t, msg)
+
+    def _tick(self, t: int, msg: M.Odometry | Callable[[], M.Odometry]) -> None:
         self._next_tick = (t if self._next_tick is None else self._next_tick) + self.mpc_period
         if self._next_tick <= t:  # a gap in the odometry: restart the tick grid here
             self._next_tick = t + self.mpc_period
@@ -1297,7 +1428,35 @@ class _Shadow:
             self.t0 = t
         k, off = divmod(t - self.t0, max(1, self.win_every))
         if off < self.win_len:
-            self.eng.push(t, 4, "mpc", (int(k), msg))
+            self.eng.push(t, 4, "mpc", (int(k), msg if isinstance(msg, M.Odometry) else msg()))
+
+    def on_odometry_batch(self, b: M.OdometryBatch, rows: np.ndarray) -> None:
+        """:meth:`on_odometry` for the accepted samples ``rows`` of a batch (Python only at plans and ticks)."""
+        t = b.stamp_ns[rows]
+        tl = t.tolist()
+        n = len(tl)
+        if not self.have_goals:
+            i = 0
+            while i < n:
+                if self.next_plan is None:
+                    self.next_plan = tl[i]
+                i = bisect.bisect_left(tl, self.next_plan, i)
+                if i >= n:
+                    break
+                self.next_plan = tl[i] + self.every_plan
+                self.eng.push(tl[i], 3, "goal_none", None)
+                i += 1
+        if self.win_len <= 0:
+            return
+        i = 0
+        while i < n:
+            if self._next_tick is not None:
+                i = bisect.bisect_left(tl, self._next_tick, i)
+                if i >= n:
+                    break
+            r = int(rows[i])
+            self._tick(tl[i], lambda r=r: b.message(r))
+            i += 1
 
     t0: int | None = None
     _win_k: int = -1
@@ -1369,21 +1528,30 @@ class _Shadow:
 
     def on_message(self, msg: Any) -> None:
         if isinstance(msg, M.Reference):
-            self.ref = msg
+            if not self.refs or msg.stamp_ns >= self.refs[-1][0]:
+                self.refs.append((msg.stamp_ns, msg))
+                if len(self.refs) > 4096:  # (a window of 1 s at most is ever looked back)
+                    del self.refs[:2048]
         elif isinstance(msg, M.AttitudeCommand):
-            if self.t0 is not None and (msg.stamp_ns - self.t0) % max(1, self.win_every) < self.win_len:
+            # (before the first odometry sample the windows are not placed yet: keep, they are looked up by stamp)
+            if self.t0 is None or (msg.stamp_ns - self.t0) % max(1, self.win_every) < self.win_len:
                 self.logged_cmd[msg.stamp_ns] = np.array([msg.roll_rad, msg.pitch_rad, msg.yaw_rate_rad_s,
                                                           msg.vertical_velocity_m_s])
 
+    def _ref_at(self, t: int) -> M.Reference | None:
+        """The last logged reference stamped <= t (the one the onboard MPC tracked at t)."""
+        i = bisect.bisect_right(self.refs, t, key=lambda e: e[0]) - 1
+        return self.refs[i][1] if i >= 0 else None
+
     def _mpc_step(self, msg: M.Odometry) -> None:
-        if self.mpc is None or self.ref is None or self.mpc_error is not None:
+        r = self._ref_at(msg.stamp_ns)
+        if self.mpc is None or r is None or self.mpc_error is not None:
             return
         from tunnelreport.geometry.se3 import matrix_to_rpy
 
         R = self._onboard_R(msg)
         rpy = matrix_to_rpy(R)
         v_w = R @ msg.linear_velocity
-        r = self.ref
         try:
             p_on = self._onboard_p(msg)
             u = np.asarray(self.mpc.step(p_on, v_w, float(rpy[0]), float(rpy[1]), float(rpy[2]), r.position,

@@ -90,7 +90,8 @@ def _chunk_records_loop(buf, out):  # pragma: no cover - compiled by numba
 
 def chunk_records(data: bytes) -> tuple[np.ndarray, int]:
     """Records of a decompressed MCAP chunk: (M, 5) int64 rows (opcode, body offset, body length, channel id
-    and log time of message records, else -1 and 0), and a status: REC_OK, or why the record after the M
+    and log time of message records, else -1 and 0; a log time of 2^63 ns or more, past the year 2262, comes as
+    its int64 bits, negative), and a status: REC_OK, or why the record after the M
     returned is bad (REC_HEADER_CUT, REC_RUNS_PAST, REC_MESSAGE_SHORT: as ``mcapio.iter_chunk_records`` and
     the reader raise). Jitted with ``numba.njit(cache=True)`` on first call."""
     f = _jitted.get("chunk_records")

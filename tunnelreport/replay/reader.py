@@ -415,6 +415,31 @@ def _norm_type(name: str) -> str:
     return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
 
 
+class _Slab:
+    """One chunk's message records ((M, 5) int64 rows: opcode, body offset, body length, channel id, log
+    time) over its decompressed bytes ``data``, and the records' status (``replay.kernels.REC_*``)."""
+
+    __slots__ = ("data", "offset", "recs", "status")
+
+    def __init__(self, offset: int, data: bytes, recs: np.ndarray, status: int) -> None:
+        self.offset, self.data, self.recs, self.status = offset, data, recs, status
+
+    def records(self, rows: np.ndarray | None = None) -> Iterator[tuple[int, int, memoryview]]:
+        """(channel id, log time, CDR bytes) of the records (of ``rows`` only, when given), in order."""
+        r = self.recs if rows is None else self.recs[rows]
+        mv = memoryview(self.data)
+        for s0, n0, cid, t in zip(r[:, 1].tolist(), r[:, 2].tolist(), r[:, 3].tolist(), r[:, 4].tolist(),
+                                  strict=True):
+            yield cid, t, mv[s0 + 22:s0 + n0]
+
+    def check(self, io: Any) -> None:
+        """Raise ``McapDamage`` if the chunk's records end in damage (after its good records were read)."""
+        from tunnelreport.replay import kernels as RK
+
+        if self.status != RK.REC_OK:
+            raise io.McapDamage(self.offset, RK.REC_WHAT[self.status])
+
+
 class _McapSource:
     kind = "mcap"
 
@@ -575,22 +600,18 @@ class _McapSource:
         return True
 
     # -- messages --------------------------------------------------------------------------
-    def _messages_of(self, off: int, op: int, body: bytes, want: Callable[[int], bool] | None,
-                     t_lo: int | None = None, t_hi: int | None = None) -> Iterator[tuple[int, int, Any]]:
-        """(channel id, log time, CDR bytes) of the message records of a message or chunk record, for the
-        channels ``want`` takes (None: all); a chunk's schemas and channels are registered first."""
+    def _chunk_messages(self, off: int, body: bytes, want: Callable[[int], bool] | None, t_lo: int | None,
+                        t_hi: int | None) -> tuple[bytes, np.ndarray, int] | None:
+        """A chunk record's decompressed bytes, its message records for the channels ``want`` takes ((M, 5)
+        rows as ``replay.kernels.chunk_records``: opcode, body offset, body length, channel id, log time) and
+        the records' status; the chunk's schemas and channels are registered first. None when the chunk's
+        time range misses [t_lo, t_hi)."""
         io = self._io
-        unpack = struct.unpack_from
-        if op == 0x05:
-            cid, _, t, _ = unpack("<HIQQ", body, 0)
-            if want is None or want(cid):
-                yield cid, t, memoryview(body)[22:]
-            return
         ch = io.parse_chunk(off, body)
         if t_lo is not None and ch.message_end_time < t_lo:
-            return
+            return None
         if t_hi is not None and ch.message_start_time >= t_hi:
-            return
+            return None
         data = io.decompress_chunk(ch)
         from tunnelreport.replay import kernels as RK
 
@@ -603,16 +624,30 @@ class _McapSource:
         if want is not None and len(msg):
             ok = [c for c in np.unique(msg[:, 3]).tolist() if want(c)]
             msg = msg[np.isin(msg[:, 3], np.array(ok, np.int64))]
-        mv = memoryview(data)
-        for s0, n0, cid, t in zip(msg[:, 1].tolist(), msg[:, 2].tolist(), msg[:, 3].tolist(), msg[:, 4].tolist(),
-                                  strict=True):
-            yield cid, t, mv[s0 + 22:s0 + n0]
-        if status != RK.REC_OK:
-            raise io.McapDamage(off, RK.REC_WHAT[status])
+        return data, msg, status
+
+    def _messages_of(self, off: int, op: int, body: bytes, want: Callable[[int], bool] | None,
+                     t_lo: int | None = None, t_hi: int | None = None) -> Iterator[tuple[int, int, Any]]:
+        """(channel id, log time, CDR bytes) of the message records of a message or chunk record, for the
+        channels ``want`` takes (None: all); a chunk's schemas and channels are registered first."""
+        if op == 0x05:
+            cid, _, t, _ = struct.unpack_from("<HIQQ", body, 0)
+            if want is None or want(cid):
+                yield cid, t, memoryview(body)[22:]
+            return
+        got = self._chunk_messages(off, body, want, t_lo, t_hi)
+        if got is None:
+            return
+        slab = _Slab(off, *got)
+        yield from slab.records()
+        slab.check(self._io)
 
     def iter_raw(self, want: Callable[[int], bool], t_lo: int | None, t_hi: int | None,
-                 on_damage: Callable[[int, str], None]) -> Iterator[tuple[int, int, Any]]:
-        """(log_time, channel id, raw CDR) in file order; ``want(cid)`` filters channels."""
+                 on_damage: Callable[[int, str], None], slabs: bool = False) -> Iterator[Any]:
+        """(log_time, channel id, raw CDR) in file order; ``want(cid)`` filters channels. With ``slabs``, an
+        indexed chunk whose records are in log-time order and end before the next chunk starts comes as one
+        :class:`_Slab` instead (nothing read later can be older than its records, as the chunk index
+        declares)."""
         io = self._io
         cache: dict[int, bool] = {}
 
@@ -627,7 +662,7 @@ class _McapSource:
                 sm = self.summary
                 if sm is not None and sm.chunk_indexes:
                     idx = sorted(sm.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset))
-                    for ci in idx:
+                    for q, ci in enumerate(idx):
                         if t_lo is not None and ci.message_end_time < t_lo:
                             continue
                         if t_hi is not None and ci.message_start_time >= t_hi:
@@ -642,8 +677,25 @@ class _McapSource:
                         if length > self.size - ci.chunk_start_offset - 9:
                             raise io.McapDamage(ci.chunk_start_offset, "chunk runs past the end of the file")
                         body = f.read(length)
-                        for cid, t, raw in self._messages_of(ci.chunk_start_offset, 0x06, body, keep, t_lo, t_hi):
-                            yield t, cid, raw
+                        if not slabs:
+                            for cid, t, raw in self._messages_of(ci.chunk_start_offset, 0x06, body, keep, t_lo,
+                                                                 t_hi):
+                                yield t, cid, raw
+                            continue
+                        got = self._chunk_messages(ci.chunk_start_offset, body, keep, t_lo, t_hi)
+                        if got is None:
+                            continue
+                        slab = _Slab(ci.chunk_start_offset, *got)
+                        # a chunk in log-time order that ends before the next one starts: a slab
+                        nxt = idx[q + 1].message_start_time if q + 1 < len(idx) else None
+                        t_all = slab.recs[:, 4]
+                        if len(t_all) and bool((t_all[1:] >= t_all[:-1]).all()) and \
+                                (nxt is None or int(t_all[-1]) <= nxt):
+                            yield slab
+                        else:
+                            for cid, t, raw in slab.records():
+                                yield t, cid, raw
+                        slab.check(io)
                     return
                 scanner = io.RecordScanner(f, self.size)
                 scanner.check_magic()
@@ -830,13 +882,22 @@ class FlightLog:
     # -- messages ----------------------------------------------------------------------------
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
                  end_ns: int | None = None,
-                 keep: dict[str, Callable[[int], bool]] | None = None) -> Iterator[tuple[int, m.Message]]:
+                 keep: dict[str, Callable[[int], bool]] | None = None,
+                 odometry_batches: bool = False) -> Iterator[tuple[int, m.Message]]:
         """(log_time_ns, internal message) in log-time order, for ``start_ns <= log_time < end_ns``.
 
         ``topics`` are contract names (after remapping); None means every known topic.
         ``keep``: per contract topic, a predicate of a record's log time, asked in file order before the
         record is decoded (or reordered); records it declines are skipped and counted in ``stats.thinned``
-        (a caller that needs a high-rate topic only every so often saves the decoding).
+        (a caller that needs a high-rate topic only every so often saves the decoding). A predicate with a
+        ``mask(times)`` method (an int64 array of log times in file order -> bool array, the same answers)
+        is asked that way for a chunk at a time.
+
+        ``odometry_batches``: the nav_msgs/Odometry records of an in-order MCAP chunk (see
+        :meth:`_McapSource.iter_raw`) that share one byte layout come as one :class:`messages.OdometryBatch`
+        per topic, after the chunk's other messages (log time: the batch's last record). A consumer that
+        takes them must not depend on the order of odometry and other messages within a chunk (the replay
+        engine processes events by stamp, not by arrival).
         """
         wanted = None if topics is None else set(topics)
         keep = keep or {}
@@ -865,7 +926,9 @@ class FlightLog:
         last_good: int | None = None
         lo = -(2**63) if start_ns is None else int(start_ns)
         hi = 2**63 if end_ns is None else int(end_ns)
-        raw_iter = src.iter_raw(want, start_ns, end_ns, lambda off, what: damage.append((off, what)))
+        on_damage = lambda off, what: damage.append((off, what))  # noqa: E731
+        raw_iter = (src.iter_raw(want, start_ns, end_ns, on_damage, slabs=True) if src.kind == "mcap"
+                    else src.iter_raw(want, start_ns, end_ns, on_damage))
 
         def decode(t: int, cid: int, raw: bytes) -> list[m.Message]:
             kind, dec = decoders.get(cid) or decoder(cid)
@@ -884,33 +947,56 @@ class FlightLog:
                     stats.warnings.append(f"{self.path}: cannot decode a message at {t} ns: {e}")
             return []
 
+        def keeper(cid: int) -> Callable[[int], bool] | None:
+            k = keep_of.get(cid, 0)
+            if k == 0:
+                k = keep_of[cid] = keep.get(self._canonical(src.channels().get(cid, ("", ""))[0]))
+            return k
+
         push, pop = heapq.heappush, heapq.heappop
-        for t, cid, raw in raw_iter:
-            if not lo <= t < hi:
-                continue
-            if keep:
-                k = keep_of.get(cid, 0)
-                if k == 0:
-                    k = keep_of[cid] = keep.get(self._canonical(src.channels().get(cid, ("", ""))[0]))
-                if k is not None and not k(t):
-                    stats.thinned += 1
+        for item in raw_iter:
+            if type(item) is _Slab:
+                t_first = int(item.recs[0, 4])
+                if t_first >= max_seen:
+                    # nothing pending can come after the slab's records, nor anything read later before them
+                    while heap:
+                        t_out, _, c_out, r_out = pop(heap)
+                        last_out = last_good = t_out
+                        for msg in decode(t_out, c_out, r_out):
+                            stats.messages += 1
+                            yield t_out, msg
+                    rows = self._slab_rows(item, lo, hi, keeper)
+                    if len(rows):
+                        last_out = last_good = max_seen = int(item.recs[rows[-1], 4])
+                        yield from self._slab_messages(item, rows, decode, decoder, odometry_batches)
                     continue
-            if t < max_seen:
-                stats.reordered += 1
+                item = ((t, cid, raw) for cid, t, raw in item.records())
             else:
-                max_seen = t
-            if t < last_out:
-                stats.late_dropped += 1
-                continue
-            push(heap, (t, n, cid, bytes(raw)))
-            n += 1
-            edge = max_seen - W
-            while heap and heap[0][0] <= edge:
-                t_out, _, c_out, r_out = pop(heap)
-                last_out = last_good = t_out
-                for msg in decode(t_out, c_out, r_out):
-                    stats.messages += 1
-                    yield t_out, msg
+                item = (item,)
+            for t, cid, raw in item:
+                if not lo <= t < hi:
+                    continue
+                if keep:
+                    k = keeper(cid)
+                    if k is not None and not k(t):
+                        stats.thinned += 1
+                        continue
+                if t < max_seen:
+                    stats.reordered += 1
+                else:
+                    max_seen = t
+                if t < last_out:
+                    stats.late_dropped += 1
+                    continue
+                push(heap, (t, n, cid, bytes(raw)))
+                n += 1
+                edge = max_seen - W
+                while heap and heap[0][0] <= edge:
+                    t_out, _, c_out, r_out = pop(heap)
+                    last_out = last_good = t_out
+                    for msg in decode(t_out, c_out, r_out):
+                        stats.messages += 1
+                        yield t_out, msg
         while heap:
             t_out, _, c_out, r_out = pop(heap)
             last_good = t_out
@@ -920,6 +1006,55 @@ class FlightLog:
         if damage:
             off, what = damage[0]
             _damage(self.path, off, last_good, what, self.allow_partial, stats)
+
+    def _slab_rows(self, slab: _Slab, lo: int, hi: int, keeper: Callable[[int], Any]) -> np.ndarray:
+        """Indices of a slab's records inside [lo, hi) that the ``keep`` predicates take (asked in file
+        order, by ``mask`` where they have one); the others are counted in ``stats.thinned``."""
+        t = slab.recs[:, 4]
+        ok = (t >= lo) & (t < hi)
+        c = slab.recs[:, 3]
+        for cid in np.unique(c[ok]).tolist():
+            k = keeper(cid)
+            if k is None:
+                continue
+            idx = np.flatnonzero(ok & (c == cid))
+            mask = getattr(k, "mask", None)
+            taken = np.asarray(mask(t[idx]), bool) if mask is not None else \
+                np.fromiter((k(x) for x in t[idx].tolist()), bool, len(idx))
+            self.stats.thinned += int(len(idx) - taken.sum())
+            ok[idx[~taken]] = False
+        return np.flatnonzero(ok)
+
+    def _slab_messages(self, slab: _Slab, rows: np.ndarray, decode: Callable, decoder: Callable,
+                       batches: bool) -> Iterator[tuple[int, m.Message]]:
+        """The messages of a slab's ``rows`` in order; with ``batches``, each odometry channel whose records
+        share one layout as an OdometryBatch after the others."""
+        stats = self.stats
+        out: list[m.OdometryBatch] = []
+        if batches:
+            c = slab.recs[rows, 3]
+            for cid in np.unique(c).tolist():
+                kind, dec = decoder(cid)
+                if kind != "known" or getattr(dec, "odometry", None) is None:
+                    continue
+                sel = c == cid
+                mine = rows[sel]
+                b = dec.odometry.batch(slab.data, slab.recs[mine, 1] + 22, slab.recs[mine, 2] - 22,
+                                       self._canonical(self._src.channels()[cid][0]))
+                if b is None:  # not all in one layout: one at a time
+                    continue
+                stats.nonfinite += b[1]
+                if len(b[0]):
+                    out.append((int(slab.recs[mine[-1], 4]), b[0]))
+                rows = rows[~sel]
+                c = c[~sel]
+        for cid, t, raw in slab.records(rows):
+            for msg in decode(t, cid, bytes(raw)):
+                stats.messages += 1
+                yield t, msg
+        for t, b in out:
+            stats.messages += len(b)
+            yield t, b
 
     def _make_decoder(self, cid: int) -> tuple[str, Any]:
         src = self._src
@@ -935,7 +1070,7 @@ class FlightLog:
         return "known", lambda raw: conv(des(raw), name)
 
 
-_FAST_TYPES = (C.T_ODOMETRY, C.T_RANGE, C.T_CAMERA_INFO, C.T_ATTITUDE_COMMAND)
+_FAST_TYPES = (C.T_ODOMETRY, C.T_RANGE, C.T_CAMERA_INFO, C.T_ATTITUDE_COMMAND, C.T_POINTCLOUD2, C.T_POSE_STAMPED)
 
 
 def _fast_decoder(typ: str, name: str, conv: Callable[[Any, str], list[m.Message]],
@@ -952,6 +1087,9 @@ def _fast_decoder(typ: str, name: str, conv: Callable[[Any, str], list[m.Message
             if d is None:
                 return conv(des(raw), name)
             return [_odometry_from_values(d[0], d[1], d[2], d[3], name)]
+
+        if name != C.CONTROL_REFERENCE:  # (references are nav_msgs/Odometry too, but become m.Reference)
+            fast.odometry = odo  # its batch decoder (FlightLog._slab_messages)
     elif typ == C.T_RANGE:
         def fast(raw: bytes) -> list[m.Message]:
             d = cdr.decode_range(raw)
@@ -960,6 +1098,21 @@ def _fast_decoder(typ: str, name: str, conv: Callable[[Any, str], list[m.Message
             if math.isnan(d[6]):
                 raise _Skip("nonfinite")
             return [m.Range(d[0], _f32(d[6]), _f32(d[4]), _f32(d[5]), _f32(d[3]), d[1], name)]
+    elif typ == C.T_POINTCLOUD2:
+        def fast(raw: bytes) -> list[m.Message]:
+            d = cdr.decode_pointcloud2(raw)
+            if d is None:
+                return conv(des(raw), name)
+            return [m.PointCloud(d[0], pointcloud_xyz(d[2], d[3], d[6], d[7], d[4], d[5], d[8]), d[1], name)]
+    elif typ == C.T_POSE_STAMPED:
+        def fast(raw: bytes) -> list[m.Message]:
+            d = cdr.decode_pose_stamped(raw)
+            if d is None:
+                return conv(des(raw), name)
+            if not math.isfinite(sum(d[2])):
+                raise _Skip("nonfinite")
+            a = np.array(d[2])
+            return [m.PlannerGoal(d[0], a[0:3], _yaw(a[3:7]), topic=name)]
     elif typ == C.T_ATTITUDE_COMMAND:
         def fast(raw: bytes) -> list[m.Message]:
             d = cdr.decode_attitude_command(raw)
