@@ -219,6 +219,14 @@ def _odometry_head(mv: memoryview) -> tuple[int, str, str, int] | None:
     return stamp, frame_id, child, p
 
 
+def _u32s(mv: memoryview, p: int, count: int) -> tuple[tuple[int, ...], int] | None:
+    """``count`` uint32 at absolute offset ``p`` (aligned to 4 here) and the offset after them, or None."""
+    p = _at(p, 4)
+    if p + 4 * count > len(mv):
+        return None
+    return struct.unpack_from(f"<{count}I", mv, p), p + 4 * count
+
+
 _RANGE = struct.Struct("<4f")
 
 
@@ -259,77 +267,63 @@ def decode_pointcloud2(raw: bytes | memoryview) -> tuple[int, str, int, int, lis
     if h is None:
         return None
     stamp, frame_id, p = h
-    n = len(mv)
-    p = _at(p, 4)
-    if p + 12 > n:
+    g = _u32s(mv, p, 3)  # height, width, number of fields
+    if g is None or g[0][2] > _PC_MAX_FIELDS:
         return None
-    height, width, nf = struct.unpack_from("<III", mv, p)
-    p += 12
-    if nf > _PC_MAX_FIELDS:
-        return None
+    (height, width, nf), p = g
     fields = []
     for _ in range(nf):
         s = _string(mv, p)
-        if s is None:
+        off = None if s is None else _u32s(mv, s[1], 1)
+        if off is None or off[1] >= len(mv):
             return None
-        name, p = s
-        p = _at(p, 4)
-        if p + 9 > n:
+        cnt = _u32s(mv, off[1] + 1, 1)  # after the datatype byte
+        if cnt is None:
             return None
-        (off,) = struct.unpack_from("<I", mv, p)
-        dt = mv[p + 4]
-        p = _at(p + 5, 4)
-        if p + 4 > n:
-            return None
-        (cnt,) = struct.unpack_from("<I", mv, p)
-        p += 4
-        fields.append(PointField(name, off, dt, cnt))
-    if p + 1 > n:
+        fields.append(PointField(s[0], off[0][0], mv[off[1]], cnt[0][0]))
+        p = cnt[1]
+    if p >= len(mv):
         return None
     big = mv[p] != 0
-    p = _at(p + 1, 4)
-    if p + 12 > n:
+    g = _u32s(mv, p + 1, 3)  # point_step, row_step, data length
+    if g is None:
         return None
-    point_step, row_step, nd = struct.unpack_from("<III", mv, p)
-    p += 12
+    (point_step, row_step, nd), p = g
     end = p + nd + 1  # data, is_dense
-    if not end <= n <= end + 3:
+    if not end <= len(mv) <= end + 3:
         return None
     return stamp, frame_id, int(height), int(width), fields, big, int(point_step), int(row_step), mv[p:p + nd]
 
 
+def _header_then_f64(raw: bytes | memoryview, st: struct.Struct) -> tuple[int, str, tuple] | None:
+    """(stamp_ns, frame_id, values) of a little-endian CDR message that is a std_msgs/Header followed by the
+    float64 block ``st`` and nothing else (up to 3 bytes of padding), or None."""
+    mv = memoryview(raw)
+    h = _header(mv)
+    if h is None:
+        return None
+    stamp, frame_id, p = h
+    p = _at(p, 8)
+    if not p + st.size <= len(mv) <= p + st.size + 3:
+        return None
+    return stamp, frame_id, st.unpack_from(mv, p)
+
+
 _POSE7 = struct.Struct("<7d")
+_CMD = struct.Struct("<4d")
 
 
 def decode_pose_stamped(raw: bytes | memoryview) -> tuple[int, str, tuple] | None:
     """A little-endian CDR geometry_msgs/PoseStamped without rosbags: ``(stamp_ns, frame_id, (x, y, z, qx, qy,
     qz, qw))``, or None when the bytes do not have exactly that layout."""
-    mv = memoryview(raw)
-    h = _header(mv)
-    if h is None:
-        return None
-    stamp, frame_id, p = h
-    p = _at(p, 8)
-    if not p + 56 <= len(mv) <= p + 59:
-        return None
-    return stamp, frame_id, _POSE7.unpack_from(mv, p)
-
-
-_CMD = struct.Struct("<4d")
+    return _header_then_f64(raw, _POSE7)
 
 
 def decode_attitude_command(raw: bytes | memoryview) -> tuple[int, str, float, float, float, float] | None:
     """A little-endian CDR tunnelreport_msgs/AttitudeCommand without rosbags: ``(stamp_ns, frame_id, roll,
     pitch, yaw_rate, vertical_velocity)``, or None when the bytes do not have exactly that layout."""
-    mv = memoryview(raw)
-    h = _header(mv)
-    if h is None:
-        return None
-    stamp, frame_id, p = h
-    p = _at(p, 8)
-    if not p + 32 <= len(mv) <= p + 35:
-        return None
-    return (stamp, frame_id, *_CMD.unpack_from(mv, p))
+    d = _header_then_f64(raw, _CMD)
+    return None if d is None else (d[0], d[1], *d[2])
 
 
 def decode_camera_info(raw: bytes | memoryview) -> tuple[int, str, int, int, str, np.ndarray, np.ndarray] | None:
