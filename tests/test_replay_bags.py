@@ -90,23 +90,36 @@ def test_ros2_db3_reads_like_the_mcap(mcap_flight):
     assert open_log(bag / "db3bag.db3").kind == "rosbag2"  # the .db3 file itself opens its folder
 
 
-def test_ros2_mcap_bag_folder_reads_like_the_mcap(mcap_flight):
-    """A rosbag2 folder with MCAP storage (metadata.yaml + .mcap) written by rosbags."""
+@pytest.mark.parametrize("compression", [None, "message"])
+def test_ros2_mcap_bag_folder_reads_like_the_mcap(mcap_flight, compression):
+    """A rosbag2 folder with MCAP storage (metadata.yaml + .mcap) written by rosbags: read with this package's
+    MCAP reader (odometry batches included) and its custom_data as metadata; with rosbag2's own compression
+    (per message here) through rosbags. The same messages either way."""
     from rosbags.highlevel import AnyReader
     from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.rosbag2.writer import CompressionFormat, CompressionMode
+
+    from tunnelreport.replay.reader import _McapSource
 
     d, p, want = mcap_flight
-    bag = d / "mcapbag"
-    with AnyReader([p]) as r, Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP) as w:
+    bag = d / f"mcapbag_{compression}"
+    w = Writer(bag, version=8, storage_plugin=StoragePlugin.MCAP)
+    if compression:
+        w.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)  # (before the bag opens)
+    with AnyReader([p]) as r, w:
+        w.set_custom_data("flight", "tunnel-7")
         conns = {c.id: w.add_connection(c.topic, c.msgtype, typestore=C.typestore()) for c in r.connections}
         for c, t, raw in r.messages():
             w.write(conns[c.id], t, raw)
     log = open_log(bag)
-    assert log.kind == "rosbag2"
+    assert log.kind == "rosbag2" and isinstance(log._src, _McapSource) == (compression is None)
+    assert log.metadata()["rosbag2"] == {"flight": "tunnel-7"}
     got = list(log.messages())
     assert [t for t, _ in got] == [t for t, _ in want]
     for (_, a), (_, b) in zip(got, want, strict=True):
         _same(a, b)
+    batched = list(open_log(bag).messages(odometry_batches=True))
+    assert any(isinstance(x, m.OdometryBatch) for _, x in batched) == (compression is None)
 
 
 def test_empty_log(tmp_path):

@@ -717,6 +717,63 @@ class _McapSource:
         pass
 
 
+class _Rosbag2McapSource(_McapSource):
+    """A rosbag2 folder stored as one uncompressed MCAP file (``ros2 bag record -s mcap``), read with this
+    package's MCAP reader (the chunk-at-a-time paths and the hand-written decoders) instead of rosbags'; the
+    folder's ``custom_data`` comes as metadata record ``rosbag2``."""
+
+    kind = "rosbag2"
+
+    def __init__(self, path: Path, custom: dict[str, str]) -> None:
+        super().__init__(path)
+        self._custom = custom
+
+    def scan(self, allow_partial: bool, stats: ReadStats) -> dict:
+        fresh = self._scan_result is None
+        res = super().scan(allow_partial, stats)
+        if fresh:  # (rosbag2's own "rosbag2" record repeats metadata.yaml: custom_data is what a bag carries)
+            res["metadata"] = [e for e in res["metadata"] if e[0] != "rosbag2"]
+            if self._custom:
+                res["metadata"].insert(0, ("rosbag2", dict(self._custom)))
+        return res
+
+
+def _rosbag2_info(folder: Path) -> dict | None:
+    """The ``rosbag2_bagfile_information`` of a rosbag2 folder's metadata.yaml, None if it does not parse
+    (rosbags then reports what is wrong)."""
+    try:
+        from ruamel.yaml import YAML
+
+        info = YAML(typ="safe").load((folder / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        return info if isinstance(info, dict) else None
+    except Exception:  # noqa: BLE001 - any failure: no information
+        return None
+
+
+def _custom_data(info: dict | None) -> dict[str, str]:
+    c = (info or {}).get("custom_data") or {}
+    return {str(k): str(v) for k, v in dict(c).items()} if isinstance(c, dict) else {}
+
+
+def _rosbag2_mcap(folder: Path) -> tuple[Path, dict[str, str]] | None:
+    """(the MCAP file, custom_data) of a rosbag2 folder whose metadata.yaml declares MCAP storage in one
+    file without rosbag2 compression (which compresses whole files or messages: left to rosbags), else None."""
+    info = _rosbag2_info(folder)
+    if info is None:
+        return None
+    files = list(info.get("relative_file_paths") or [])
+    if info.get("storage_identifier") != "mcap" or info.get("compression_mode") or len(files) != 1:
+        return None
+    f = folder / str(files[0])
+    try:
+        with open(f, "rb") as fh:
+            if fh.read(8) != b"\x89MCAP0\r\n":
+                return None
+    except OSError:
+        return None
+    return f, _custom_data(info)
+
+
 class _BagSource:
     """ROS 1 .bag / ROS 2 bag folder through rosbags' AnyReader."""
 
@@ -749,11 +806,9 @@ class _BagSource:
         if n:
             start, end = r.start_time, r.end_time - 1  # rosbags reports end as last + 1 ns
         md: list = []
-        with_custom = [getattr(x, "metadata", None) for x in getattr(r, "readers", [])]
-        for meta in with_custom:
-            custom = meta.get("custom_data") if isinstance(meta, dict) else None
-            if custom:
-                md.append(("rosbag2", {str(k): str(v) for k, v in custom.items()}))
+        custom = _custom_data(_rosbag2_info(self.path)) if self.kind == "rosbag2" else {}
+        if custom:
+            md.append(("rosbag2", custom))
         return {"counts": {i: c.msgcount for i, c in self._conns.items()}, "start": start, "end": end,
                 "metadata": md, "attachments": []}
 
@@ -927,7 +982,7 @@ class FlightLog:
         lo = -(2**63) if start_ns is None else int(start_ns)
         hi = 2**63 if end_ns is None else int(end_ns)
         on_damage = lambda off, what: damage.append((off, what))  # noqa: E731
-        raw_iter = (src.iter_raw(want, start_ns, end_ns, on_damage, slabs=True) if src.kind == "mcap"
+        raw_iter = (src.iter_raw(want, start_ns, end_ns, on_damage, slabs=True) if isinstance(src, _McapSource)
                     else src.iter_raw(want, start_ns, end_ns, on_damage))
 
         def decode(t: int, cid: int, raw: bytes) -> list[m.Message]:
@@ -1064,7 +1119,7 @@ class FlightLog:
         des = src.deserializer(cid) if conv is not None else None
         if conv is None or des is None:
             return "unknown", typ or "(no schema)"
-        if src.kind == "mcap" and typ in src._fast_types and \
+        if isinstance(src, _McapSource) and typ in src._fast_types and \
                 src._channels[cid].message_encoding == "cdr":
             return "known", _fast_decoder(typ, name, conv, des)
         return "known", lambda raw: conv(des(raw), name)
@@ -1145,7 +1200,9 @@ def open_log(path: str | Path, topics_map: dict[str, str] | None = None, *, allo
         raise LogError(f"flight log not found: {p}")
     if p.is_dir():
         if (p / "metadata.yaml").exists():
-            return FlightLog(p, _BagSource(p, "rosbag2"), topics_map, allow_partial, reorder_window_ns)
+            m2 = _rosbag2_mcap(p)
+            src = _Rosbag2McapSource(*m2) if m2 is not None else _BagSource(p, "rosbag2")
+            return FlightLog(p, src, topics_map, allow_partial, reorder_window_ns)
         mcaps = sorted(p.glob("*.mcap"))
         if len(mcaps) == 1:
             p = mcaps[0]
