@@ -61,7 +61,8 @@ def mcap_flight(tmp_path_factory):
 
 
 def test_ros2_db3_reads_like_the_mcap(mcap_flight):
-    """Copy the CDR payloads into a rosbag2 sqlite3 bag (latched /tf_static) with rosbags' writer."""
+    """Copy the CDR payloads into a rosbag2 sqlite3 bag (latched /tf_static) with rosbags' writer: read through
+    rosbags, decoded by the hand-written CDR decoders where the bag defines the types as the contract does."""
     from rosbags.highlevel import AnyReader
     from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
     from rosbags.rosbag2 import Writer
@@ -81,6 +82,7 @@ def test_ros2_db3_reads_like_the_mcap(mcap_flight):
     assert (bag / "db3bag.db3").exists()
     log = open_log(bag)
     assert log.kind == "rosbag2"
+    assert {C.T_ODOMETRY, C.T_POINTCLOUD2, C.T_RANGE} <= log._src._fast_types  # (the hand-written CDR decoders)
     got = list(log.messages())
     assert len(got) == len(want)
     for (ta, a), (tb, b) in zip(got, want, strict=True):

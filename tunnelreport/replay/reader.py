@@ -415,6 +415,19 @@ def _norm_type(name: str) -> str:
     return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
 
 
+def _same_definitions(ts: Any) -> frozenset[str]:
+    """The types of ``_FAST_TYPES`` that typestore ``ts`` defines exactly as the contract does: the
+    hand-written CDR decoders apply to those."""
+    fast = set()
+    for typ in _FAST_TYPES if ts is not None else ():
+        try:
+            if ts.generate_msgdef(typ, ros_version=2) == C.typestore().generate_msgdef(typ, ros_version=2):
+                fast.add(typ)
+        except Exception:  # noqa: BLE001 - not in the log's definitions
+            pass
+    return frozenset(fast)
+
+
 class _Slab:
     """One chunk's message records ((M, 5) int64 rows: opcode, body offset, body length, channel id, log
     time) over its decompressed bytes ``data``, and the records' status (``replay.kernels.REC_*``)."""
@@ -483,14 +496,7 @@ class _McapSource:
                 self.bad_schemas.add(sid)
         ts = get_typestore(Stores.EMPTY)
         ts.register(typs)
-        fast = set()
-        for typ in _FAST_TYPES:  # the hand-written CDR decoders apply where the log's definition is ours
-            try:
-                if ts.generate_msgdef(typ, ros_version=2) == C.typestore().generate_msgdef(typ, ros_version=2):
-                    fast.add(typ)
-            except Exception:  # noqa: BLE001 - not in the log's schemas
-                pass
-        self._fast_types = frozenset(fast)
+        self._fast_types = _same_definitions(ts)
         self._store, self._store_key = ts, key
         return ts
 
@@ -789,7 +795,9 @@ class _BagSource:
             raise LogDamageError(path, None, None, f"cannot open {kind}: {type(e).__name__}: {e}") from None
         self._conns = {i: c for i, c in enumerate(self.reader.connections)}
         self._ids = {id(c): i for i, c in self._conns.items()}
-        self._fast_types: frozenset[str] = frozenset()
+        # ROS 2 bags carry CDR: the hand-written decoders apply where the bag's definition is ours
+        self._fast_types = _same_definitions(getattr(self.reader, "typestore", None)) if kind == "rosbag2" \
+            else frozenset()
 
     def channels(self) -> dict[int, tuple[str, str]]:
         return {i: (c.topic, c.msgtype) for i, c in self._conns.items()}
@@ -1119,8 +1127,8 @@ class FlightLog:
         des = src.deserializer(cid) if conv is not None else None
         if conv is None or des is None:
             return "unknown", typ or "(no schema)"
-        if isinstance(src, _McapSource) and typ in src._fast_types and \
-                src._channels[cid].message_encoding == "cdr":
+        if typ in src._fast_types and (src.kind == "rosbag2" if isinstance(src, _BagSource)
+                                       else src._channels[cid].message_encoding == "cdr"):
             return "known", _fast_decoder(typ, name, conv, des)
         return "known", lambda raw: conv(des(raw), name)
 
