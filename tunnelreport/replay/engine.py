@@ -236,10 +236,6 @@ def _in_force_many(history: list[tuple], t: np.ndarray, ncols: int) -> np.ndarra
     return out
 
 
-def _first_per_period(period_ns: int) -> _FirstPerPeriod:
-    return _FirstPerPeriod(period_ns)
-
-
 def _T(p: np.ndarray, R: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R
@@ -598,7 +594,6 @@ class _Engine:
         # event queue: (stamp, order, seq, kind, payload)
         self.events: list = []
         self.seq = 0
-        self.t_first: int | None = None
         self.t_last_odom: int | None = None
         self.trig_fn = _trigger_stamp_fn(ctx.cfg, rig) if ctx.trigger_mode == "rig" else None
         self.n_trig = 0
@@ -695,7 +690,7 @@ class _Engine:
         keep: dict[str, Callable[[int], bool]] = {}
         if self.keep_every and not any(C.camera_info_topic(c) in self.topics for c in M.CAMERA_NAMES):
             # without images, ground truth only fills the pose table's rows: decode one per row period
-            keep[C.GROUND_TRUTH_ODOMETRY] = _first_per_period(self.keep_every)
+            keep[C.GROUND_TRUTH_ODOMETRY] = _FirstPerPeriod(self.keep_every)
         if self.shadow is not None:
             keep[C.CONTROL_COMMAND] = self.shadow.command_wanted
         start, end = log.start_ns, log.end_ns
@@ -706,8 +701,6 @@ class _Engine:
             batch = M.OdometryBatch
             batched: set[str] = set()  # topics of the batches since the last drain (one chunk's)
             for lt, msg in log.messages(want, keep=keep, odometry_batches=True):
-                if self.t_first is None:
-                    self.t_first = lt
                 if type(msg) is batch:
                     if msg.topic in batched:  # the next chunk's
                         batched.clear()
@@ -763,14 +756,8 @@ class _Engine:
             self._keep_pose(msg, pl)
             if self.shadow is not None:
                 self.shadow.on_odometry(msg)
-            if self.trig_fn is not None:
-                while self.next_trig <= msg.stamp_ns:
-                    self.push(self.next_trig, 0, "trigger", None)
-                    self.n_trig += 1
-                    self.next_trig = self.trig_fn(self.n_trig)
-            ev = self.events
-            if (ev and ev[0][0] < msg.stamp_ns) or self.tum is not None:  # (else nothing is due: drain would
-                self.drain()                                                # only trim, which can wait)
+            self._push_triggers(msg.stamp_ns)
+            self._drain_due()
         elif isinstance(msg, M.PointCloud):
             if self.has_depth:
                 # the simulator integrates its take-off cloud before the take-off trigger (see module doc)
@@ -829,24 +816,23 @@ class _Engine:
         self.est.add_many(ta, P, va[:, 3:7], va[:, 7:10])
         t_last = int(ta[-1])
         self.t_last_odom = t_last
-        pl = P.tolist()
-        prev = self._prev_p
-        for x in pl:  # (as _keep_pose: math.dist, summed in order)
-            if prev is not None:
-                self.path_len += math.dist(x, prev)
-            prev = x
-        self._prev_p = prev
+        self._extend_path(P.tolist())
         for i in self._new_periods(ta, "_last_kept"):
             self.poses_kept.append((int(ta[i]), va[i, 0:3], va[i, 3:7]))
         if self.shadow is not None:
             self.shadow.on_odometry_batch(b, ia)
+        self._push_triggers(t_last)
+
+    def _push_triggers(self, t: int) -> None:
+        """Queue the rig's trigger-grid stamps up to odometry stamp ``t`` (rig-trigger mode)."""
         if self.trig_fn is not None:
-            while self.next_trig <= t_last:
+            while self.next_trig <= t:
                 self.push(self.next_trig, 0, "trigger", None)
                 self.n_trig += 1
                 self.next_trig = self.trig_fn(self.n_trig)
 
     def _drain_due(self) -> None:
+        """Drain if an event is older than the newest pose (else drain would only trim, which can wait)."""
         ev = self.events
         if (ev and self.t_last_odom is not None and ev[0][0] < self.t_last_odom) or self.tum is not None:
             self.drain()
@@ -861,10 +847,17 @@ class _Engine:
             setattr(self, attr, max(last, int(bk[-1])))
         return np.flatnonzero(new).tolist()
 
+    def _extend_path(self, points: list[list[float]]) -> None:
+        """Add the estimated path through ``points`` (positions as lists, in order) to ``path_len``."""
+        prev = self._prev_p
+        for x in points:
+            if prev is not None:
+                self.path_len += math.dist(x, prev)
+            prev = x
+        self._prev_p = prev
+
     def _keep_pose(self, msg: M.Odometry, pl: list[float]) -> None:
-        if self._prev_p is not None:
-            self.path_len += math.dist(pl, self._prev_p)
-        self._prev_p = pl
+        self._extend_path([pl])
         t = msg.stamp_ns
         b = t // self.keep_every if self.keep_every else t
         if b > self._last_kept:
@@ -1418,9 +1411,11 @@ class _Shadow:
         # MPC ticks: the first odometry sample at or after each period (the grid itself on simulated logs)
         if self.win_len <= 0 or (self._next_tick is not None and t < self._next_tick):
             return
-        self._tick(t, msg)
+        self._tick(t, lambda: msg)
 
-    def _tick(self, t: int, msg: M.Odometry | Callable[[], M.Odometry]) -> None:
+    def _tick(self, t: int, message: Callable[[], M.Odometry]) -> None:
+        """An MPC tick at odometry stamp ``t``: the next tick's time, and an event when t is in a window
+        (``message()`` gives the sample, built only then)."""
         self._next_tick = (t if self._next_tick is None else self._next_tick) + self.mpc_period
         if self._next_tick <= t:  # a gap in the odometry: restart the tick grid here
             self._next_tick = t + self.mpc_period
@@ -1428,7 +1423,7 @@ class _Shadow:
             self.t0 = t
         k, off = divmod(t - self.t0, max(1, self.win_every))
         if off < self.win_len:
-            self.eng.push(t, 4, "mpc", (int(k), msg if isinstance(msg, M.Odometry) else msg()))
+            self.eng.push(t, 4, "mpc", (int(k), message()))
 
     def on_odometry_batch(self, b: M.OdometryBatch, rows: np.ndarray) -> None:
         """:meth:`on_odometry` for the accepted samples ``rows`` of a batch (Python only at plans and ticks)."""

@@ -649,9 +649,9 @@ class _McapSource:
         slab.check(self._io)
 
     def iter_raw(self, want: Callable[[int], bool], t_lo: int | None, t_hi: int | None,
-                 on_damage: Callable[[int, str], None], slabs: bool = False) -> Iterator[Any]:
-        """(log_time, channel id, raw CDR) in file order; ``want(cid)`` filters channels. With ``slabs``, an
-        indexed chunk whose records are in log-time order and end before the next chunk starts comes as one
+                 on_damage: Callable[[int, str], None]) -> Iterator[Any]:
+        """(log_time, channel id, raw CDR) in file order; ``want(cid)`` filters channels. An indexed chunk
+        whose records are in log-time order and end before the next chunk starts comes as one
         :class:`_Slab` instead (nothing read later can be older than its records, as the chunk index
         declares)."""
         io = self._io
@@ -683,11 +683,6 @@ class _McapSource:
                         if length > self.size - ci.chunk_start_offset - 9:
                             raise io.McapDamage(ci.chunk_start_offset, "chunk runs past the end of the file")
                         body = f.read(length)
-                        if not slabs:
-                            for cid, t, raw in self._messages_of(ci.chunk_start_offset, 0x06, body, keep, t_lo,
-                                                                 t_hi):
-                                yield t, cid, raw
-                            continue
                         got = self._chunk_messages(ci.chunk_start_offset, body, keep, t_lo, t_hi)
                         if got is None:
                             continue
@@ -989,9 +984,7 @@ class FlightLog:
         last_good: int | None = None
         lo = -(2**63) if start_ns is None else int(start_ns)
         hi = 2**63 if end_ns is None else int(end_ns)
-        on_damage = lambda off, what: damage.append((off, what))  # noqa: E731
-        raw_iter = (src.iter_raw(want, start_ns, end_ns, on_damage, slabs=True) if isinstance(src, _McapSource)
-                    else src.iter_raw(want, start_ns, end_ns, on_damage))
+        raw_iter = src.iter_raw(want, start_ns, end_ns, lambda off, what: damage.append((off, what)))
 
         def decode(t: int, cid: int, raw: bytes) -> list[m.Message]:
             kind, dec = decoders.get(cid) or decoder(cid)
