@@ -8,7 +8,8 @@ methods interleaved frame by frame in rotating order; the figure of merit is the
 ratios. One core: OMP_NUM_THREADS = NUMBA_NUM_THREADS = 1, set before the imports, and the process pinned to
 one CPU (``TR_BENCH_ALL_CORES=1`` leaves it free, and Open3D then uses a second thread).
 
-Methods: ``ours_depth`` = ``integrate_depth`` (back-projection fused into the bundling pass, full
+Methods: ``ours_depth`` = ``integrate_depth`` (back-projection fused into the bundling pass, whose keys are
+float32 (mapping/kernels.py ``_REL_OFF``; the float64 pass it replaced is timed beside it), full
 free-space carving, hit counts and weights); ``ours_cloud`` = ``integrate_sensor_cloud`` of the
 optical-frame cloud (the PointCloud2 of a log; transform fused into the kernel); Open3D VBG (tsdf +
 weight, float32, block resolution 16 and 8, truncation 4 voxels) = ``compute_unique_block_coordinates``
@@ -239,6 +240,43 @@ def bench_flight_64x48(n_frames: int = 170) -> dict:
             "p90_ms": float(np.percentile(t, 90)), "classify_median_ms": float(np.median(cls[10:]))}
 
 
+def bench_bundling(W: int, H: int, f: float, reps: int) -> dict:
+    """The first pass alone (distinct end voxels of a frame): ``bundle_depth`` (float32 keys, float64 only
+    where a point is within 1e-3 voxel of a face) against ``_bundle_depth64`` (the float64 pass it replaced,
+    kept as its fallback), and ``bundle_points`` of the world cloud against ``_bundle_points64``; same frames,
+    interleaved. Both return the same bundles (checked here on every frame)."""
+    from tunnelreport.mapping import kernels as K
+
+    Kp, poses, depths = make_frames(W, H, f)
+    inv = 1.0 / VOXEL_M
+    clouds = [backproject(d, Kp) @ T[:3, :3].T + T[:3, 3] for d, T in zip(depths, poses, strict=True)]
+
+    def calls(n: int) -> dict:
+        T = poses[n]
+        R, t = np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3])
+        dargs = (depths[n], 1e-3, Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2], R, t, RANGE_M, inv)
+        return {"depth_f32": (K.bundle_depth, dargs), "depth_f64": (K._bundle_depth64, dargs),
+                "cloud_f32": (K.bundle_points, (clouds[n], t, RANGE_M, inv)),
+                "cloud_f64": (K._bundle_points64, (clouds[n], t, RANGE_M, inv))}
+
+    times: dict[str, list[float]] = {}
+    same = True
+    for rep in range(reps + 1):
+        for n in range(len(poses)):
+            out = {}
+            for name, (fn, a) in calls(n).items():
+                t0 = time.perf_counter()
+                out[name] = fn(*a)
+                if rep > 0:
+                    times.setdefault(name, []).append(time.perf_counter() - t0)
+            for kind in ("depth", "cloud"):
+                same &= all(np.array_equal(x, y) for x, y in zip(out[f"{kind}_f32"], out[f"{kind}_f64"], strict=True))
+    med = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
+    return {**{f"{k}_ms": round(v, 3) for k, v in med.items()},
+            "depth_ratio_f32_vs_f64": round(med["depth_f32"] / med["depth_f64"], 3),
+            "cloud_ratio_f32_vs_f64": round(med["cloud_f32"] / med["cloud_f64"], 3), "identical": bool(same)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=9, help="timed repetitions (after one warm-up)")
@@ -252,6 +290,7 @@ def main() -> None:
     vmap = big.pop("map")
     small.pop("map")
     flight = bench_flight_64x48()
+    bundling = bench_bundling(640, 480, 525.0, args.reps)
     vmap.refresh_classes()
     gains = {ds: bench_gain(vmap, d_sensed=ds) for ds in (1.5, 2.5, 3.5)}
     gain = gains[2.5]
@@ -270,6 +309,7 @@ def main() -> None:
               f"ours_cloud {r['ratio_ours_cloud_vs_vbg16']:.3f}, vbg8 {r['ratio_vbg8_vs_vbg16']:.3f}; "
               f"depth path == cloud path: {r['depth_path_equals_cloud_path']}")
     print(f"--- 64x48 flight sequence (one map, 0.2 m between frames): {flight}")
+    print(f"--- 640x480 bundling pass alone, float32 keys vs float64 (same frames): {bundling}")
     for ds, g in gains.items():
         print(f"--- gain, d_sensed {ds} m: {g}")
     print(f"--- memory: {vmap.bytes_per_voxel():.3f} bytes per voxel of capacity, {vmap.n_blocks} blocks, "
@@ -282,6 +322,8 @@ def main() -> None:
         "integrate_64x48_ms": small["ours_depth"]["median_ms"],
         "open3d_64x48_ms": small["vbg16"]["median_ms"],
         "integrate_64x48_flight_ms": flight["median_ms"],
+        "bundle_depth_ratio_f32_vs_f64": bundling["depth_ratio_f32_vs_f64"],
+        "bundle_cloud_ratio_f32_vs_f64": bundling["cloud_ratio_f32_vs_f64"],
         "gain_eval_us_median": gain["median_us"],
         "gain_eval_us_median_d1.5": gains[1.5]["median_us"],
         "gain_eval_us_median_d3.5": gains[3.5]["median_us"],

@@ -107,6 +107,71 @@ def test_bundle_depth_matches_reference_of_backprojection(seed):
     assert np.array_equal(e, re_) and np.array_equal(h, rh) and np.array_equal(c, rc)
 
 
+def _same(a: tuple, b: tuple) -> bool:
+    """Bundles (ends, ends_hit, ends_count) equal bit for bit."""
+    return len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def _adversarial_cloud(rng: np.random.Generator, origin: np.ndarray, vs: float, max_range: float) -> np.ndarray:
+    """Points where a float32 key could go wrong: on voxel faces (and 1e-9 voxel off them), exactly at
+    max_range (and 1 ulp either side), non-finite, beyond float32's range, repeated (runs)."""
+    pts = _points_cloud(rng, origin, 400, max_range)
+    pts[40:120] = np.round(pts[40:120] / vs) * vs + rng.choice([0.0, 1e-9 * vs, -1e-9 * vs], (80, 3))
+    d = rng.normal(size=(30, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = max_range * np.array([1.0, 1.0 + 2.3e-16, 1.0 - 2.3e-16])[rng.integers(0, 3, 30)]
+    pts[120:150] = origin + d * r[:, None]
+    pts[150, 0] = 1e200
+    pts[151, 2] = -np.inf
+    pts[152] = origin + 1e-40
+    pts[153:160] = pts[152]
+    return pts
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), vs=st.sampled_from([0.05, 0.2, 0.35]), far=st.booleans(),
+       grid=st.booleans(), f32=st.booleans())
+def test_float32_first_pass_is_bit_identical(seed, vs, far, grid, f32):
+    """bundle_points / bundle_points_tf / bundle_depth decide most keys in float32 (mapping/kernels.py,
+    ``_REL_OFF``) and must return exactly what their float64 passes (the reference's arithmetic) return."""
+    rng = np.random.default_rng(seed)
+    o = rng.uniform(-3, 3, 3) * (2500.0 if far else 1.0)  # far: 5 km tunnel coordinates
+    if grid:
+        o = np.round(o / vs) * vs  # the sensor on a voxel corner
+    pts = _adversarial_cloud(rng, o, vs, 4.0)
+    with np.errstate(over="ignore"):  # 1e200 -> inf in float32
+        cloud = pts.astype(np.float32) if f32 else pts
+    got = K.bundle_points(cloud, o, 4.0, 1.0 / vs)
+    assert _same(got, K._bundle_points64(cloud, o, 4.0, 1.0 / vs))
+    if not f32:  # against the plain-Python reference too
+        assert _same(got, ref.bundle_ref(cloud, o, 4.0, 1.0 / vs))
+    ang = rng.uniform(-math.pi, math.pi)
+    R = np.array([[math.cos(ang), -math.sin(ang), 0], [math.sin(ang), math.cos(ang), 0], [0, 0, 1.0]])
+    sensor = cloud - (o.astype(cloud.dtype) if f32 else o)
+    assert _same(K.bundle_points_tf(sensor, R, o, 4.0, 1.0 / vs), K._bundle_points_tf64(sensor, R, o, 4.0, 1.0 / vs))
+    # a depth image: face-aligned depths, tiny / negative / non-finite ones, uint16 millimetres
+    H, W = 16, 20
+    depth = rng.uniform(0.05, 6.0, (H, W))
+    depth[rng.random((H, W)) < 0.3] = np.round(depth[rng.random((H, W)) < 0.3].mean() / vs) * vs
+    depth[0, :4] = [np.nan, np.inf, -1.0, 1e-320]
+    depth[1, :2] = [1e-50, 4.0]
+    depth[:, 7] = depth[:, 6]
+    fx, fy, cx, cy = 14.0, 13.0, 9.5, 7.5
+    for d, scale in ((depth.astype(np.float32) if f32 else depth, 1.0),
+                     (np.clip(np.nan_to_num(depth * 1000), 0, 65535).astype(np.uint16), 1e-3)):
+        assert _same(K.bundle_depth(d, scale, fx, fy, cx, cy, R, o, 4.0, 1.0 / vs),
+                     K._bundle_depth64(d, scale, fx, fy, cx, cy, R, o, 4.0, 1.0 / vs))
+
+
+def test_float32_first_pass_falls_back_when_offsets_do_not_fit():
+    """A range over ~500 voxels does not fit the packed relative offsets: the float64 pass runs."""
+    rng = np.random.default_rng(3)
+    o = np.array([0.1, 0.2, 0.3])
+    pts = o + rng.normal(size=(200, 3)) * 20.0
+    a = K.bundle_points(pts, o, 60.0, 1.0 / 0.1)  # 600 voxels
+    assert _same(a, ref.bundle_ref(pts, o, 60.0, 1.0 / 0.1)) and len(a[0]) > 100
+
+
 def _build_pair(seed: int, vs: float, min_hits: int, frames: int, initial_blocks: int = 1):
     rng = np.random.default_rng(seed)
     # initial_blocks=1 forces many pool growths: every resume path of cast_rays runs

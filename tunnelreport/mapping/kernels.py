@@ -470,21 +470,8 @@ def _point_key(x, y, z, ox, oy, oz, maxr2, inv_vs):
 
 
 @njit(cache=True)
-def bundle_points(points, origin, max_range, inv_vs):
-    """Distinct end voxels of a cloud: one representative end point per (voxel, hit/max-range) pair.
-
-    Parameters
-    ----------
-    points : (N, 3) float32/float64, world frame (m). Non-finite rows are skipped.
-    origin : (3,) float64 sensor origin, world frame (m).
-    max_range : float (m); a farther point contributes a free-only ray cut at ``max_range``.
-
-    Returns
-    -------
-    ends (M, 3) float64 (first point of the cloud that fell in the voxel, or its cut end point),
-    ends_hit (M,) uint8 (1 = the ray ends on a surface), ends_count (M,) int32 (points bundled).
-    Entries are in order of first appearance.
-    """
+def _bundle_points64(points, origin, max_range, inv_vs):
+    """``bundle_points`` in float64 only (the reference of its float32 pass)."""
     CH = 1024
     tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_alloc(4096)
     st = np.array([0, -1, -1], np.int64)
@@ -508,10 +495,99 @@ def bundle_points(points, origin, max_range, inv_vs):
     return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
 
 
+# Sensor-frame clouds and depth images take a float32 first pass: the point relative to the sensor, in voxel
+# units (R / voxel, rounded to float32, applied in float32, plus the sensor's fractional voxel position), gives
+# the voxel offset from the sensor's voxel in eight SIMD lanes (AVX2) where float64 gives four. A point within
+# _F32_EDGE voxel of a voxel face, or whose range is within 1e-4 of max_range, or that is non-finite, gets
+# _REL_EXACT and is decided by the float64 expression of the reference (the float32 error is below 1e-4 voxel
+# for the |offset| < _REL_OFF that fit): the result is bit-identical to the float64 pass (tests check it), in
+# about half the time. A range that does not fit the packed offsets takes the float64 pass.
+_REL_OFF = 512  # relative voxel offsets in (-512, 512) pack into 10 bits per axis of an int32
+_REL_EXACT = -4  # the float32 pass cannot decide this point: float64 does
+_REL_NONE = -5  # "no previous relative key" (the previous end was a max-range cut)
+_F32_EDGE = 1e-3  # voxel units
+
+
+@njit(cache=True, inline="always")
+def _rel_fits(max_range, inv_vs):
+    return max_range * inv_vs + 4.0 < _REL_OFF - 1
+
+
+@njit(cache=True, inline="always")
+def _rel_setup(R, t, scale, max_range, inv_vs):
+    """float32 pass constants: (R * scale / voxel) entries, the sensor voxel (io, jo, ko) and its fractional
+    position, max_range^2 in voxel units with its undecided band, the face margin."""
+    s = scale * inv_vs
+    a = np.empty(9, np.float32)
+    for q in range(3):
+        for p in range(3):
+            a[3 * q + p] = np.float32(R[q, p] * s)
+    io = vidx(t[0], inv_vs)
+    jo = vidx(t[1], inv_vs)
+    ko = vidx(t[2], inv_vs)
+    fo = np.empty(3, np.float32)
+    fo[0] = np.float32(t[0] * inv_vs - io)
+    fo[1] = np.float32(t[1] * inv_vs - jo)
+    fo[2] = np.float32(t[2] * inv_vs - ko)
+    mr2 = (max_range * inv_vs) ** 2
+    lim = np.empty(4, np.float32)
+    lim[0] = np.float32(mr2)
+    lim[1] = np.float32(mr2 * (1.0 - 1e-4))
+    lim[2] = np.float32(mr2 * (1.0 + 1e-4))
+    lim[3] = np.float32(0.5 - _F32_EDGE)
+    return a, io, jo, ko, fo, lim
+
+
+@njit(cache=True, inline="always")
+def _rel_key(x, y, z, fox, foy, foz, maxr2, r2lo, r2hi, half_in):
+    """float32 relative key of a sensor-relative point in voxel units (branch-free for the SIMD loop)."""
+    gx = x + fox
+    gy = y + foy
+    gz = z + foz
+    fx = np.floor(gx)
+    fy = np.floor(gy)
+    fz = np.floor(gz)
+    off = np.int32(_REL_OFF)
+    key = ((np.int32(fx) + off) << np.int32(20)) | ((np.int32(fy) + off) << np.int32(10)) | (np.int32(fz) + off)
+    r2 = x * x + y * y + z * z
+    if r2 > maxr2:
+        key = np.int32(_KEY_FAR)
+    h = np.float32(0.5)
+    edge = max(abs(gx - fx - h), max(abs(gy - fy - h), abs(gz - fz - h)))
+    if (r2 < r2hi and (edge > half_in or r2 > r2lo)) or not (r2 < np.float32(1e30)):
+        key = np.int32(_REL_EXACT)
+    return key
+
+
+@njit(cache=True, inline="always")
+def _rel_step(key, x, y, z, io, jo, ko, ox, oy, oz, maxr2, max_range, inv_vs, tkeys, tidx, ends, ends_hit,
+              ends_count, used, m, prev, prel, pe, run):
+    """Second pass of a point whose relative key ``key`` differs from ``prel`` and is not invalid; (x, y, z)
+    is its float64 world point. Returns (m, prev, prel, pe, run)."""
+    if key == _REL_EXACT:
+        ak = _point_key(x, y, z, ox, oy, oz, maxr2, inv_vs)
+        if ak == _KEY_INVALID:
+            return m, prev, prel, pe, run
+        if ak == prev:
+            return m, prev, prel, pe, run + 1
+        if ak >= 0:
+            key = np.int32(((vidx(x, inv_vs) - io + _REL_OFF) << 20) | ((vidx(y, inv_vs) - jo + _REL_OFF) << 10)
+                           | (vidx(z, inv_vs) - ko + _REL_OFF))
+        else:
+            key = np.int32(_KEY_FAR)
+    elif key == _KEY_FAR:
+        ak = np.int64(_KEY_FAR)
+    else:
+        ak = vkey(io + np.int64(key >> 20) - _REL_OFF, jo + np.int64((key >> 10) & 1023) - _REL_OFF,
+                  ko + np.int64(key & 1023) - _REL_OFF)
+    m, prev, pe, run = _bundle_commit(ak, x, y, z, ox, oy, oz, max_range, inv_vs, tkeys, tidx, ends, ends_hit,
+                                      ends_count, used, m, prev, pe, run)
+    return m, prev, (key if key != _KEY_FAR else np.int32(_REL_NONE)), pe, run
+
+
 @njit(cache=True)
-def bundle_points_tf(points, R, t, max_range, inv_vs):
-    """``bundle_points`` of sensor-frame points (N, 3) mapped to the world as R @ p + t (R (3, 3), t (3,)
-    = world_from_sensor; the sensor origin is t), the transform fused into the first pass."""
+def _bundle_points_tf64(points, R, t, max_range, inv_vs):
+    """``bundle_points_tf`` in float64 only (the reference of its float32 pass)."""
     CH = 1024
     tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_alloc(4096)
     st = np.array([0, -1, -1], np.int64)
@@ -548,13 +624,107 @@ def bundle_points_tf(points, R, t, max_range, inv_vs):
 
 
 @njit(cache=True)
-def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
-    """``bundle_points`` fused with back-projection of a depth image (pinhole, optical frame z forward).
+def _bundle_cloud32(points, R, t, max_range, inv_vs, world):
+    """The float32 pass of ``bundle_points`` (``world``: points in the world frame, R unused, t = origin) and of
+    ``bundle_points_tf`` (sensor-frame points, world = R @ p + t)."""
+    CH = 1024
+    tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_alloc(4096)
+    ox = t[0]
+    oy = t[1]
+    oz = t[2]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _entries(R)
+    maxr2 = max_range * max_range
+    a, io, jo, ko, fo, lim = _rel_setup(np.eye(3) if world else R, t, 1.0, max_range, inv_vs)
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8]
+    fox, foy, foz = fo[0], fo[1], fo[2]
+    maxr2f, r2lo, r2hi, half_in = lim[0], lim[1], lim[2], lim[3]
+    kb = np.empty(CH, np.int32)
+    xs = np.empty(CH, np.float32)
+    ys = np.empty(CH, np.float32)
+    zs = np.empty(CH, np.float32)
+    m, prev, prel, pe, run = 0, np.int64(-1), np.int32(_REL_NONE), -1, 0
+    N = points.shape[0]
+    for c0 in range(0, N, CH):
+        n = min(CH, N - c0)
+        # rows to columns (strided loads would keep the next loop scalar); world points relative to the origin
+        if world:
+            for u in range(n):
+                xs[u] = np.float32(np.float64(points[c0 + u, 0]) - ox)
+                ys[u] = np.float32(np.float64(points[c0 + u, 1]) - oy)
+                zs[u] = np.float32(np.float64(points[c0 + u, 2]) - oz)
+        else:
+            for u in range(n):
+                xs[u] = np.float32(points[c0 + u, 0])
+                ys[u] = np.float32(points[c0 + u, 1])
+                zs[u] = np.float32(points[c0 + u, 2])
+        for u in range(n):  # branch-free: vectorised
+            px = xs[u]
+            py = ys[u]
+            pz = zs[u]
+            key = _rel_key(a00 * px + a01 * py + a02 * pz, a10 * px + a11 * py + a12 * pz,
+                           a20 * px + a21 * py + a22 * pz, fox, foy, foz, maxr2f, r2lo, r2hi, half_in)
+            if px != px or py != py or pz != pz:  # nan in, nan out (inf and overflow: float64 decides)
+                key = np.int32(_KEY_INVALID)
+            kb[u] = key
+        if 2 * (m + n) >= tkeys.shape[0]:
+            tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_grow(
+                tkeys, tidx, ends, ends_hit, ends_count, used, m, n)
+        for u in range(n):
+            key = kb[u]
+            if key == prel:
+                run += 1
+                continue
+            if key == _KEY_INVALID:
+                continue
+            px = np.float64(points[c0 + u, 0])
+            py = np.float64(points[c0 + u, 1])
+            pz = np.float64(points[c0 + u, 2])
+            if not world:
+                px, py, pz = (r00 * px + r01 * py + r02 * pz + ox, r10 * px + r11 * py + r12 * pz + oy,
+                              r20 * px + r21 * py + r22 * pz + oz)
+            m, prev, prel, pe, run = _rel_step(key, px, py, pz, io, jo, ko, ox, oy, oz, maxr2, max_range, inv_vs,
+                                               tkeys, tidx, ends, ends_hit, ends_count, used, m, prev, prel, pe, run)
+    if pe >= 0:
+        ends_count[pe] += run
+    return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
 
-    ``depth`` (H, W) float32/float64/uint16, metres = depth * depth_scale, <= 0 or non-finite = invalid;
-    ``R`` (3, 3) and ``t`` (3,) = world_from_camera. Pixel (u, v) is back-projected with the OpenCV /
-    Open3D convention x = (u - cx) z / fx, y = (v - cy) z / fy.
+
+@njit(cache=True)
+def bundle_points(points, origin, max_range, inv_vs):
+    """Distinct end voxels of a cloud: one representative end point per (voxel, hit/max-range) pair.
+
+    Parameters
+    ----------
+    points : (N, 3) float32/float64, world frame (m). Non-finite rows are skipped.
+    origin : (3,) float64 sensor origin, world frame (m).
+    max_range : float (m); a farther point contributes a free-only ray cut at ``max_range``.
+
+    Returns
+    -------
+    ends (M, 3) float64 (first point of the cloud that fell in the voxel, or its cut end point),
+    ends_hit (M,) uint8 (1 = the ray ends on a surface), ends_count (M,) int32 (points bundled).
+    Entries are in order of first appearance. The first pass is float32 (see ``_REL_OFF``), the result
+    bit-identical to the float64 one.
     """
+    if not _rel_fits(max_range, inv_vs):
+        return _bundle_points64(points, origin, max_range, inv_vs)
+    return _bundle_cloud32(points, np.eye(3), origin, max_range, inv_vs, True)
+
+
+
+@njit(cache=True)
+def bundle_points_tf(points, R, t, max_range, inv_vs):
+    """``bundle_points`` of sensor-frame points (N, 3) mapped to the world as R @ p + t (R (3, 3), t (3,)
+    = world_from_sensor; the sensor origin is t), the transform fused into the float32 first pass;
+    bit-identical to ``bundle_points`` of the float64 world points (R00 p0 + R01 p1 + R02 p2 + t0, ...)."""
+    if not _rel_fits(max_range, inv_vs):
+        return _bundle_points_tf64(points, R, t, max_range, inv_vs)
+    return _bundle_cloud32(points, R, t, max_range, inv_vs, False)
+
+
+@njit(cache=True)
+def _bundle_depth64(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
+    """``bundle_depth`` in float64 only (the reference of its float32 pass)."""
     H = depth.shape[0]
     W = depth.shape[1]
     tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_alloc(4096)
@@ -593,6 +763,75 @@ def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
         _bundle_scan_xyz(xs, ys, zs, kb, W, ox, oy, oz, max_range, inv_vs, tkeys, tidx, ends, ends_hit, ends_count,
                          used, st)
     m = st[0]
+    return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
+
+
+@njit(cache=True)
+def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
+    """``bundle_points`` fused with back-projection of a depth image (pinhole, optical frame z forward).
+
+    ``depth`` (H, W) float32/float64/uint16, metres = depth * depth_scale, <= 0 or non-finite = invalid;
+    ``R`` (3, 3) and ``t`` (3,) = world_from_camera. Pixel (u, v) is back-projected with the OpenCV /
+    Open3D convention x = (u - cx) z / fx, y = (v - cy) z / fy. The first pass is float32 (see ``_REL_OFF``),
+    the result bit-identical to ``bundle_points`` of the float64 points
+    (R00 xc + R01 yc + R02 zc + t0, ...) with zc = depth * depth_scale, xc = ((u - cx) / fx) zc, yc likewise.
+    """
+    if not (_rel_fits(max_range, inv_vs) and 0.0 < depth_scale < 1e30):
+        return _bundle_depth64(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs)
+    H = depth.shape[0]
+    W = depth.shape[1]
+    tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_alloc(4096)
+    ox = t[0]
+    oy = t[1]
+    oz = t[2]
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _entries(R)
+    maxr2 = max_range * max_range
+    a, io, jo, ko, fo, lim = _rel_setup(R, t, depth_scale, max_range, inv_vs)
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8]
+    fox, foy, foz = fo[0], fo[1], fo[2]
+    maxr2f, r2lo, r2hi, half_in = lim[0], lim[1], lim[2], lim[3]
+    xr = np.empty(W, np.float64)
+    xrf = np.empty(W, np.float32)
+    for u in range(W):
+        xr[u] = (u - cx) / fx
+        xrf[u] = np.float32(xr[u])
+    kb = np.empty(W, np.int32)
+    m, prev, prel, pe, run = 0, np.int64(-1), np.int32(_REL_NONE), -1, 0
+    for v in range(H):
+        yr = (v - cy) / fy
+        yrf = np.float32(yr)
+        for u in range(W):  # branch-free: vectorised
+            d = depth[v, u]
+            zc = np.float32(d)
+            xc = xrf[u] * zc
+            yc = yrf * zc
+            key = _rel_key(a00 * xc + a01 * yc + a02 * zc, a10 * xc + a11 * yc + a12 * zc,
+                           a20 * xc + a21 * yc + a22 * zc, fox, foy, foz, maxr2f, r2lo, r2hi, half_in)
+            if not (zc > np.float32(0.0)):
+                # a positive float64 depth below float32's range: float64 decides
+                key = np.int32(_REL_EXACT) if d > 0 else np.int32(_KEY_INVALID)
+            kb[u] = key
+        if 2 * (m + W) >= tkeys.shape[0]:
+            tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_grow(
+                tkeys, tidx, ends, ends_hit, ends_count, used, m, W)
+        for u in range(W):
+            key = kb[u]
+            if key == prel:
+                run += 1
+                continue
+            if key == _KEY_INVALID:
+                continue
+            zc = np.float64(depth[v, u]) * depth_scale
+            if not (zc > 0.0):  # (the product underflows)
+                continue
+            xc = xr[u] * zc
+            yc = yr * zc
+            m, prev, prel, pe, run = _rel_step(
+                key, r00 * xc + r01 * yc + r02 * zc + ox, r10 * xc + r11 * yc + r12 * zc + oy,
+                r20 * xc + r21 * yc + r22 * zc + oz, io, jo, ko, ox, oy, oz, maxr2, max_range, inv_vs, tkeys, tidx,
+                ends, ends_hit, ends_count, used, m, prev, prel, pe, run)
+    if pe >= 0:
+        ends_count[pe] += run
     return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
 
 
