@@ -218,14 +218,15 @@ class VoxelMap:
 
     def _check_extent(self, point: np.ndarray, reach: float, what: str) -> None:
         lim = K.VOXEL_LIMIT * self.voxel_size_m
-        if float(np.max(np.abs(point))) + reach >= lim:
+        x, y, z = point.tolist()  # (3,): Python floats beat numpy reductions here (per integration)
+        if max(abs(x), abs(y), abs(z)) + reach >= lim:
             raise BadInput(f"{what}: coordinates beyond +-{lim:.0f} m are outside the map's index range")
 
 
 # --- argument helpers ----------------------------------------------------------------------------------
 def _vec3(x: object, what: str) -> np.ndarray:
     a = np.asarray(x, dtype=np.float64).reshape(-1)
-    if a.shape != (3,) or not np.all(np.isfinite(a)):
+    if a.shape != (3,) or not all(map(math.isfinite, a.tolist())):
         raise BadInput(f"{what} must be 3 finite numbers, got {np.asarray(x).tolist()!r}")
     return np.ascontiguousarray(a)
 
@@ -306,12 +307,12 @@ def integrate_depth(vmap: VoxelMap, depth: np.ndarray, K_px: np.ndarray, world_f
     world_from_camera : (4, 4) pose of the optical frame in the world frame.
     """
     d = np.asarray(depth)
-    if d.ndim != 2 or d.dtype not in (np.float32, np.float64, np.uint16):
+    if d.ndim != 2 or d.dtype.char not in "fdH":
         raise BadInput(f"integrate_depth: depth must be a (H, W) float32/float64/uint16 image, got "
                        f"{d.shape} {d.dtype}")
     Km = np.asarray(K_px, dtype=np.float64)
     T = np.asarray(world_from_camera, dtype=np.float64)
-    if Km.shape != (3, 3) or T.shape != (4, 4) or not (np.all(np.isfinite(Km)) and np.all(np.isfinite(T))):
+    if Km.shape != (3, 3) or T.shape != (4, 4) or not (np.isfinite(Km).all() and np.isfinite(T).all()):
         raise BadInput("integrate_depth: K_px must be (3, 3) and world_from_camera (4, 4), finite")
     r = _positive(max_range, "integrate_depth: max_range")
     R = np.ascontiguousarray(T[:3, :3])
