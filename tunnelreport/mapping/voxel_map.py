@@ -216,6 +216,12 @@ class VoxelMap:
             self._sused = np.empty(need // 2, np.int64)
         return self._skeys, self._sused
 
+    def _advance_odometer(self, origin: np.ndarray) -> None:
+        """``odometer_m`` += the distance from the last integration's sensor origin to ``origin`` (3,)."""
+        if self._last_origin is not None:
+            self.odometer_m += float(np.linalg.norm(origin - self._last_origin))
+        self._last_origin = origin
+
     def _check_extent(self, point: np.ndarray, reach: float, what: str) -> None:
         lim = K.VOXEL_LIMIT * self.voxel_size_m
         x, y, z = point.tolist()  # (3,): Python floats beat numpy reductions here (per integration)
@@ -265,9 +271,7 @@ def integrate_cloud(vmap: VoxelMap, points_world: np.ndarray, origin_world: np.n
     o = _vec3(origin_world, "integrate_cloud: origin_world")
     r = _positive(max_range, "integrate_cloud: max_range")
     vmap._check_extent(o, r, "integrate_cloud: origin_world + max_range")
-    if vmap._last_origin is not None:
-        vmap.odometer_m += float(np.linalg.norm(o - vmap._last_origin))
-    vmap._last_origin = o
+    vmap._advance_odometer(o)
     ends, ends_hit, ends_count = K.bundle_points(pts, o, r, vmap.inv_voxel)
     counters = np.zeros(4, np.int64)
     vmap._run_cast(ends, ends_hit, ends_count, o, counters)
@@ -287,6 +291,7 @@ def integrate_sensor_cloud(vmap: VoxelMap, points_sensor: np.ndarray, world_from
     R = np.ascontiguousarray(T[:3, :3])
     t = np.ascontiguousarray(T[:3, 3])
     vmap._check_extent(t, r, "integrate_sensor_cloud: sensor position + max_range")
+    vmap._advance_odometer(t)
     ends, ends_hit, ends_count = K.bundle_points_tf(pts, R, t, r, vmap.inv_voxel)
     counters = np.zeros(4, np.int64)
     vmap._run_cast(ends, ends_hit, ends_count, t, counters)
@@ -318,6 +323,7 @@ def integrate_depth(vmap: VoxelMap, depth: np.ndarray, K_px: np.ndarray, world_f
     R = np.ascontiguousarray(T[:3, :3])
     t = np.ascontiguousarray(T[:3, 3])
     vmap._check_extent(t, r, "integrate_depth: camera position + max_range")
+    vmap._advance_odometer(t)
     ends, ends_hit, ends_count = K.bundle_depth(np.ascontiguousarray(d), float(depth_scale), Km[0, 0], Km[1, 1],
                                                 Km[0, 2], Km[1, 2], R, t, r, vmap.inv_voxel)
     counters = np.zeros(4, np.int64)

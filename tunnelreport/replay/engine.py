@@ -38,6 +38,7 @@ coverage table holds one row per surface voxel, clouds are integrated and droppe
 from __future__ import annotations
 
 import bisect
+import collections
 import contextlib
 import dataclasses
 import gc
@@ -617,7 +618,7 @@ class _Engine:
         self.duration_end = log.end_ns
         # shadow
         self.shadow = _Shadow(self) if opt.shadow else None
-        self.recent_clouds: list[tuple[int, np.ndarray]] = []
+        self.recent_clouds: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque()
         self.model_T: list[np.ndarray] = []  # model coverage: trigger poses
         self.model_ids: list[tuple[str, int]] = []
         self.last_range = math.nan
@@ -885,7 +886,7 @@ class _Engine:
 
     # ---- events ---------------------------------------------------------------------------
     def _on_cloud(self, t: int, pts: np.ndarray) -> None:
-        from tunnelreport.mapping.voxel_map import integrate_cloud
+        from tunnelreport.mapping.voxel_map import integrate_sensor_cloud
 
         T = self.pose(t)
         if T is None:
@@ -898,20 +899,22 @@ class _Engine:
             self._mbuf_T.append(self.mm.T.copy())
             T = self.pose(t)
             T_est = T @ self.T_base_from_depth
-        pts_odom = pts.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
         if self.lc is not None:  # measured against the model without the current offset, then applied
+            pts_odom = pts.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
             ox, oy = self._lateral_at(t)
             shift = np.array([ox, oy, 0.0])
             off = self.lc.update(pts_odom - shift, T_est[:3, 3] - shift)
             self._lbuf.append((t, float(off[0]), float(off[1])))
-            d = np.array([off[0], off[1], 0.0]) - shift
-            pts_odom = pts_odom + d
             T_est = T_est.copy()
-            T_est[:3, 3] += d
-        integrate_cloud(self.vmap, pts_odom, T_est[:3, 3], self.ctx.rig.depth.max_range_m)
+            T_est[:3, 3] += np.array([off[0], off[1], 0.0]) - shift
+        # the cloud is moved to the map inside the kernel, as the simulator maps it (sim/closed_loop.py)
+        integrate_sensor_cloud(self.vmap, pts, T_est, self.ctx.rig.depth.max_range_m)
         self.clouds += 1
-        if self.shadow is not None:
-            self.recent_clouds.append((t, pts_odom))
+        if self.shadow is not None:  # the shadow planner's returns of the last second, moved when it plans
+            rc = self.recent_clouds
+            rc.append((t, pts, T_est))
+            while t - rc[0][0] > _NS:
+                rc.popleft()
 
     def _on_trigger(self, t: int, _payload: Any) -> None:
         T = self.pose(t)
@@ -1371,8 +1374,8 @@ class _Shadow:
 
         yaw = float(matrix_to_rpy(T[:3, :3])[2])
         v = T[:3, :3] @ self._vel_at(t)
-        clouds = [p for (tc, p) in eng.recent_clouds if t - tc <= _NS]
-        eng.recent_clouds = [(tc, p) for (tc, p) in eng.recent_clouds if t - tc <= _NS]
+        clouds = [p.astype(np.float64) @ Tc[:3, :3].T + Tc[:3, 3] for (tc, p, Tc) in eng.recent_clouds
+                  if t - tc <= _NS]
         pts = np.vstack(clouds) if clouds else None
         tic = time.perf_counter()
         try:

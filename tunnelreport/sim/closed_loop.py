@@ -178,7 +178,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     n_trig = 0
     sensed_series: list[tuple[int, int]] = []
     trig_log: list[tuple] = []  # (stamp, T true, T estimated, z offset, raw odometry position)
-    from tunnelreport.mapping.voxel_map import integrate_cloud
+    from tunnelreport.mapping.voxel_map import integrate_sensor_cloud
     win_ticks = max(1, int(round(cfg.window_s / dt)))
 
     counts: dict[str, int] = {}
@@ -231,7 +231,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             stats["depth_s"].append(time.perf_counter() - tic)
             if vmap is not None:
                 tic = time.perf_counter()
-                integrate_cloud(vmap, pts_odom, T_est[:3, 3], rig.depth.max_range_m)
+                # moved to the map inside the kernel (replay maps the logged cloud the same way)
+                integrate_sensor_cloud(vmap, pts_opt, T_est, rig.depth.max_range_m)
                 stats["map_s"].append(time.perf_counter() - tic)
         est_v = _yaw_rotate(state[3:6], dyaw) * odo.scale
         # the onboard estimate: odometry, z offset, and the map matcher's x, y, yaw correction
