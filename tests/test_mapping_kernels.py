@@ -125,6 +125,17 @@ def _adversarial_cloud(rng: np.random.Generator, origin: np.ndarray, vs: float, 
     pts[151, 2] = -np.inf
     pts[152] = origin + 1e-40
     pts[153:160] = pts[152]
+    # beyond max_range on rays whose cut end point lies on a voxel face (x on the grid), in pairs cut 1e-9 m
+    # either side of it (one run in float32, two voxels in float64)
+    d = rng.normal(size=(20, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    q = origin + d * max_range
+    q[:, 0] = np.round(q[:, 0] / vs) * vs
+    rest = max_range ** 2 - (q[:, 0] - origin[0]) ** 2 - (q[:, 2] - origin[2]) ** 2
+    q[:, 1] = origin[1] + np.sign(d[:, 1]) * np.sqrt(np.maximum(rest, 0.0))
+    far = origin + (q - origin) * rng.uniform(1.05, 2.0, (20, 1))
+    pts[160:200:2] = far - [1e-9, 0.0, 0.0]
+    pts[161:200:2] = far + [1e-9, 0.0, 0.0]
     return pts
 
 

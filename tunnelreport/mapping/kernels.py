@@ -506,6 +506,7 @@ _REL_OFF = 512  # relative voxel offsets in (-512, 512) pack into 10 bits per ax
 _REL_EXACT = -4  # the float32 pass cannot decide this point: float64 does
 _REL_NONE = -5  # "no previous relative key" (the previous end was a max-range cut)
 _F32_EDGE = 1e-3  # voxel units
+_REL_TRUNC = 1 << 30  # flag of a relative key: the voxel of a point cut at max_range (a free-only end)
 
 
 @njit(cache=True, inline="always")
@@ -560,6 +561,51 @@ def _rel_key(x, y, z, fox, foy, foz, maxr2, r2lo, r2hi, half_in):
 
 
 @njit(cache=True, inline="always")
+def _rel_far_key(x, y, z, fox, foy, foz, mr, half_in):
+    """``_rel_key`` of a point beyond max range (``mr`` in voxel units), cut at max range: the voxel of its
+    free-only end, flagged _REL_TRUNC (a run of far-clip returns that end in one voxel then needs no float64
+    work), or _REL_EXACT near a face. Only used on points _rel_key called far (finite, beyond max range)."""
+    s = mr / np.sqrt(max(x * x + y * y + z * z, np.float32(1e-30)))
+    gx = x * s + fox
+    gy = y * s + foy
+    gz = z * s + foz
+    fx = np.floor(gx)
+    fy = np.floor(gy)
+    fz = np.floor(gz)
+    off = np.int32(_REL_OFF)
+    key = (np.int32(_REL_TRUNC) | ((np.int32(fx) + off) << np.int32(20)) | ((np.int32(fy) + off) << np.int32(10))
+           | (np.int32(fz) + off))
+    h = np.float32(0.5)
+    if max(abs(gx - fx - h), max(abs(gy - fy - h), abs(gz - fz - h))) > half_in:
+        key = np.int32(_REL_EXACT)
+    return key
+
+
+@njit(cache=True, inline="always")
+def _rel_any_far(kb, n):
+    """Whether kb[:n] holds a _KEY_FAR (a loop of its own: counting in the key loop keeps that one scalar)."""
+    nfar = 0
+    for u in range(n):
+        nfar += kb[u] == _KEY_FAR
+    return nfar > 0
+
+
+@njit(cache=True, inline="always")
+def _rel_cut_far(kb, n, xs, ys, zs, a, fo, mr, half_in):
+    """Replace the _KEY_FAR keys of kb[:n] by the cut voxels (``_rel_far_key``) of the points (xs, ys, zs)[:n]
+    moved by ``a`` (R / voxel, row by row); branch-free."""
+    a00, a01, a02, a10, a11, a12, a20, a21, a22 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8]
+    for u in range(n):
+        px = xs[u]
+        py = ys[u]
+        pz = zs[u]
+        tk = _rel_far_key(a00 * px + a01 * py + a02 * pz, a10 * px + a11 * py + a12 * pz,
+                          a20 * px + a21 * py + a22 * pz, fo[0], fo[1], fo[2], mr, half_in)
+        k = kb[u]
+        kb[u] = tk if k == _KEY_FAR else k
+
+
+@njit(cache=True, inline="always")
 def _rel_step(key, x, y, z, io, jo, ko, ox, oy, oz, maxr2, max_range, inv_vs, tkeys, tidx, ends, ends_hit,
               ends_count, used, m, prev, prel, pe, run):
     """Second pass of a point whose relative key ``key`` differs from ``prel`` and is not invalid; (x, y, z)
@@ -575,8 +621,8 @@ def _rel_step(key, x, y, z, io, jo, ko, ox, oy, oz, maxr2, max_range, inv_vs, tk
                            | (vidx(z, inv_vs) - ko + _REL_OFF))
         else:
             key = np.int32(_KEY_FAR)
-    elif key == _KEY_FAR:
-        ak = np.int64(_KEY_FAR)
+    elif key == _KEY_FAR or (key & _REL_TRUNC) != 0:
+        ak = np.int64(_KEY_FAR)  # _bundle_commit cuts it at max range in float64
     else:
         ak = vkey(io + np.int64(key >> 20) - _REL_OFF, jo + np.int64((key >> 10) & 1023) - _REL_OFF,
                   ko + np.int64(key & 1023) - _REL_OFF)
@@ -638,6 +684,7 @@ def _bundle_cloud32(points, R, t, max_range, inv_vs, world):
     a00, a01, a02, a10, a11, a12, a20, a21, a22 = a[0], a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8]
     fox, foy, foz = fo[0], fo[1], fo[2]
     maxr2f, r2lo, r2hi, half_in = lim[0], lim[1], lim[2], lim[3]
+    mr = np.float32(max_range * inv_vs)
     kb = np.empty(CH, np.int32)
     xs = np.empty(CH, np.float32)
     ys = np.empty(CH, np.float32)
@@ -666,6 +713,8 @@ def _bundle_cloud32(points, R, t, max_range, inv_vs, world):
             if px != px or py != py or pz != pz:  # nan in, nan out (inf and overflow: float64 decides)
                 key = np.int32(_KEY_INVALID)
             kb[u] = key
+        if _rel_any_far(kb, n):  # far-clip returns ("no return" pixels)
+            _rel_cut_far(kb, n, xs, ys, zs, a, fo, mr, half_in)
         if 2 * (m + n) >= tkeys.shape[0]:
             tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_grow(
                 tkeys, tidx, ends, ends_hit, ends_count, used, m, n)
@@ -795,7 +844,11 @@ def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
     for u in range(W):
         xr[u] = (u - cx) / fx
         xrf[u] = np.float32(xr[u])
+    mr = np.float32(max_range * inv_vs)
     kb = np.empty(W, np.int32)
+    xs = np.empty(W, np.float32)
+    ys = np.empty(W, np.float32)
+    zs = np.empty(W, np.float32)
     m, prev, prel, pe, run = 0, np.int64(-1), np.int32(_REL_NONE), -1, 0
     for v in range(H):
         yr = (v - cy) / fy
@@ -811,6 +864,13 @@ def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
                 # a positive float64 depth below float32's range: float64 decides
                 key = np.int32(_REL_EXACT) if d > 0 else np.int32(_KEY_INVALID)
             kb[u] = key
+        if _rel_any_far(kb, W):  # pixels beyond max range
+            for u in range(W):
+                zc = np.float32(depth[v, u])
+                xs[u] = xrf[u] * zc
+                ys[u] = yrf * zc
+                zs[u] = zc
+            _rel_cut_far(kb, W, xs, ys, zs, a, fo, mr, half_in)
         if 2 * (m + W) >= tkeys.shape[0]:
             tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_grow(
                 tkeys, tidx, ends, ends_hit, ends_count, used, m, W)
