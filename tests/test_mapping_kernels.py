@@ -168,7 +168,7 @@ def test_float32_first_pass_is_bit_identical(seed, vs, far, grid, f32):
     depth[1, :2] = [1e-50, 4.0]
     depth[:, 7] = depth[:, 6]
     fx, fy, cx, cy = 14.0, 13.0, 9.5, 7.5
-    for d, scale in ((depth.astype(np.float32) if f32 else depth, 1.0),
+    for d, scale in ((depth.astype(np.float32) if f32 else depth, 1.0), (depth, 1e-29),
                      (np.clip(np.nan_to_num(depth * 1000), 0, 65535).astype(np.uint16), 1e-3)):
         assert _same(K.bundle_depth(d, scale, fx, fy, cx, cy, R, o, 4.0, 1.0 / vs),
                      K._bundle_depth64(d, scale, fx, fy, cx, cy, R, o, 4.0, 1.0 / vs))

@@ -825,7 +825,7 @@ def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
     the result bit-identical to ``bundle_points`` of the float64 points
     (R00 xc + R01 yc + R02 zc + t0, ...) with zc = depth * depth_scale, xc = ((u - cx) / fx) zc, yc likewise.
     """
-    if not (_rel_fits(max_range, inv_vs) and 0.0 < depth_scale < 1e30):
+    if not (_rel_fits(max_range, inv_vs) and 1e-30 < depth_scale < 1e30):  # (d * scale never underflows)
         return _bundle_depth64(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs)
     H = depth.shape[0]
     W = depth.shape[1]
@@ -882,7 +882,7 @@ def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
             if key == _KEY_INVALID:
                 continue
             zc = np.float64(depth[v, u]) * depth_scale
-            if not (zc > 0.0):  # (the product underflows)
+            if not (zc > 0.0):  # a float64 depth too small for float32 (_REL_EXACT) whose product underflows
                 continue
             xc = xr[u] * zc
             yc = yr * zc
