@@ -495,13 +495,16 @@ def _bundle_points64(points, origin, max_range, inv_vs):
     return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
 
 
-# Sensor-frame clouds and depth images take a float32 first pass: the point relative to the sensor, in voxel
-# units (R / voxel, rounded to float32, applied in float32, plus the sensor's fractional voxel position), gives
-# the voxel offset from the sensor's voxel in eight SIMD lanes (AVX2) where float64 gives four. A point within
-# _F32_EDGE voxel of a voxel face, or whose range is within 1e-4 of max_range, or that is non-finite, gets
-# _REL_EXACT and is decided by the float64 expression of the reference (the float32 error is below 1e-4 voxel
-# for the |offset| < _REL_OFF that fit): the result is bit-identical to the float64 pass (tests check it), in
-# about half the time. A range that does not fit the packed offsets takes the float64 pass.
+# Clouds (world or sensor frame) and depth images take a float32 first pass: the point relative to the sensor,
+# in voxel units (R / voxel, rounded to float32, applied in float32, plus the sensor's fractional voxel
+# position), gives the voxel offset from the sensor's voxel in eight SIMD lanes (AVX2) where float64 gives four;
+# a point beyond max range gets the voxel of its cut end point the same way. A point within _F32_EDGE voxel of
+# a voxel face, or whose range is within 1e-4 of max_range, or that is non-finite, gets _REL_EXACT and is
+# decided by the float64 expression of the reference (the float32 error is below 1e-4 voxel for the
+# |offset| < _REL_OFF that fit): the result is bit-identical to the float64 pass (tests check it). Measured
+# (benchmarks/mapping_speed.py): a 640 x 480 depth frame in ~0.75 of the float64 pass's time, world clouds and
+# the simulator's small far-clip-heavy clouds about even (their float64 set look-ups dominate). A range that does
+# not fit the packed offsets takes the float64 pass.
 _REL_OFF = 512  # relative voxel offsets in (-512, 512) pack into 10 bits per axis of an int32
 _REL_EXACT = -4  # the float32 pass cannot decide this point: float64 does
 _REL_NONE = -5  # "no previous relative key" (the previous end was a max-range cut)
