@@ -1,8 +1,9 @@
-"""The replay's coverage table (numba hash) against its numpy reference, on random triggers (hypothesis)."""
+"""The replay's coverage table (numba kernel) against its numpy reference, on random triggers (hypothesis)."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -15,6 +16,7 @@ def _triggers(seed: int, n_trig: int, n_rays: int, n_vox: int, n_cam: int):
     """Random triggers over a few voxels, with mm-grid distances (ties in distance and camera are common)."""
     rng = np.random.default_rng(seed)
     out = []
+    slot: dict[tuple[int, int, int], int] = {}  # a voxel's flat index, as a map gives it: first seen, next free
     for t in range(n_trig):
         ijk = rng.integers(-3, 3, size=(n_rays, 3))  # few distinct voxels: many rays per voxel
         ijk[:, 0] = rng.integers(-(2 ** 20), 2 ** 20 - 1, n_rays) if n_vox == 0 else rng.integers(0, n_vox, n_rays)
@@ -23,7 +25,9 @@ def _triggers(seed: int, n_trig: int, n_rays: int, n_vox: int, n_cam: int):
         cam = rng.integers(0, n_cam, n_rays)
         dirs = rng.normal(size=(n_rays, 3)) * rng.uniform(0.5, 3.0)
         img = rng.random(n_cam) < 0.5
-        out.append((ijk, d, cam, 1_000 + 7 * t, dirs, img))
+        vox = np.array([slot.setdefault(tuple(x), 3 * len(slot) + 1) for x in ijk.tolist()], np.int64).reshape(-1)
+        vox[~np.isfinite(d)] = -1  # as mapping.PosedMarks leaves a ray without a hit
+        out.append((vox, ijk, d, cam, 1_000 + 7 * t, dirs, img))
     return out
 
 
@@ -50,9 +54,10 @@ def test_kernel_table_matches_the_numpy_reference(seed, n_trig, n_rays, n_vox, n
 def test_known_triggers_by_hand():
     cov = VoxelCoverage(capacity=16)  # grows: 3 triggers of 4 rays need more than 16 / 2 rows at times
     v = np.array([[1, 2, 3], [1, 2, 3], [-5, 0, 7], [0, 0, 0]])
-    cov.add(v, np.array([2.0, 1.5, 3.0, np.inf]), np.array([1, 2, 0, 0]), 100, np.array(
+    vox = np.array([40, 40, 7, 1000])
+    cov.add(vox, v, np.array([2.0, 1.5, 3.0, np.inf]), np.array([1, 2, 0, 0]), 100, np.array(
         [[0, 2.0, 0], [0, 0, -3.0], [1, 0, 0], [1, 0, 0]]), np.array([False, False, True]))
-    cov.add(v, np.array([1.5, np.inf, 2.5, 1.0]), np.array([0, 0, 0, 0]), 200, np.array(
+    cov.add(vox, v, np.array([1.5, np.inf, 2.5, 1.0]), np.array([0, 0, 0, 0]), 200, np.array(
         [[3.0, 0, 0], [0, 1, 0], [0, 1, 0], [0, 0, 1]]), np.array([True, False, False]))
     cov.flush()
     ijk = unpack(cov.keys)
@@ -69,6 +74,13 @@ def test_known_triggers_by_hand():
     # (0,0,0): no hit at 100, 1.0 m at 200
     assert (cov.d[c], cov.views[c], cov.img_cam[c]) == (1.0, 1, 0)
     np.testing.assert_array_equal(cov.dir[c], [0.0, 0.0, 1.0])
+
+
+def test_a_hit_without_a_voxel_index_is_refused():
+    cov = VoxelCoverage(capacity=16)
+    with pytest.raises(ValueError, match="voxel index"):
+        cov.add(np.array([-1]), np.array([[1, 2, 3]]), np.array([2.0]), np.array([0]), 100, np.array([[1.0, 0, 0]]),
+                np.array([True]))
 
 
 def test_pack_round_trips_the_index_range():

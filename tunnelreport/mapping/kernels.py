@@ -1573,7 +1573,7 @@ def _sensed_along(hkeys, hvals, min_mm, ox, oy, oz, dx, dy, dz, d, near_n, d_sen
 
 @njit(cache=True)
 def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs, cam_idx, max_dist, d_sensed,
-                   count_only, vs, inv_vs, skeys, sused, out_ijk, out_dist, near_n, near_m):
+                   count_only, vs, inv_vs, skeys, sused, out_ijk, out_dist, out_v, near_n, near_m):
     """Gain (paper Eq. 5-6) of inspection rays, and optionally record the sensing in the map.
 
     Each ray (unit-normalised here) walks to its first occupied voxel within ``max_dist`` (unknown and
@@ -1584,7 +1584,8 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
     more view per call. ``skeys`` (S,) int64 all -1 and ``sused`` (S//2,) int64 are scratch (S >= 2 R,
     power of two); they are left all -1 on return. ``out_ijk`` (R, 3) int64 / ``out_dist`` (R,) float64, when
     of length R (else length 0), receive what :func:`raycast` returns for the same rays (the walk is shared:
-    the replay needs both). Occupied voxels entered nearer than ``near_m`` m are passed through, as if free
+    the replay needs both), and ``out_v`` (R,) int64 the hit's flat voxel index (the replay's coverage table
+    keys its rows by it; voxel slots never move). Occupied voxels entered nearer than ``near_m`` m are passed through, as if free
     (see ``mapping.voxel_map.mark_inspected``). Returns the gain (int).
     """
     record = out_dist.shape[0] == dirs.shape[0]
@@ -1625,6 +1626,7 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
             out_ijk[r, 1] = vj
             out_ijk[r, 2] = vk
             out_dist[r] = d
+            out_v[r] = v
         f = flags[v]
         d_mm = np.int64(d * 1000.0 + 0.5)
         not_floor = ((f & CLASS_MASK) >> CLASS_SHIFT) != CLS_FLOOR
@@ -2071,14 +2073,15 @@ def pose_rays(origins_base, dirs_base, R, t, O, D):
 
 @njit(cache=True)
 def posed_marks(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dirs_base, cam_idx, R, t, O, D, max_dist,
-                d_sensed, vs, inv_vs, skeys, sused, out_ijk, out_dist, near_m):
-    """``pose_rays`` then ``mark_inspected(..., hits)`` (recording) in one call, ``out_ijk`` / ``out_dist`` reset
-    to -1 / inf first (the replay's per-trigger path: one dispatch, no allocation)."""
+                d_sensed, vs, inv_vs, skeys, sused, out_ijk, out_dist, out_v, near_m):
+    """``pose_rays`` then ``mark_inspected(..., hits)`` (recording) in one call, ``out_ijk`` / ``out_dist`` /
+    ``out_v`` reset to -1 / inf / -1 first (the replay's per-trigger path: one dispatch, no allocation)."""
     pose_rays(origins_base, dirs_base, R, t, O, D)
     out_ijk[:] = -1
     out_dist[:] = np.inf
+    out_v[:] = -1
     return mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, O, D, cam_idx, max_dist, d_sensed, False, vs,
-                          inv_vs, skeys, sused, out_ijk, out_dist, 0, near_m)
+                          inv_vs, skeys, sused, out_ijk, out_dist, out_v, 0, near_m)
 
 
 @njit(cache=True)
@@ -2088,4 +2091,5 @@ def yawed_gain(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dirs
     dispatch from Python instead of two, the second with 21 arguments to unbox)."""
     yaw_rays(origins_base, dirs_base, px, py, pz, yaw, O, D)
     return mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, O, D, cam_idx, max_dist, d_sensed, True,
-                          vs, inv_vs, skeys, sused, np.empty((0, 3), np.int64), np.empty(0), near_n, near_m)
+                          vs, inv_vs, skeys, sused, np.empty((0, 3), np.int64), np.empty(0), np.empty(0, np.int64), near_n,
+                          near_m)

@@ -534,6 +534,7 @@ def fov_ray_grid(hfov_deg: float, vfov_deg: float, n_u: int = 24, n_v: int = 18)
 
 _NO_IJK = np.zeros((0, 3), np.int64)
 _NO_DIST = np.zeros(0)
+_NO_V = np.zeros(0, np.int64)
 
 
 def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_dist: float, d_sensed: float,
@@ -578,9 +579,10 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     near = near_steps(vmap, sensed_near_m) if count_only else 0
     n = D.shape[0] if hits else 0
     ijk, dist = (np.full((n, 3), -1, np.int64), np.full(n, np.inf)) if hits else (_NO_IJK, _NO_DIST)
+    vox = np.full(n, -1, np.int64) if hits else _NO_V
     gain = int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
                                 O, D, c, md, ds, bool(count_only), vmap.voxel_size_m, vmap.inv_voxel, sk, su, ijk,
-                                dist, near, nm))
+                                dist, vox, near, nm))
     return (gain, RaycastResult(ijk, dist, np.isfinite(dist))) if hits else gain
 
 
@@ -671,11 +673,12 @@ class PosedMarks(_RigRays):
         self.dirs = np.empty_like(self.dirs_base)
         self.ijk = np.empty((n, 3), np.int64)  # the last call's first hits (-1 / inf: none), as raycast's
         self.distance_m = np.empty(n)
+        self.voxel = np.empty(n, np.int64)  # their flat voxel indices (-1: none); a voxel's index never changes
 
     def __call__(self, vmap: VoxelMap, T_map_from_base: np.ndarray) -> int:
         """Mark the rays from base_link pose ``T_map_from_base`` (4, 4); returns the voxels newly sensed
         (as :func:`mark_inspected`). ``origins``, ``dirs``, ``ijk`` and ``distance_m`` then hold this call's rays
-        and their first hits."""
+        and their first hits, ``voxel`` the hits' flat voxel indices."""
         T = np.asarray(T_map_from_base, dtype=np.float64)
         if T.shape != (4, 4) or not math.isfinite(float(T[:3].sum())):
             raise BadInput(f"PosedMarks: the pose must be a finite (4, 4) matrix, got shape {T.shape}")
@@ -685,7 +688,7 @@ class PosedMarks(_RigRays):
                                  self.origins_base, self.dirs_base, self.camera_idx, np.ascontiguousarray(T[:3, :3]),
                                  np.ascontiguousarray(T[:3, 3]), self.origins, self.dirs, self.max_dist,
                                  self.d_sensed, vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.ijk, self.distance_m,
-                                 self.near_m))
+                                 self.voxel, self.near_m))
 
 
 # --- walls ----------------------------------------------------------------------------------------------

@@ -1,11 +1,11 @@
 """The replay's per-voxel coverage table: the best view and the best logged image of each surface voxel.
 
 At every trigger the inspection rays' first hits (voxel, distance, camera, direction) are merged into a
-table keyed by the packed voxel index: views (one per voxel and trigger), the best view (smallest
+table with a row per voxel hit: views (one per voxel and trigger), the best view (smallest
 distance; ties to the lower camera, then the earlier ray and trigger) with its stamp and ray direction,
 and the best logged image (the same among cameras with an image at that trigger). :class:`VoxelCoverage`
-merges in a numba kernel (``replay.kernels.CoverTable``: one pass over the rays, no sort, a hash
-index over dense rows); :class:`VoxelCoverageRef` is the vectorised numpy version it replaced, kept as its
+merges in a numba kernel (``replay.kernels.CoverTable``: one pass over the rays, no sort, dense rows
+found by the hit voxel's flat index in the map); :class:`VoxelCoverageRef` is the vectorised numpy version it replaced, kept as its
 reference. After ``flush()`` both expose the same sorted columns: ``keys`` (packed, ascending), ``d``,
 ``cam``, ``stamp``, ``dir`` (N, 3), ``views``, ``img_d``, ``img_cam``, ``img_stamp``.
 """
@@ -41,11 +41,14 @@ class VoxelCoverage:
         self._trig = 0
         self.flush()
 
-    def add(self, ijk: np.ndarray, d: np.ndarray, cam: np.ndarray, stamp: int, dirs: np.ndarray,
+    def add(self, vox: np.ndarray, ijk: np.ndarray, d: np.ndarray, cam: np.ndarray, stamp: int, dirs: np.ndarray,
             img_cam: np.ndarray) -> None:
-        """One trigger's rays: voxel (R, 3) int64, first-hit distance (R,) (inf: no hit), camera (R,) int64,
-        direction (R, 3) (any length), and ``img_cam`` (cameras,) bool: that camera logged an image."""
-        self._t.update(np.ascontiguousarray(ijk, np.int64), np.ascontiguousarray(d, np.float64),
+        """One trigger's rays: the hit voxel's flat index in the map (R,) int64 (``mapping.PosedMarks.voxel``;
+        any index >= 0 that is the same for the same voxel) and its indices (R, 3) int64, first-hit distance
+        (R,) (inf: no hit), camera (R,) int64, direction (R, 3) (any length), and ``img_cam`` (cameras,) bool:
+        that camera logged an image."""
+        self._t.update(np.ascontiguousarray(vox, np.int64), np.ascontiguousarray(ijk, np.int64),
+                       np.ascontiguousarray(d, np.float64),
                        np.ascontiguousarray(dirs, np.float64), np.ascontiguousarray(cam, np.int64),
                        np.ascontiguousarray(img_cam, np.bool_), stamp, self._trig)
         self._trig += 1
@@ -83,9 +86,9 @@ class VoxelCoverageRef:
         self._buf: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, np.ndarray, np.ndarray]] = []
         self._n = 0
 
-    def add(self, ijk: np.ndarray, d: np.ndarray, cam: np.ndarray, stamp: int, dirs: np.ndarray,
+    def add(self, vox: np.ndarray, ijk: np.ndarray, d: np.ndarray, cam: np.ndarray, stamp: int, dirs: np.ndarray,
             img_cam: np.ndarray) -> None:
-        """As :meth:`VoxelCoverage.add`; the hits are reduced here to one row per voxel (its best ray), plus
+        """As :meth:`VoxelCoverage.add` (``vox`` unused: rows are keyed by ``ijk`` here); the hits are reduced here to one row per voxel (its best ray), plus
         the best ray among cameras with a logged image (flagged rows)."""
         hit = np.isfinite(d)
         ijk, d, cam, dirs = ijk[hit], d[hit], cam[hit], dirs[hit]

@@ -937,7 +937,7 @@ class _Engine:
                 ci = self.cam_index.get(name)
                 if ci is not None:
                     img_cam[ci] = True
-        self.cov.add(mk.ijk, mk.distance_m, mk.camera_idx, t, mk.dirs, img_cam)
+        self.cov.add(mk.voxel, mk.ijk, mk.distance_m, mk.camera_idx, t, mk.dirs, img_cam)
 
     def _on_image(self, t: int, cam: str) -> None:
         T = self.pose(t)

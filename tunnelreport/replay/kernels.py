@@ -116,49 +116,8 @@ COVER_F = 5  # float columns: best distance, best ray direction x y z, best imag
 COVER_I = 6  # int columns: best camera, best stamp, views, last trigger, best image camera, best image stamp
 
 
-_COVER_CELL = (3 << 42) | (3 << 21) | 3  # the low two bits of each axis: a voxel's place in its 4 x 4 x 4 cell
-
-
-def _cover_hash(key, mask):  # pragma: no cover - compiled by numba
-    """Home slot: the 4 x 4 x 4 cell's hash times 64 plus the voxel's place in the cell, so that the voxels
-    one trigger hits (a patch of wall) share cache lines instead of scattering over the table."""
-    cell = np.uint64(key & ~np.int64(_COVER_CELL)) * np.uint64(0xFF51AFD7ED558CCD)
-    local = ((key >> 38) & 48) | ((key >> 19) & 12) | (key & 3)
-    return np.int64(((cell >> np.uint64(40)) << np.uint64(6)) | np.uint64(local)) & mask
-
-
-def _cover_row(keys, rowof, rkey, fv, iv, meta, key, mask):  # pragma: no cover - compiled by numba
-    """Row of ``key`` (appended, empty, if absent: rows are dense, in insertion order, so the voxels of one
-    patch of wall share cache lines) and 1 if it was appended."""
-    h = _cover_hash(key, mask)
-    while True:
-        k = keys[h]
-        if k == key:
-            return rowof[h], 0
-        if k == -1:
-            n = meta[0]
-            meta[0] = n + 1
-            keys[h] = key
-            rowof[h] = n
-            rkey[n] = key
-            fv[n, 0] = np.inf
-            fv[n, 1] = np.nan
-            fv[n, 2] = np.nan
-            fv[n, 3] = np.nan
-            fv[n, 4] = np.inf
-            iv[n, 0] = -1
-            iv[n, 1] = -1
-            iv[n, 2] = 0
-            iv[n, 3] = -1
-            iv[n, 4] = -1
-            iv[n, 5] = -1
-            return n, 1
-        h = (h + 1) & mask
-
-
-def _cover_update_loop(keys, rowof, rkey, fv, iv, meta, ijk, dist, dirs, cam_idx, img_cam, stamp,
+def _cover_update_loop(rowmap, rkey, fv, iv, meta, vox, ijk, dist, dirs, cam_idx, img_cam, stamp,
                        trig):  # pragma: no cover - compiled by numba
-    mask = keys.shape[0] - 1
     off = np.int64(COVER_OFF)
     new = 0
     prev = np.int64(-1)
@@ -167,11 +126,29 @@ def _cover_update_loop(keys, rowof, rkey, fv, iv, meta, ijk, dist, dirs, cam_idx
         d = dist[r]
         if not np.isfinite(d):
             continue
-        key = ((ijk[r, 0] + off) << 42) | ((ijk[r, 1] + off) << 21) | (ijk[r, 2] + off)
-        if key != prev:  # neighbouring rays of a camera often hit the same voxel: its row is at hand
-            h, ins = _cover_row(keys, rowof, rkey, fv, iv, meta, key, mask)
-            new += ins
-            prev = key
+        v = vox[r]
+        if v < 0 or v >= rowmap.shape[0]:
+            raise ValueError("coverage table: a hit's voxel index is outside the row map")
+        if v != prev:  # neighbouring rays of a camera often hit the same voxel: its row is at hand
+            h = np.int64(rowmap[v])
+            if h < 0:  # the voxel's first hit: a new row, in insertion order
+                h = meta[0]
+                meta[0] = h + 1
+                rowmap[v] = h
+                rkey[h] = ((ijk[r, 0] + off) << 42) | ((ijk[r, 1] + off) << 21) | (ijk[r, 2] + off)
+                fv[h, 0] = np.inf
+                fv[h, 1] = np.nan
+                fv[h, 2] = np.nan
+                fv[h, 3] = np.nan
+                fv[h, 4] = np.inf
+                iv[h, 0] = -1
+                iv[h, 1] = -1
+                iv[h, 2] = 0
+                iv[h, 3] = -1
+                iv[h, 4] = -1
+                iv[h, 5] = -1
+                new += 1
+            prev = v
         c = cam_idx[r]
         if iv[h, 3] != trig:  # one view per voxel and trigger
             iv[h, 3] = trig
@@ -197,34 +174,21 @@ def _cover_update_loop(keys, rowof, rkey, fv, iv, meta, ijk, dist, dirs, cam_idx
     return new
 
 
-def _cover_index_loop(rkey, n, keys, rowof):  # pragma: no cover - compiled by numba
-    mask = keys.shape[0] - 1
-    for q in range(n):
-        h = _cover_hash(rkey[q], mask)
-        while keys[h] != -1:
-            h = (h + 1) & mask
-        keys[h] = rkey[q]
-        rowof[h] = q
-
-
-def _cover_jit() -> tuple[Any, Any]:
+def _cover_jit() -> Any:
     f = _jitted.get("cover_update")
     if f is None:
         from numba import njit
 
-        g = globals()
-        for name in ("_cover_hash", "_cover_row"):  # helpers called from the jitted loops
-            if not hasattr(g[name], "py_func"):
-                g[name] = njit(cache=True)(g[name])
         f = _jitted["cover_update"] = njit(cache=True)(_cover_update_loop)
-        _jitted["cover_index"] = njit(cache=True)(_cover_index_loop)
-    return f, _jitted["cover_index"]
+    return f
 
 
 class CoverTable:
-    """The coverage table's storage: an open-addressing index (``keys`` (S,) int64, -1 empty; ``rowof`` (S,)
-    int64) over dense rows in insertion order (``rkey`` (N,) packed key, ``fv`` (N, COVER_F), ``iv`` (N,
-    COVER_I)); ``n`` rows are used. 12 + 96 bytes per voxel instead of ~200 for a table holding the rows."""
+    """The coverage table's storage: dense rows in insertion order (``rkey`` (N,) packed key, ``fv`` (N,
+    COVER_F), ``iv`` (N, COVER_I)), ``n`` of them used, found through ``rowmap`` (V,) int32: the row of each
+    voxel by its flat index in the voxel map (-1: none yet). A map never moves a voxel to another index, so
+    the row map is a direct look-up where a hash on the voxel's key took two random reads and the hash (3.2 s
+    of a 1750 s flight's replay). 4 bytes per voxel slot of the map, plus 96 bytes per row."""
 
     def __init__(self, capacity: int = 1 << 14) -> None:
         cap = max(16, int(capacity))
@@ -232,19 +196,14 @@ class CoverTable:
         self.rkey = np.empty(cap, np.int64)
         self.fv = np.empty((cap, COVER_F))
         self.iv = np.empty((cap, COVER_I), np.int64)
-        self._index(1 << (2 * cap - 1).bit_length())
+        self.rowmap = np.full(0, -1, np.int32)
 
     @property
     def n(self) -> int:
         return int(self.meta[0])
 
-    def _index(self, slots: int) -> None:
-        self.keys = np.full(slots, -1, np.int64)
-        self.rowof = np.empty(slots, np.int64)
-        _cover_jit()[1](self.rkey, self.n, self.keys, self.rowof)
-
-    def reserve(self, more: int) -> None:
-        """Room for ``more`` new rows (rows grow by 1.5x, the index keeps its load <= 0.5)."""
+    def reserve(self, more: int, slots: int) -> None:
+        """Room for ``more`` new rows (rows grow by 1.5x) and for voxel indices below ``slots``."""
         need = self.n + int(more)
         if need > len(self.rkey):
             cap = max(need, len(self.rkey) * 3 // 2)
@@ -254,21 +213,26 @@ class CoverTable:
                 a = np.empty(shape, old.dtype)
                 a[:n] = old[:n]
                 setattr(self, name, a)
-        if 2 * need > len(self.keys):
-            self._index(1 << (2 * need).bit_length())
+        if slots > len(self.rowmap):
+            if slots > np.iinfo(np.int32).max:
+                raise ValueError(f"coverage table: voxel index {slots - 1} is beyond the row map's int32 range")
+            m = np.full(max(slots, len(self.rowmap) * 3 // 2), -1, np.int32)
+            m[:len(self.rowmap)] = self.rowmap
+            self.rowmap = m
 
-    def update(self, ijk: np.ndarray, dist: np.ndarray, dirs: np.ndarray, cam_idx: np.ndarray,
+    def update(self, vox: np.ndarray, ijk: np.ndarray, dist: np.ndarray, dirs: np.ndarray, cam_idx: np.ndarray,
                img_cam: np.ndarray, stamp: int, trig: int) -> int:
         """Merge one trigger's inspection rays; returns the number of rows added.
 
-        Rays with a finite ``dist`` (first hit, m) at voxel ``ijk`` count one view per voxel and trigger
-        ``trig``; the best view is the smallest distance, ties to the lower camera, then to the earlier ray
-        and trigger (its stamp and unit ``dirs`` are kept); the best image is the same among rays of cameras
-        with ``img_cam[camera]`` (a logged image at this trigger), ties to the lower camera within a trigger
-        and to the earlier trigger."""
-        self.reserve(len(dist))
-        return int(_cover_jit()[0](self.keys, self.rowof, self.rkey, self.fv, self.iv, self.meta, ijk, dist,
-                                   dirs, cam_idx, img_cam, np.int64(stamp), np.int64(trig)))
+        Rays with a finite ``dist`` (first hit, m) at voxel ``ijk`` (flat map index ``vox``, >= 0) count one
+        view per voxel and trigger ``trig``; the best view is the smallest distance, ties to the lower
+        camera, then to the earlier ray and trigger (its stamp and unit ``dirs`` are kept); the best image is
+        the same among rays of cameras with ``img_cam[camera]`` (a logged image at this trigger), ties to the
+        lower camera within a trigger and to the earlier trigger. A voxel's ``ijk`` must be the same at every
+        hit (its key is taken at the first)."""
+        self.reserve(len(dist), int(vox.max()) + 1 if len(vox) else 0)
+        return int(_cover_jit()(self.rowmap, self.rkey, self.fv, self.iv, self.meta, vox, ijk, dist, dirs, cam_idx,
+                                img_cam, np.int64(stamp), np.int64(trig)))
 
 
 
