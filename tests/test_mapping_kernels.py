@@ -347,7 +347,7 @@ def test_mark_inspected_matches_reference(seed, vs, d_sensed, near):
         assert g2 == rmap.mark_inspected(o, D, 5.0, d_sensed, cam, near_m=near)
         assert g1 == g2  # count_only predicts the update
         _assert_same(vmap, rmap)
-    assert np.all(vmap._skeys == K.EMPTY)  # scratch left clean
+    assert not np.any(vmap.flags & K.SEEN)  # the per-call SEEN bits are all cleared
 
 
 @SETTINGS

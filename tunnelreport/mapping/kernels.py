@@ -44,6 +44,10 @@ OCC = np.uint8(2)
 INSPECTED = np.uint8(4)
 CLASS_SHIFT = 3
 CLASS_MASK = np.uint8(0b11000)
+# set on a voxel while one mark_inspected call has counted it (its view, or its gain), cleared before the
+# call returns: the call's "seen" set costs a bit test on the flags the walk has just read, where a hash
+# set took a probe per hit
+SEEN = np.uint8(32)
 
 CLS_NONE = 0
 CLS_FLOOR = 1
@@ -1542,22 +1546,6 @@ def raycast(hkeys, hvals, blk, flags, origins, dirs, max_dist, vs, inv_vs):
 
 
 @njit(cache=True, inline="always")
-def _set_find_insert(skeys, sused, nused, key):
-    """Per-call voxel set (open addressing); returns (is_new, nused)."""
-    mask = skeys.shape[0] - 1
-    h = _hmix(key, mask)
-    while True:
-        kk = skeys[h]
-        if kk == key:
-            return False, nused
-        if kk == EMPTY:
-            skeys[h] = key
-            sused[nused] = h
-            return True, nused + 1
-        h = (h + 1) & mask
-
-
-@njit(cache=True, inline="always")
 def _sensed_along(hkeys, hvals, min_mm, ox, oy, oz, dx, dy, dz, d, near_n, d_sensed_mm, vs, inv_vs):
     """Was a voxel within ``near_n`` voxel steps of the hit (entered at ``d``) along the unit ray sensed?"""
     for k in range(1, near_n + 1):
@@ -1573,7 +1561,7 @@ def _sensed_along(hkeys, hvals, min_mm, ox, oy, oz, dx, dy, dz, d, near_n, d_sen
 
 @njit(cache=True)
 def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs, cam_idx, max_dist, d_sensed,
-                   count_only, vs, inv_vs, skeys, sused, out_ijk, out_dist, out_v, near_n, near_m):
+                   count_only, vs, inv_vs, seen, out_ijk, out_dist, out_v, near_n, near_m):
     """Gain (paper Eq. 5-6) of inspection rays, and optionally record the sensing in the map.
 
     Each ray (unit-normalised here) walks to its first occupied voxel within ``max_dist`` (unknown and
@@ -1581,12 +1569,12 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
     mm. A voxel gives gain 1 - once per call - if it is not floor, d <= d_sensed and its stored minimum
     sensing distance is > d_sensed (it was not sensed before). Unless ``count_only``, every hit voxel
     gets min distance / camera (ties: lower camera index), the inspected flag if d <= d_sensed, and one
-    more view per call. ``skeys`` (S,) int64 all -1 and ``sused`` (S//2,) int64 are scratch (S >= 2 R,
-    power of two); they are left all -1 on return. ``out_ijk`` (R, 3) int64 / ``out_dist`` (R,) float64, when
+    more view per call. ``seen`` (>= R,) int64 is scratch: the voxels the call flagged ``SEEN`` (all cleared
+    on return). ``out_ijk`` (R, 3) int64 / ``out_dist`` (R,) float64, when
     of length R (else length 0), receive what :func:`raycast` returns for the same rays (the walk is shared:
     the replay needs both), and ``out_v`` (R,) int64 the hit's flat voxel index (the replay's coverage table
-    keys its rows by it; voxel slots never move). Occupied voxels entered nearer than ``near_m`` m are passed through, as if free
-    (see ``mapping.voxel_map.mark_inspected``). Returns the gain (int).
+    keys its rows by it; voxel slots never move). Occupied voxels entered nearer than ``near_m`` m are passed
+    through, as if free (see ``mapping.voxel_map.mark_inspected``). Returns the gain (int).
     """
     record = out_dist.shape[0] == dirs.shape[0]
     d_sensed_mm = np.int64(d_sensed * 1000.0 + 0.5)
@@ -1596,7 +1584,7 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
         length = d_sensed + 0.001
     R = dirs.shape[0]
     gain = 0
-    nused = 0
+    nseen = 0
     ox, oy, oz, i0, j0, k0, v0, skip0 = 0.0, 0.0, 0.0, np.int64(0), np.int64(0), np.int64(0), np.int64(-1), True
     for r in range(R):
         q = r if origins.shape[0] > 1 else 0
@@ -1631,27 +1619,32 @@ def mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins, dirs,
         d_mm = np.int64(d * 1000.0 + 0.5)
         not_floor = ((f & CLASS_MASK) >> CLASS_SHIFT) != CLS_FLOOR
         if count_only:
-            if d_mm <= d_sensed_mm and not_floor and min_mm[v] > d_sensed_mm:
+            if d_mm <= d_sensed_mm and not_floor and min_mm[v] > d_sensed_mm and (f & SEEN) == 0:
                 if near_n > 0 and _sensed_along(hkeys, hvals, min_mm, ox, oy, oz, dx * inv, dy * inv, dz * inv, d,
                                                 near_n, d_sensed_mm, vs, inv_vs):
                     continue
-                new, nused = _set_find_insert(skeys, sused, nused, v)
-                if new:
-                    gain += 1
+                flags[v] = f | SEEN
+                seen[nseen] = v
+                nseen += 1
+                gain += 1
         else:
             if d_mm <= d_sensed_mm and not_floor and min_mm[v] > d_sensed_mm:
                 gain += 1
-            new, nused = _set_find_insert(skeys, sused, nused, v)
-            if new and nviews[v] < 255:
-                nviews[v] += 1
+            if (f & SEEN) == 0:  # one view per call
+                f |= SEEN
+                seen[nseen] = v
+                nseen += 1
+                if nviews[v] < 255:
+                    nviews[v] += 1
             dm = min(d_mm, MIN_MM_NEVER - 1)
             if dm < min_mm[v] or (dm == min_mm[v] and c < cam[v]):
                 min_mm[v] = dm
                 cam[v] = c
             if d_mm <= d_sensed_mm:
-                flags[v] = f | INSPECTED
-    for u in range(nused):
-        skeys[sused[u]] = EMPTY
+                f |= INSPECTED
+            flags[v] = f
+    for u in range(nseen):
+        flags[seen[u]] &= ~SEEN
     return gain
 
 
@@ -2073,7 +2066,7 @@ def pose_rays(origins_base, dirs_base, R, t, O, D):
 
 @njit(cache=True)
 def posed_marks(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dirs_base, cam_idx, R, t, O, D, max_dist,
-                d_sensed, vs, inv_vs, skeys, sused, out_ijk, out_dist, out_v, near_m):
+                d_sensed, vs, inv_vs, seen, out_ijk, out_dist, out_v, near_m):
     """``pose_rays`` then ``mark_inspected(..., hits)`` (recording) in one call, ``out_ijk`` / ``out_dist`` /
     ``out_v`` reset to -1 / inf / -1 first (the replay's per-trigger path: one dispatch, no allocation)."""
     pose_rays(origins_base, dirs_base, R, t, O, D)
@@ -2081,15 +2074,15 @@ def posed_marks(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dir
     out_dist[:] = np.inf
     out_v[:] = -1
     return mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, O, D, cam_idx, max_dist, d_sensed, False, vs,
-                          inv_vs, skeys, sused, out_ijk, out_dist, out_v, 0, near_m)
+                          inv_vs, seen, out_ijk, out_dist, out_v, 0, near_m)
 
 
 @njit(cache=True)
 def yawed_gain(hkeys, hvals, blk, flags, min_mm, cam, nviews, origins_base, dirs_base, cam_idx, px, py, pz, yaw, O,
-               D, max_dist, d_sensed, vs, inv_vs, skeys, sused, near_n, near_m):
+               D, max_dist, d_sensed, vs, inv_vs, seen, near_n, near_m):
     """``yaw_rays`` then ``mark_inspected(..., count_only=True)`` in one call (the planner's hot path: one
     dispatch from Python instead of two, the second with 21 arguments to unbox)."""
     yaw_rays(origins_base, dirs_base, px, py, pz, yaw, O, D)
     return mark_inspected(hkeys, hvals, blk, flags, min_mm, cam, nviews, O, D, cam_idx, max_dist, d_sensed, True,
-                          vs, inv_vs, skeys, sused, np.empty((0, 3), np.int64), np.empty(0), np.empty(0, np.int64), near_n,
+                          vs, inv_vs, seen, np.empty((0, 3), np.int64), np.empty(0), np.empty(0, np.int64), near_n,
                           near_m)

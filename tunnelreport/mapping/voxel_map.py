@@ -134,8 +134,7 @@ class VoxelMap:
         self.odometer_m = 0.0
         self._last_origin: np.ndarray | None = None
         self._alloc(p.initial_blocks)
-        self._skeys = np.full(4096, K.EMPTY, np.int64)
-        self._sused = np.empty(2048, np.int64)
+        self._seen = np.empty(4096, np.int64)  # mark_inspected's scratch: the voxels one call flagged SEEN
 
     # --- storage ---------------------------------------------------------------------------------------
     def _alloc(self, cap: int) -> None:
@@ -209,12 +208,10 @@ class VoxelMap:
             K.classify_dirty(self.hkeys, self.hvals, self.blk, self.dlist, self.meta, self.flags,
                              self._cos_floor, self._cos_ceiling, self._col_n, self._band_n)
 
-    def _scratch(self, n_rays: int) -> tuple[np.ndarray, np.ndarray]:
-        need = _next_pow2(max(2 * n_rays, 16))
-        if self._skeys.shape[0] < need:
-            self._skeys = np.full(need, K.EMPTY, np.int64)
-            self._sused = np.empty(need // 2, np.int64)
-        return self._skeys, self._sused
+    def _scratch(self, n_rays: int) -> np.ndarray:
+        if self._seen.shape[0] < n_rays:
+            self._seen = np.empty(_next_pow2(n_rays), np.int64)
+        return self._seen
 
     def _advance_odometer(self, origin: np.ndarray) -> None:
         """``odometer_m`` += the distance from the last integration's sensor origin to ``origin`` (3,)."""
@@ -573,7 +570,7 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     c = _camera_idx(camera_idx, D.shape[0], "mark_inspected")
     nm = _near(near_m, min(md, ds), "mark_inspected")
     vmap.refresh_classes()
-    sk, su = vmap._scratch(D.shape[0])
+    seen = vmap._scratch(D.shape[0])
     if hits and count_only:
         raise BadInput("mark_inspected: hits=True needs count_only=False (count-only rays stop at d_sensed)")
     near = near_steps(vmap, sensed_near_m) if count_only else 0
@@ -581,7 +578,7 @@ def mark_inspected(vmap: VoxelMap, origins: np.ndarray, dirs: np.ndarray, max_di
     ijk, dist = (np.full((n, 3), -1, np.int64), np.full(n, np.inf)) if hits else (_NO_IJK, _NO_DIST)
     vox = np.full(n, -1, np.int64) if hits else _NO_V
     gain = int(K.mark_inspected(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
-                                O, D, c, md, ds, bool(count_only), vmap.voxel_size_m, vmap.inv_voxel, sk, su, ijk,
+                                O, D, c, md, ds, bool(count_only), vmap.voxel_size_m, vmap.inv_voxel, seen, ijk,
                                 dist, vox, near, nm))
     return (gain, RaycastResult(ijk, dist, np.isfinite(dist))) if hits else gain
 
@@ -653,11 +650,11 @@ class YawedGain(_RigRays):
     def __call__(self, vmap: VoxelMap, p: np.ndarray, yaw: float) -> int:
         """Voxels the rays would newly sense from base_link at ``p`` (3,) with ``yaw`` (rad), level."""
         vmap.refresh_classes()
-        sk, su = vmap._scratch(self._D.shape[0])
+        seen = vmap._scratch(self._D.shape[0])
         return K.yawed_gain(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
                             self.origins_base, self.dirs_base, self.camera_idx, float(p[0]), float(p[1]),
                             float(p[2]), float(yaw), self._O, self._D, self.max_dist, self.d_sensed,
-                            vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.near_n, self.near_m)
+                            vmap.voxel_size_m, vmap.inv_voxel, seen, self.near_n, self.near_m)
 
 
 class PosedMarks(_RigRays):
@@ -683,11 +680,11 @@ class PosedMarks(_RigRays):
         if T.shape != (4, 4) or not math.isfinite(float(T[:3].sum())):
             raise BadInput(f"PosedMarks: the pose must be a finite (4, 4) matrix, got shape {T.shape}")
         vmap.refresh_classes()
-        sk, su = vmap._scratch(self.dirs.shape[0])
+        seen = vmap._scratch(self.dirs.shape[0])
         return int(K.posed_marks(vmap.hkeys, vmap.hvals, vmap.blk, vmap.flags, vmap.min_mm, vmap.cam, vmap.nviews,
                                  self.origins_base, self.dirs_base, self.camera_idx, np.ascontiguousarray(T[:3, :3]),
                                  np.ascontiguousarray(T[:3, 3]), self.origins, self.dirs, self.max_dist,
-                                 self.d_sensed, vmap.voxel_size_m, vmap.inv_voxel, sk, su, self.ijk, self.distance_m,
+                                 self.d_sensed, vmap.voxel_size_m, vmap.inv_voxel, seen, self.ijk, self.distance_m,
                                  self.voxel, self.near_m))
 
 

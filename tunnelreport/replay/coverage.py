@@ -5,9 +5,9 @@ table with a row per voxel hit: views (one per voxel and trigger), the best view
 distance; ties to the lower camera, then the earlier ray and trigger) with its stamp and ray direction,
 and the best logged image (the same among cameras with an image at that trigger). :class:`VoxelCoverage`
 merges in a numba kernel (``replay.kernels.CoverTable``: one pass over the rays, no sort, dense rows
-found by the hit voxel's flat index in the map); :class:`VoxelCoverageRef` is the vectorised numpy version it replaced, kept as its
-reference. After ``flush()`` both expose the same sorted columns: ``keys`` (packed, ascending), ``d``,
-``cam``, ``stamp``, ``dir`` (N, 3), ``views``, ``img_d``, ``img_cam``, ``img_stamp``.
+found by the hit voxel's flat index in the map); :class:`VoxelCoverageRef` is the vectorised numpy version
+it replaced, kept as its reference. After ``flush()`` both expose the same sorted columns: ``keys`` (packed,
+ascending), ``d``, ``cam``, ``stamp``, ``dir`` (N, 3), ``views``, ``img_d``, ``img_cam``, ``img_stamp``.
 """
 
 from __future__ import annotations
@@ -88,8 +88,9 @@ class VoxelCoverageRef:
 
     def add(self, vox: np.ndarray, ijk: np.ndarray, d: np.ndarray, cam: np.ndarray, stamp: int, dirs: np.ndarray,
             img_cam: np.ndarray) -> None:
-        """As :meth:`VoxelCoverage.add` (``vox`` unused: rows are keyed by ``ijk`` here); the hits are reduced here to one row per voxel (its best ray), plus
-        the best ray among cameras with a logged image (flagged rows)."""
+        """As :meth:`VoxelCoverage.add` (``vox`` unused: rows are keyed by ``ijk`` here); the hits are reduced
+        here to one row per voxel (its best ray), plus the best ray among cameras with a logged image (flagged
+        rows)."""
         hit = np.isfinite(d)
         ijk, d, cam, dirs = ijk[hit], d[hit], cam[hit], dirs[hit]
         dirs = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
