@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tunnelreport import messages as M
 from tunnelreport.errors import BadInput
@@ -115,3 +117,81 @@ def test_apriltag_correction_on_italy_real(rig):
     rms_before = float(np.sqrt(np.mean(np.square(T_est[half:, 2, 3] - T[half:, 2, 3]))))
     assert np.sqrt(np.mean(np.square(err_tag[half:]))) < 0.25 * rms_before
     assert np.isfinite(after_rng) and np.isfinite(err_rng).all()
+
+
+class _RangeFilterRef:
+    """The range filter as it was written before its kernel (statistics.median over deques): the reference."""
+
+    def __init__(self, zc: ZCorrector) -> None:
+        from collections import deque
+
+        p = zc.params
+        self.p, self.rf = p, (zc.T_base_from_rangefinder[:3, 0], zc.T_base_from_rangefinder[:3, 3])
+        self.floor, self.ref, self.offset = None, [], 0.0
+        self.acc, self.recent = deque(maxlen=p.window), deque(maxlen=p.rough_window)
+        self.counts = [0, 0, 0]  # accepted, rejected, rough
+
+    def update(self, range_m, pz, q, lo, hi):
+        import math
+        from statistics import median
+
+        from tunnelreport.geometry.se3 import quat_xyzw_z_row
+
+        if not (math.isfinite(range_m) and lo <= range_m <= hi):
+            return self.offset
+        r20, r21, r22 = quat_xyzw_z_row(q)
+        (bx, by, bz), (tx, ty, tz) = (tuple(map(float, v)) for v in self.rf)
+        beam_z = r20 * bx + r21 * by + r22 * bz
+        if beam_z > -math.cos(self.p.max_tilt_rad):
+            return self.offset
+        z = pz + (r20 * tx + r21 * ty + r22 * tz) + range_m * beam_z
+        if self.floor is None:
+            self.ref.append(z)
+            if len(self.ref) >= self.p.ref_samples:
+                self.floor = float(median(self.ref))
+            return self.offset
+        s = self.floor - z
+        self.recent.append(s)
+        if len(self.recent) >= 5:
+            m = median(self.recent)
+            if median([abs(x - m) for x in self.recent]) > self.p.rough_mad_m:
+                self.counts[2] += 1
+                return self.offset
+        if abs(s - self.offset) > self.p.gate_m:
+            self.counts[1] += 1
+            return self.offset
+        self.counts[0] += 1
+        self.acc.append(s)
+        self.offset = float(median(self.acc))
+        return self.offset
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(1, 400), window=st.integers(1, 30), rough=st.integers(1, 20),
+       ref=st.integers(1, 12))
+def test_range_kernel_equals_the_python_filter(rig, seed, n, window, rough, ref):
+    """The kernel (in random runs, and one reading at a time) gives the reference's offsets and counts
+    exactly: readings over a drifting floor with outliers, rough patches, tilts, out-of-range and nan values."""
+    rng = np.random.default_rng(seed)
+    params = ZCorrectionParams(mode="range", window=window, rough_window=rough, ref_samples=ref)
+    zc, one = ZCorrector.for_rig(rig, params), ZCorrector.for_rig(rig, params)
+    reference = _RangeFilterRef(zc)
+    pz = 1.5 + np.cumsum(rng.normal(0.0, 0.004, n))
+    r = 1.5 + rng.normal(0.0, 0.02, n)
+    r[rng.random(n) < 0.15] -= rng.choice([0.6, 0.1, -0.05])  # outliers and small bumps
+    r[rng.random(n) < 0.05] = rng.choice([np.nan, np.inf, 0.01, 50.0])  # invalid / out of range
+    r = np.round(r, 3)  # ties in the medians
+    q = np.column_stack([rng.normal(0, 0.08, (n, 3)), np.ones(n)]) * rng.uniform(0.5, 2.0, (n, 1))  # any norm
+    q[rng.random(n) < 0.05, :3] += 0.5  # tilted beyond max_tilt
+    P = np.column_stack([np.zeros((n, 2)), pz])
+    want = [reference.update(float(r[i]), float(pz[i]), q[i], 0.1, 12.0) for i in range(n)]
+    got, i = [], 0
+    while i < n:  # random runs
+        k = int(rng.integers(1, 60))
+        got.extend(zc.update_range_many(r[i:i + k], P[i:i + k], q[i:i + k], 0.1, np.full(len(r[i:i + k]), 12.0)))
+        i += k
+    single = [one.update_range_pose(float(r[i]), P[i], q[i], 0.1, 12.0) for i in range(n)]
+    assert got == want and single == want
+    for c in (zc, one):
+        assert [c.stats.range_accepted, c.stats.range_rejected, c.stats.range_rough] == reference.counts
+        assert c.offset_m == reference.offset

@@ -14,7 +14,9 @@ absolute height references fix it:
   tunnel specification): the z difference is the offset, independent of the floor's shape.
 
 Pure: no I/O. ``ZCorrector.update(message, T_map_from_base_est) -> offset_m`` works online (the
-simulator, one call per range reading or detection) and offline (replay).
+simulator, one call per range reading or detection) and offline (replay); ``update_range_many`` takes a run
+of readings in one call (a numba kernel: the replay feeds 87,500 readings per 1750 s flight, where the
+per-reading Python path took ~13 us each). Every path goes through that kernel, so they agree exactly.
 """
 
 from __future__ import annotations
@@ -23,13 +25,12 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 from statistics import median
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from tunnelreport import messages as M
 from tunnelreport.errors import BadInput
-from tunnelreport.geometry.se3 import quat_xyzw_z_row
 
 Z_MODES = ("range", "apriltag", "off")
 
@@ -105,13 +106,21 @@ class ZCorrector:
 
     def __post_init__(self) -> None:
         p = self.params
-        self._floor_ref: float | None = None
-        self._ref: list[float] = []
-        self._acc: deque[float] = deque(maxlen=p.window)
-        self._recent: deque[float] = deque(maxlen=p.rough_window)
+        for name in ("ref_samples", "window", "rough_window"):
+            if int(getattr(p, name)) < 1:
+                raise BadInput(f"z correction: {name} must be >= 1, got {getattr(p, name)!r}")
+        # the range filter's state, in arrays for its kernel: the take-off samples, then the ring buffers of
+        # the recent (roughness) and accepted (offset) samples; a median only needs a window's values
+        self._ref = np.empty(int(p.ref_samples))
+        self._recent = np.empty(int(p.rough_window))
+        self._acc = np.empty(int(p.window))
+        self._scratch = np.empty(max(len(self._ref), len(self._recent), len(self._acc)))
+        self._ist = np.zeros(_N_IST, np.int64)  # counts and ring heads (_I_*)
+        self._fst = np.array([math.nan, self.offset_m])  # floor level at take-off (nan: not yet), offset
         self._tags: deque[float] = deque(maxlen=p.tag_window)
         T = np.asarray(self.T_base_from_rangefinder, float)
-        self._rf_mount = (tuple(float(v) for v in T[:3, 0]), tuple(float(v) for v in T[:3, 3]))
+        self._rf = np.array([*T[:3, 0], *T[:3, 3]], float)  # the beam (link +x) and the link's origin, base frame
+        self._fp = np.array([-math.cos(p.max_tilt_rad), p.gate_m, p.rough_mad_m])
 
     @classmethod
     def for_rig(cls, rig, params: ZCorrectionParams | None = None, tunnel=None) -> ZCorrector:
@@ -142,50 +151,43 @@ class ZCorrector:
     def update_range(self, range_m: float, T_map_from_base_est: np.ndarray, min_range_m: float = 0.0,
                      max_range_m: float = math.inf) -> float:
         """Feed one rangefinder reading (m) with the estimated body pose (4, 4) at its stamp."""
-        r2 = T_map_from_base_est[2]
-        return self._range(range_m, float(r2[0]), float(r2[1]), float(r2[2]), float(r2[3]), min_range_m,
-                           max_range_m)
+        T = np.asarray(T_map_from_base_est, float)
+        return self._run(np.array([range_m], float), T[2:3, :3].copy(), T[2:3, 3].copy(), min_range_m, max_range_m,
+                         None)[0]
 
     def update_range_pose(self, range_m: float, p: np.ndarray, q_xyzw: np.ndarray, min_range_m: float = 0.0,
                           max_range_m: float = math.inf) -> float:
-        """:meth:`update_range` with the pose as position and quaternion (as odometry carries it): only the
-        rotation's third row is needed, in scalar arithmetic (the replay feeds every reading; 4 x 4 products
-        and numpy scalars were most of its cost)."""
-        r20, r21, r22 = quat_xyzw_z_row(q_xyzw)
-        return self._range(range_m, r20, r21, r22, float(p[2]), min_range_m, max_range_m)
+        """:meth:`update_range` with the pose as position and quaternion (as odometry carries it)."""
+        return self.update_range_many(np.array([range_m], float), np.asarray(p, float).reshape(1, 3),
+                                      np.asarray(q_xyzw, float).reshape(1, 4), min_range_m, max_range_m)[0]
 
-    def _range(self, range_m: float, r20: float, r21: float, r22: float, pz: float, min_range_m: float,
-               max_range_m: float) -> float:
-        """One reading given the third row (r20 r21 r22, z) of the estimated body pose."""
-        p = self.params
-        if not (math.isfinite(range_m) and min_range_m <= range_m <= max_range_m):
-            return self.offset_m
-        (bx, by, bz), (tx, ty, tz) = self._rf_mount
-        beam_z = r20 * bx + r21 * by + r22 * bz  # the beam (the link's +x) in the map frame, z component
-        if beam_z > -math.cos(p.max_tilt_rad):  # not pointing down within max_tilt
-            return self.offset_m
-        z_floor_est = pz + (r20 * tx + r21 * ty + r22 * tz) + range_m * beam_z
-        if self._floor_ref is None:
-            self._ref.append(z_floor_est)
-            if len(self._ref) >= p.ref_samples:
-                self._floor_ref = float(median(self._ref))
-            return self.offset_m
-        sample = self._floor_ref - z_floor_est
-        self._recent.append(sample)
-        if len(self._recent) >= 5:
-            # statistics.median: these windows hold a few dozen samples, where numpy's call overhead is
-            # most of the replay's z-correction time (50 Hz readings); the values are the same
-            m = median(self._recent)
-            if median([abs(x - m) for x in self._recent]) > p.rough_mad_m:
-                self.stats.range_rough += 1
-                return self.offset_m
-        if abs(sample - self.offset_m) > p.gate_m:
-            self.stats.range_rejected += 1
-            return self.offset_m
-        self.stats.range_accepted += 1
-        self._acc.append(sample)
-        self.offset_m = float(median(self._acc))
-        return self.offset_m
+    def update_range_many(self, range_m: np.ndarray, p: np.ndarray, q_xyzw: np.ndarray,
+                          min_range_m: float | np.ndarray = 0.0, max_range_m: float | np.ndarray = math.inf
+                          ) -> np.ndarray:
+        """Successive readings (n,) with the estimated body positions (n, 3) and quaternions (n, 4, xyzw, any
+        norm) at their stamps, and each reading's valid range (scalars or (n,)); returns the offset after
+        each reading (n,), as n calls of :meth:`update_range_pose` would (the same kernel)."""
+        r = np.ascontiguousarray(range_m, np.float64).reshape(-1)
+        n = len(r)
+        q = np.ascontiguousarray(q_xyzw, np.float64).reshape(n, 4)
+        pz = np.ascontiguousarray(np.asarray(p, np.float64).reshape(n, 3)[:, 2])
+        return self._run(r, None, pz, min_range_m, max_range_m, q)
+
+    def _run(self, r: np.ndarray, rows: np.ndarray | None, pz: np.ndarray, lo: Any, hi: Any,
+             q: np.ndarray | None) -> np.ndarray:
+        n = len(r)
+        if rows is None:  # the rotation's third row from the quaternion, as quat_xyzw_z_row
+            rows = _z_rows(q)
+        lo = np.broadcast_to(np.asarray(lo, np.float64), (n,)).copy()
+        hi = np.broadcast_to(np.asarray(hi, np.float64), (n,)).copy()
+        out = np.empty(n)
+        self._fst[1] = self.offset_m  # (offset_m is a public field: a caller may have set it)
+        _range_kernel()(r, np.ascontiguousarray(rows), np.ascontiguousarray(pz, np.float64), lo, hi, self._rf,
+                        self._fp, self._ref, self._recent, self._acc, self._scratch, self._ist, self._fst, out)
+        self.offset_m = float(self._fst[1])
+        st, i = self.stats, self._ist
+        st.range_accepted, st.range_rejected, st.range_rough = int(i[_I_ACC]), int(i[_I_REJ]), int(i[_I_ROUGH])
+        return out
 
     def update_tag(self, tag_id: int, p_optical: np.ndarray, T_map_from_optical_est: np.ndarray) -> float:
         p = self.params
@@ -212,3 +214,103 @@ class ZCorrector:
         T = np.array(T_map_from_base_est, float, copy=True)
         T[2, 3] += self.offset_m
         return T
+
+
+# --- the range filter's kernel -------------------------------------------------------------------------------
+_I_NREF, _I_NREC, _I_HREC, _I_NACC, _I_HACC, _I_ACC, _I_REJ, _I_ROUGH = range(8)
+_N_IST = 8
+_jitted: dict[str, Any] = {}
+
+
+def _z_rows(q: np.ndarray) -> np.ndarray:
+    """Third rows (n, 3) of the rotations of quaternions (n, 4) xyzw, normalised first (as
+    ``geometry.se3.quat_xyzw_z_row``, in the same float operations)."""
+    n = np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3])
+    x, y, z, w = q[:, 0] / n, q[:, 1] / n, q[:, 2] / n, q[:, 3] / n
+    return np.column_stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)])
+
+
+def _median_loop(a, n, scratch):  # pragma: no cover - compiled by numba
+    """statistics.median of a[:n] (n >= 1): the middle value, or the mean of the middle two."""
+    for i in range(n):  # insertion sort into the scratch (windows of a few dozen values)
+        x = a[i]
+        j = i - 1
+        while j >= 0 and scratch[j] > x:
+            scratch[j + 1] = scratch[j]
+            j -= 1
+        scratch[j + 1] = x
+    h = n // 2
+    if n % 2 == 1:
+        return scratch[h]
+    return (scratch[h - 1] + scratch[h]) / 2
+
+
+def _range_loop(r, rows, pz, lo, hi, rf, fp, ref, recent, acc, scratch, ist, fst, out):  # pragma: no cover
+    """The range filter (ZCorrector's module docstring) over readings r (n,): per reading, the estimated floor
+    height under the beam; the take-off median fixes the floor level; then a roughness test (median
+    absolute deviation of the recent samples), an innovation gate, and the median of the accepted samples."""
+    bx, by, bz, tx, ty, tz = rf[0], rf[1], rf[2], rf[3], rf[4], rf[5]
+    min_beam_down, gate, rough_mad = fp[0], fp[1], fp[2]
+    dev = np.empty(recent.shape[0])
+    for i in range(r.shape[0]):
+        rm = r[i]
+        if not (np.isfinite(rm) and lo[i] <= rm <= hi[i]):
+            out[i] = fst[1]
+            continue
+        r20 = rows[i, 0]
+        r21 = rows[i, 1]
+        r22 = rows[i, 2]
+        beam_z = r20 * bx + r21 * by + r22 * bz  # the beam in the map frame, z component
+        if not beam_z <= min_beam_down:  # not pointing down within max_tilt (or a nan pose)
+            out[i] = fst[1]
+            continue
+        z_floor_est = pz[i] + (r20 * tx + r21 * ty + r22 * tz) + rm * beam_z
+        if not np.isfinite(z_floor_est):  # a non-finite pose
+            out[i] = fst[1]
+            continue
+        if np.isnan(fst[0]):
+            ref[ist[_I_NREF]] = z_floor_est
+            ist[_I_NREF] += 1
+            if ist[_I_NREF] >= ref.shape[0]:
+                fst[0] = _median(ref, ist[_I_NREF], scratch)
+            out[i] = fst[1]
+            continue
+        sample = fst[0] - z_floor_est
+        recent[ist[_I_HREC]] = sample
+        ist[_I_HREC] = (ist[_I_HREC] + 1) % recent.shape[0]
+        ist[_I_NREC] = min(ist[_I_NREC] + 1, recent.shape[0])
+        nrec = ist[_I_NREC]
+        if nrec >= 5:
+            m = _median(recent, nrec, scratch)
+            for k in range(nrec):
+                dev[k] = abs(recent[k] - m)
+            if _median(dev, nrec, scratch) > rough_mad:
+                ist[_I_ROUGH] += 1
+                out[i] = fst[1]
+                continue
+        if abs(sample - fst[1]) > gate:
+            ist[_I_REJ] += 1
+            out[i] = fst[1]
+            continue
+        ist[_I_ACC] += 1
+        acc[ist[_I_HACC]] = sample
+        ist[_I_HACC] = (ist[_I_HACC] + 1) % acc.shape[0]
+        ist[_I_NACC] = min(ist[_I_NACC] + 1, acc.shape[0])
+        fst[1] = _median(acc, ist[_I_NACC], scratch)
+        out[i] = fst[1]
+
+
+_median = _median_loop  # jitted by _range_kernel before the loop that calls it is compiled
+
+
+def _range_kernel() -> Any:
+    """The jitted range filter (numba imported on first use: the simulator without z correction and the
+    CLI's small commands do not pay for it)."""
+    f = _jitted.get("range")
+    if f is None:
+        from numba import njit
+
+        global _median
+        _median = njit(cache=True)(_median_loop)
+        f = _jitted["range"] = njit(cache=True)(_range_loop)
+    return f

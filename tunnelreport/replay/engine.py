@@ -621,7 +621,11 @@ class _Engine:
         self.recent_clouds: collections.deque[tuple[int, np.ndarray, np.ndarray]] = collections.deque()
         self.model_T: list[np.ndarray] = []  # model coverage: trigger poses
         self.model_ids: list[tuple[str, int]] = []
-        self.last_range = math.nan
+        # range readings wait here for the drain (stamp, range, min, max), then go through the z correction's
+        # kernel in one call; their stamps and values stay a while for the shadow planner's last reading
+        self._pending_ranges: list[tuple[int, float, float, float]] = []
+        self._range_t: list[int] = []
+        self._range_v: list[float] = []
 
     # ---------------------------------------------------------------------------------------
     def push(self, stamp: int, order: int, kind: str, payload: Any) -> None:
@@ -777,8 +781,9 @@ class _Engine:
                 self.image_stamps.setdefault(msg.stamp_ns, set()).add(cam)
         elif isinstance(msg, M.Range):
             # z-correction inputs go first at equal stamps: the onboard stack applies a reading taken at t to
-            # what it captures at t (the simulator does; replay must, to rebuild its map exactly)
-            self.push(msg.stamp_ns, -2, "range", msg)
+            # what it captures at t (the simulator does; replay must, to rebuild its map exactly). drain runs
+            # the readings due before the events due (see _ranges_due)
+            self._pending_ranges.append((msg.stamp_ns, msg.range_m, msg.min_range_m, msg.max_range_m))
         elif isinstance(msg, M.AprilTagDetection):
             self.push(msg.stamp_ns, -2, "tag", msg)
         elif self.shadow is not None:
@@ -878,11 +883,16 @@ class _Engine:
         if self.tum is not None:
             lim = max(lim, self.tum.last)
         # strictly before the newest pose: messages stamped t (camera_info, references) have arrived by then
+        if self._pending_ranges:
+            self._ranges_due(lim, final)
         while ev and (final or ev[0][0] < lim):
             stamp, _o, _s, kind, payload = heapq.heappop(ev)
             getattr(self, f"_on_{kind}")(stamp, payload)
-        self.est.trim(ev[0][0] if ev else lim)
-        self.gt.trim(ev[0][0] if ev else lim)
+        keep = ev[0][0] if ev else lim
+        if self._pending_ranges:
+            keep = min(keep, self._pending_ranges[0][0])
+        self.est.trim(keep)
+        self.gt.trim(keep)
 
     # ---- events ---------------------------------------------------------------------------
     def _on_cloud(self, t: int, pts: np.ndarray) -> None:
@@ -950,15 +960,47 @@ class _Engine:
         Tt = self.true_pose(t)
         self.captures.append(CameraCapture(cam, t, T @ T_bo, None if Tt is None else Tt @ T_bo))
 
-    def _on_range(self, t: int, r: M.Range) -> None:
-        self.last_range = r.range_m
+    def _ranges_due(self, lim: int, final: bool) -> None:
+        """The range readings stamped before ``lim`` (all if ``final``), in stamp order, through the z
+        correction at once. Equivalent to handling each as an event of its own (they were, before the kernel):
+        a reading reads only the estimate at its stamp and the corrector, which nothing else changes in range
+        mode, and everything that uses the offsets looks them up by stamp (``_offset_at``), so running the
+        readings before the other events due (which drain does) changes no result."""
+        pend = self._pending_ranges
+        pend.sort(key=lambda e: e[0])  # stable: equal stamps keep their arrival order (the heap's sequence)
+        k = len(pend) if final else bisect.bisect_left(pend, lim, key=lambda e: e[0])
+        if k == 0:
+            return
+        due = pend[:k]
+        del pend[:k]
+        self._range_t.extend(e[0] for e in due)
+        self._range_v.extend(e[1] for e in due)
+        if len(self._range_t) > 8192:  # keep the readings from the last one before the first event waiting
+            cut = bisect.bisect_left(self._range_t, self.events[0][0] if self.events else lim) - 1
+            if cut > 4096:
+                del self._range_t[:cut], self._range_v[:cut]
         if self.zc is None or self.zc.params.mode != "range":
             return
-        pq = self.est.at(t)
-        if pq is None:
-            return
-        off = self.zc.update_range_pose(r.range_m, pq[0], pq[1], r.min_range_m, r.max_range_m)
-        self._zbuf.append((t, off))
+        ts, rs, lo, hi, P, Q = [], [], [], [], [], []
+        at = self.est.at
+        for t, r, a, b in due:
+            pq = at(t)
+            if pq is None:
+                continue
+            ts.append(t)
+            rs.append(r)
+            lo.append(a)
+            hi.append(b)
+            P.append(pq[0])
+            Q.append(pq[1])
+        if ts:
+            offs = self.zc.update_range_many(np.array(rs), np.array(P), np.array(Q), np.array(lo), np.array(hi))
+            self._zbuf.extend(zip(ts, offs.tolist(), strict=True))
+
+    def _last_range_at(self, t: int) -> float:
+        """The last range reading stamped <= t (what the onboard planner had at t), nan if none."""
+        i = bisect.bisect_right(self._range_t, t) - 1
+        return self._range_v[i] if i >= 0 else math.nan
 
     def _on_tag(self, t: int, det: M.AprilTagDetection) -> None:
         if self.zc is None or self.zc.params.mode != "apriltag":
@@ -1379,7 +1421,7 @@ class _Shadow:
         pts = np.vstack(clouds) if clouds else None
         tic = time.perf_counter()
         try:
-            sp = self.planner.plan(PlannerInput(t, T[:3, 3].copy(), yaw, v, pts, range_m=eng.last_range,
+            sp = self.planner.plan(PlannerInput(t, T[:3, 3].copy(), yaw, v, pts, range_m=eng._last_range_at(t),
                                                 onboard_map=eng.vmap))
         except Exception as e:  # noqa: BLE001
             self.planner_error = f"{type(e).__name__}: {e}"

@@ -300,12 +300,12 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             buf["rs"].append(stamps[sel])
             buf["rr"].append(rr)
             if zc is not None:
-                for i_s, r_i in zip(sel, rr, strict=True):
-                    # the logged Range is float32: correct with exactly what the log carries
-                    # the pose as the log carries it (quaternion), so replay computes the same offsets
-                    zc.update_range_pose(M.f32_decimal(r_i), ep[i_s], rpy_to_quat_xyzw(*ea[i_s]),
-                                         rig.rangefinder.min_range_m, rig.rangefinder.max_range_m)
-                    z_hist.append((int(stamps[i_s]), zc.offset_m))
+                # the logged Range is float32: correct with exactly what the log carries, and the pose as the
+                # log carries it (its quaternion, as _flush computes it), so replay computes the same offsets
+                offs = zc.update_range_many(np.array([M.f32_decimal(r_i) for r_i in rr]), ep[sel],
+                                            _quat_batch(ea[sel, 0], ea[sel, 1], ea[sel, 2]),
+                                            rig.rangefinder.min_range_m, rig.rangefinder.max_range_m)
+                z_hist.extend(zip(stamps[sel].tolist(), offs.tolist(), strict=True))
                 z_off = zc.offset_m
         seg = np.linalg.norm(np.diff(np.vstack([true_log[k], sub_states[:, :3]]), axis=0), axis=1).sum()
         path_len += float(seg)
