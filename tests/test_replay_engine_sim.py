@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tunnelreport.config import to_dict
+from tunnelreport.errors import BadInput
 from tunnelreport.mapping.voxel_map import maps_equal, to_arrays
 from tunnelreport.replay.engine import ReplayOptions, replay
 from tunnelreport.sim.sensors import OdometryDrift
@@ -106,6 +107,21 @@ def test_shadow_planner_and_mpc(sim_log):
     # the same MPC on nearly the same inputs (logged velocity noise): commands agree closely
     assert max(mpc["command_rms_diff"].values()) < 0.1
     assert "planner" in r.summary["shadow"] and "decisions" not in r.summary["shadow"]["planner"]
+
+
+def test_shadow_at_every_decision_reproduces_the_logged_goals(sim_log):
+    """Re-run at every logged decision, with the inputs the simulator gave its planner (the depth returns since
+    its last call, no far-clip points), the wall follower keeps the onboard planner's state: every shadow goal
+    is the logged one. (At a sparse period it diverges after its first turn: docs/metrics.md.)"""
+    p, _, _ = sim_log
+    r = replay(p, ReplayOptions(shadow_planner_every_s=0.0, shadow_mpc_window_s=0.0))
+    pl = r.shadow["planner"]
+    assert pl["error"] is None and pl["n"] >= 70  # every logged decision: 10 Hz over the 8 s flight
+    d = np.array([x["goal_distance_m"] for x in pl["decisions"]])
+    yaw = np.array([x["shadow_yaw"] - x["logged_yaw"] for x in pl["decisions"]])
+    assert d.max() < 1e-6 and np.abs(yaw).max() < 1e-9
+    with pytest.raises(BadInput, match="shadow-every"):
+        ReplayOptions(shadow_planner_every_s=-1.0)
 
 
 def test_range_z_correction_reduces_drift(sim_log):

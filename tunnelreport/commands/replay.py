@@ -37,6 +37,10 @@ def replay_cmd(
                                                 "(outputs cover what was readable).")] = False,
     no_shadow: Annotated[bool, typer.Option("--no-shadow", help="Skip the planner / MPC shadow re-runs.")]
     = False,
+    shadow_every: Annotated[float, typer.Option(help="Planner shadow period (s): the planner is re-run at the "
+                                                "first logged decision at or after each multiple; 0: at every "
+                                                "logged decision (slower, but a stateful planner such as wall "
+                                                "following then keeps the onboard planner's state).")] = 5.0,
     rerun: Annotated[Path | None, typer.Option(help="Also write a Rerun recording (.rrd).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
@@ -65,7 +69,7 @@ def replay_cmd(
                          z_correction=z_correction,  # type: ignore[arg-type]
                          lateral_correction=lateral_correction,  # type: ignore[arg-type]
                          map_matching=map_matching,  # type: ignore[arg-type]
-                         allow_partial=allow_partial, shadow=not no_shadow)
+                         allow_partial=allow_partial, shadow=not no_shadow, shadow_planner_every_s=shadow_every)
     with progress() as bar:
         task = bar.add_task(f"replay {flight.name}", total=1.0)
 

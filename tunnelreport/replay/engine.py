@@ -89,7 +89,9 @@ class ReplayOptions:
     voxel_size_m, coverage_rays_x, coverage_rays_y : mapping / coverage parameters.
     rig : rig preset or TOML.
     shadow : run the planner / MPC shadow.
-    shadow_planner_every_s : planner shadow period (at the logged decision nearest each multiple).
+    shadow_planner_every_s : planner shadow period: at the first logged decision at or after each multiple
+        (0: every logged decision, or 10 Hz in a log without decisions; a stateful planner's shadow, such as
+        wall following's, diverges after its first turn otherwise) [--shadow-every].
     shadow_mpc_every_s, shadow_mpc_window_s : MPC shadow windows (start every ..., length ...).
     pose_table_rate_hz : rate of the pose table kept in the result (the engine uses every pose).
     reorder_window_s : out-of-order stamps within this are put back in order by the reader.
@@ -127,6 +129,8 @@ class ReplayOptions:
             raise BadInput(f"triggers must be auto, logged or rig, got {self.triggers!r}")
         if self.d_sensed_m is not None and not (math.isfinite(self.d_sensed_m) and self.d_sensed_m > 0):
             raise BadInput(f"--d-sensed must be a positive distance in m, got {self.d_sensed_m}")
+        if not (math.isfinite(self.shadow_planner_every_s) and self.shadow_planner_every_s >= 0):
+            raise BadInput(f"--shadow-every must be a period >= 0 s, got {self.shadow_planner_every_s}")
 
 
 @dataclass(frozen=True)
@@ -920,10 +924,10 @@ class _Engine:
         # the cloud is moved to the map inside the kernel, as the simulator maps it (sim/closed_loop.py)
         integrate_sensor_cloud(self.vmap, pts, T_est, self.ctx.rig.depth.max_range_m)
         self.clouds += 1
-        if self.shadow is not None:  # the shadow planner's returns of the last second, moved when it plans
+        if self.shadow is not None:  # the shadow planner's returns since its last call, moved when it plans
             rc = self.recent_clouds
             rc.append((t, pts, T_est))
-            while t - rc[0][0] > _NS:
+            while t - rc[0][0] > self.shadow.cloud_keep_ns:
                 rc.popleft()
 
     def _on_trigger(self, t: int, _payload: Any) -> None:
@@ -1360,6 +1364,11 @@ class _Shadow:
         self.next_plan = None
         self.every_plan = int(eng.opt.shadow_planner_every_s * _NS)
         self.have_goals = C.PLANNER_GOAL in eng.topics
+        if self.every_plan == 0 and not self.have_goals:
+            self.every_plan = _NS // 10  # the simulator's planner rate
+        self._last_plan_t: int | None = None
+        # the engine keeps the clouds of this span for the shadow planner's next call (see _plan_at)
+        self.cloud_keep_ns = max(_NS, self.every_plan) + _NS
         self.mpc = None
         self.mpc_error: str | None = None
         self.refs: list[tuple[int, M.Reference]] = []  # logged references (stamp, message), by stamp
@@ -1416,8 +1425,14 @@ class _Shadow:
 
         yaw = float(matrix_to_rpy(T[:3, :3])[2])
         v = T[:3, :3] @ self._vel_at(t)
-        clouds = [p.astype(np.float64) @ Tc[:3, :3].T + Tc[:3, 3] for (tc, p, Tc) in eng.recent_clouds
-                  if t - tc <= _NS]
+        # what the simulator hands its planner: the returns of the clouds since the planner's last call
+        # (the shadow's last call here; the last second at the first). Far-clip points (no return, at max
+        # range along the ray) only clear the map: they are not surfaces
+        lo = t - _NS if self._last_plan_t is None else self._last_plan_t
+        self._last_plan_t = t
+        rmax = eng.ctx.rig.depth.max_range_m
+        clouds = [p[p[:, 2] <= rmax].astype(np.float64) @ Tc[:3, :3].T + Tc[:3, 3]
+                  for (tc, p, Tc) in eng.recent_clouds if lo < tc <= t]
         pts = np.vstack(clouds) if clouds else None
         tic = time.perf_counter()
         try:
