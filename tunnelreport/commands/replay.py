@@ -37,10 +37,11 @@ def replay_cmd(
                                                 "(outputs cover what was readable).")] = False,
     no_shadow: Annotated[bool, typer.Option("--no-shadow", help="Skip the planner / MPC shadow re-runs.")]
     = False,
-    shadow_every: Annotated[float, typer.Option(help="Planner shadow period (s): the planner is re-run at the "
-                                                "first logged decision at or after each multiple; 0: at every "
-                                                "logged decision (slower, but a stateful planner such as wall "
-                                                "following then keeps the onboard planner's state).")] = 5.0,
+    shadow_every: Annotated[float, typer.Option(help="Planner shadow period (s). 0: re-run the planner at every "
+                                                "logged decision (every 5 s in a log without decisions), which "
+                                                "keeps its state as the onboard planner's; > 0: at the first "
+                                                "decision at or after each multiple, cheaper, but the shadow's "
+                                                "state then drifts from the onboard one.")] = 0.0,
     rerun: Annotated[Path | None, typer.Option(help="Also write a Rerun recording (.rrd).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:

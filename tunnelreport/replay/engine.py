@@ -89,9 +89,10 @@ class ReplayOptions:
     voxel_size_m, coverage_rays_x, coverage_rays_y : mapping / coverage parameters.
     rig : rig preset or TOML.
     shadow : run the planner / MPC shadow.
-    shadow_planner_every_s : planner shadow period: at the first logged decision at or after each multiple
-        (0: every logged decision, or 10 Hz in a log without decisions; a stateful planner's shadow, such as
-        wall following's, diverges after its first turn otherwise) [--shadow-every].
+    shadow_planner_every_s : planner shadow period: 0 (default) re-runs the planner at every logged decision
+        (every 5 s in a log without decisions); a period > 0, at the first logged decision at or after each
+        multiple. The planners keep state (progress and turns, the tree, the sampler), so only the default
+        compares the shadow with the onboard planner decision by decision (docs/metrics.md) [--shadow-every].
     shadow_mpc_every_s, shadow_mpc_window_s : MPC shadow windows (start every ..., length ...).
     pose_table_rate_hz : rate of the pose table kept in the result (the engine uses every pose).
     reorder_window_s : out-of-order stamps within this are put back in order by the reader.
@@ -111,7 +112,7 @@ class ReplayOptions:
     coverage_rays_y: int | None = None
     rig: str = "paper"
     shadow: bool = True
-    shadow_planner_every_s: float = 5.0
+    shadow_planner_every_s: float = 0.0
     shadow_mpc_every_s: float = 20.0
     shadow_mpc_window_s: float = 2.0
     pose_table_rate_hz: float = 50.0
@@ -1365,7 +1366,7 @@ class _Shadow:
         self.every_plan = int(eng.opt.shadow_planner_every_s * _NS)
         self.have_goals = C.PLANNER_GOAL in eng.topics
         if self.every_plan == 0 and not self.have_goals:
-            self.every_plan = _NS // 10  # the simulator's planner rate
+            self.every_plan = 5 * _NS  # a log without decisions: a spot check every 5 s
         self._last_plan_t: int | None = None
         # the engine keeps the clouds of this span for the shadow planner's next call (see _plan_at)
         self.cloud_keep_ns = max(_NS, self.every_plan) + _NS
@@ -1628,6 +1629,7 @@ class _Shadow:
             "planner": self.eng.ctx.planner_name,
             "decisions": dec,
             "n": len(dec),
+            "every_s": self.every_plan / _NS,  # 0: every logged decision
             "goal_distance_m_median": _r(np.median(d)) if len(d) else None,
             "goal_distance_m_max": _r(np.max(d)) if len(d) else None,
             "planner_ms_median": _r(np.median([x["planner_ms"] for x in dec])) if dec else None,
