@@ -1421,10 +1421,9 @@ class _Shadow:
         pq = eng.est.at(t)
         if T is None or pq is None:
             return
-        from tunnelreport.geometry.se3 import matrix_to_rpy
         from tunnelreport.planner.base import PlannerInput
 
-        yaw = float(matrix_to_rpy(T[:3, :3])[2])
+        yaw = math.atan2(T[1, 0], T[0, 0])  # matrix_to_rpy's yaw, without its array overhead (every decision)
         v = T[:3, :3] @ self._vel_at(t)
         # what the simulator hands its planner: the returns of the clouds since the planner's last call
         # (the shadow's last call here; the last second at the first). Far-clip points (no return, at max
