@@ -5,8 +5,6 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from tunnelreport.planner.base import Limits
 from tunnelreport.sim.closed_loop import run_flight
@@ -108,15 +106,3 @@ def test_online_range_z_correction_reduces_z_error():
     assert z["raw_rms"] > 0.05  # the bias is there
     assert z["corrected_rms"] < 0.5 * z["raw_rms"]
     assert abs(z["corrected_final"]) < 0.06
-
-
-@settings(max_examples=200, deadline=None)
-@given(lens=st.lists(st.integers(0, 500), min_size=1, max_size=40), limit=st.integers(1, 2000))
-def test_wall_followers_strided_rows_equal_stacking_then_striding(lens, limit):
-    from tunnelreport.planner.wall_following import strided_rows
-
-    rng = np.random.default_rng(len(lens) * 7919 + limit)
-    arrays = [rng.normal(size=(n, 3)) for n in lens]
-    P = np.vstack(arrays)
-    want = P[:: len(P) // limit + 1] if len(P) > limit else P
-    np.testing.assert_array_equal(strided_rows(arrays, limit), want)

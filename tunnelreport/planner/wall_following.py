@@ -36,18 +36,6 @@ def table4_for(d_sensed: float) -> tuple[float, float]:
     return (0.75 * d_sensed, 4.5)
 
 
-def strided_rows(arrays: list[np.ndarray], limit: int) -> np.ndarray:
-    """``np.vstack(arrays)[::n // limit + 1]`` (all rows when n <= limit), without stacking the n rows first:
-    the wall follower's 3 s buffer holds ~12,000 points, of which it fits ~1,500, at every call."""
-    n = sum(len(a) for a in arrays)
-    step = n // limit + 1 if n > limit else 1
-    parts, i0 = [], 0
-    for a in arrays:
-        parts.append(a[(-i0) % step::step])
-        i0 += len(a)
-    return np.concatenate(parts) if len(parts) != 1 else parts[0]
-
-
 @dataclass(frozen=True)
 class WallFollowingParams:
     distance_to_wall_m: float = 1.87
@@ -97,7 +85,9 @@ class WallFollowing:
         """Line fit (point, unit direction along travel, rms) of the wall on the chosen side."""
         if not self._buf:
             return None
-        P = strided_rows([b[1] for b in self._buf], 1500)  # plenty for a line fit; bounds the cost per call
+        P = np.vstack([b[1] for b in self._buf])
+        if len(P) > 1500:  # plenty for a line fit; bounds the cost per call
+            P = P[:: len(P) // 1500 + 1]
         t = np.array([math.cos(self.travel_yaw), math.sin(self.travel_yaw)])
         n = np.array([-t[1], t[0]])  # left of travel
         rel = P[:, :2] - position[:2]
