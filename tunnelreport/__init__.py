@@ -7,8 +7,9 @@ _os.environ.setdefault("NUMBA_THREADING_LAYER", "omp")
 
 
 # every file with jitted code (tests/test_mapping_kernels.py checks the list)
-_JIT_SOURCES = ("control/kernels.py", "defects/kernels.py", "gsd/kernels.py", "mapping/kernels.py",
-                "photogrammetry/align.py", "planner/reconstruction.py", "replay/kernels.py", "sim/kernels.py")
+_JIT_SOURCES = ("control/kernels.py", "defects/kernels.py", "gsd/kernels.py", "localization/zcorrect.py",
+                "mapping/kernels.py", "photogrammetry/align.py", "planner/reconstruction.py", "replay/kernels.py",
+                "sim/kernels.py")
 
 
 def _numba_cache_dir() -> str:
