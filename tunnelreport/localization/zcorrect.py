@@ -31,6 +31,7 @@ import numpy as np
 
 from tunnelreport import messages as M
 from tunnelreport.errors import BadInput
+from tunnelreport.geometry.se3 import quat_xyzw_to_matrix
 
 Z_MODES = ("range", "apriltag", "off")
 
@@ -152,8 +153,7 @@ class ZCorrector:
                      max_range_m: float = math.inf) -> float:
         """Feed one rangefinder reading (m) with the estimated body pose (4, 4) at its stamp."""
         T = np.asarray(T_map_from_base_est, float)
-        return self._run(np.array([range_m], float), T[2:3, :3].copy(), T[2:3, 3].copy(), min_range_m, max_range_m,
-                         None)[0]
+        return self._run(np.array([range_m], float), T[2:3, :3], T[2:3, 3], min_range_m, max_range_m)[0]
 
     def update_range_pose(self, range_m: float, p: np.ndarray, q_xyzw: np.ndarray, min_range_m: float = 0.0,
                           max_range_m: float = math.inf) -> float:
@@ -167,23 +167,22 @@ class ZCorrector:
         """Successive readings (n,) with the estimated body positions (n, 3) and quaternions (n, 4, xyzw, any
         norm) at their stamps, and each reading's valid range (scalars or (n,)); returns the offset after
         each reading (n,), as n calls of :meth:`update_range_pose` would (the same kernel)."""
-        r = np.ascontiguousarray(range_m, np.float64).reshape(-1)
+        r = np.asarray(range_m, np.float64).reshape(-1)
         n = len(r)
-        q = np.ascontiguousarray(q_xyzw, np.float64).reshape(n, 4)
-        pz = np.ascontiguousarray(np.asarray(p, np.float64).reshape(n, 3)[:, 2])
-        return self._run(r, None, pz, min_range_m, max_range_m, q)
+        rows = quat_xyzw_to_matrix(np.asarray(q_xyzw, np.float64).reshape(n, 4))[:, 2]  # where z is, in the body
+        return self._run(r, rows, np.asarray(p, np.float64).reshape(n, 3)[:, 2], min_range_m, max_range_m)
 
-    def _run(self, r: np.ndarray, rows: np.ndarray | None, pz: np.ndarray, lo: Any, hi: Any,
-             q: np.ndarray | None) -> np.ndarray:
+    def _run(self, r: np.ndarray, rows: np.ndarray, pz: np.ndarray, lo: Any, hi: Any) -> np.ndarray:
+        """Readings r (n,), the third rows (n, 3) of the estimated body rotations and the body heights pz (n,),
+        through the kernel."""
         n = len(r)
-        if rows is None:  # the rotation's third row from the quaternion, as quat_xyzw_z_row
-            rows = _z_rows(q)
         lo = np.broadcast_to(np.asarray(lo, np.float64), (n,)).copy()
         hi = np.broadcast_to(np.asarray(hi, np.float64), (n,)).copy()
         out = np.empty(n)
         self._fst[1] = self.offset_m  # (offset_m is a public field: a caller may have set it)
-        _range_kernel()(r, np.ascontiguousarray(rows), np.ascontiguousarray(pz, np.float64), lo, hi, self._rf,
-                        self._fp, self._ref, self._recent, self._acc, self._scratch, self._ist, self._fst, out)
+        c = np.ascontiguousarray
+        _range_kernel()(c(r), c(rows), c(pz), lo, hi, self._rf, self._fp, self._ref, self._recent, self._acc,
+                        self._scratch, self._ist, self._fst, out)
         self.offset_m = float(self._fst[1])
         st, i = self.stats, self._ist
         st.range_accepted, st.range_rejected, st.range_rough = int(i[_I_ACC]), int(i[_I_REJ]), int(i[_I_ROUGH])
@@ -220,14 +219,6 @@ class ZCorrector:
 _I_NREF, _I_NREC, _I_HREC, _I_NACC, _I_HACC, _I_ACC, _I_REJ, _I_ROUGH = range(8)
 _N_IST = 8
 _jitted: dict[str, Any] = {}
-
-
-def _z_rows(q: np.ndarray) -> np.ndarray:
-    """Third rows (n, 3) of the rotations of quaternions (n, 4) xyzw, normalised first (as
-    ``geometry.se3.quat_xyzw_z_row``, in the same float operations)."""
-    n = np.sqrt(q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3])
-    x, y, z, w = q[:, 0] / n, q[:, 1] / n, q[:, 2] / n, q[:, 3] / n
-    return np.column_stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)])
 
 
 def _median_loop(a, n, scratch):  # pragma: no cover - compiled by numba

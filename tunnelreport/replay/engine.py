@@ -978,12 +978,13 @@ class _Engine:
             return
         due = pend[:k]
         del pend[:k]
-        self._range_t.extend(e[0] for e in due)
-        self._range_v.extend(e[1] for e in due)
-        if len(self._range_t) > 8192:  # keep the readings from the last one before the first event waiting
-            cut = bisect.bisect_left(self._range_t, self.events[0][0] if self.events else lim) - 1
-            if cut > 4096:
-                del self._range_t[:cut], self._range_v[:cut]
+        if self.shadow is not None:  # its planner's last reading (_last_range_at)
+            self._range_t.extend(e[0] for e in due)
+            self._range_v.extend(e[1] for e in due)
+            if len(self._range_t) > 8192:  # keep the readings from the last one before the first event waiting
+                cut = bisect.bisect_left(self._range_t, self.events[0][0] if self.events else lim) - 1
+                if cut > 4096:
+                    del self._range_t[:cut], self._range_v[:cut]
         if self.zc is None or self.zc.params.mode != "range":
             return
         ts, rs, lo, hi, P, Q = [], [], [], [], [], []
