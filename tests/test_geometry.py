@@ -142,3 +142,57 @@ def test_quaternion_roundtrip():
     np.testing.assert_allclose(se3.matrix_to_rpy(R), rpy, atol=1e-9)
     q2 = se3.matrix_to_quat_xyzw(R)
     np.testing.assert_allclose(np.abs(np.einsum("ij,ij->i", q, q2)), 1.0, atol=1e-12)
+
+
+@settings(max_examples=60, deadline=None)
+@given(rpy=st.lists(st.floats(-7.0, 7.0), min_size=3, max_size=3))
+def test_scalar_attitude_helpers_equal_the_vectorised_ones(rpy):
+    """The per-tick scalar forms (quaternion, rotation) compute what the vectorised ones do. Bit for bit where
+    numpy's trigonometry is the C library's (as on this machine); to 1e-15 anywhere."""
+    from tunnelreport.sim.closed_loop import _R_batch, _R_one
+
+    r, p, y = rpy
+    q = se3.rpy_to_quat_xyzw(np.array([r]), np.array([p]), np.array([y]))[0]
+    np.testing.assert_allclose(se3.rpy_to_quat_xyzw_one(r, p, y), q, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.array(_R_one(r, p, y)), _R_batch(np.array([r]), np.array([p]), np.array([y]))[0],
+                               rtol=0, atol=1e-15)
+
+
+@pytest.fixture(scope="module")
+def italy():
+    return Tunnel.from_preset("italy-real")  # curved, bench, catenary, tags, uneven floor
+
+
+@settings(max_examples=60, deadline=None)
+@given(s=st.floats(0.0, 60.0), lat=st.floats(-2.5, 2.5), h=st.floats(0.6, 6.0), yaw=st.floats(-3.2, 3.2),
+       pitch=st.floats(-1.5, 1.5), max_dist=st.floats(0.5, 20.0), seed=st.integers(0, 2**31))
+def test_near_scene_cast_equals_the_whole_mesh_within_max_dist(italy, s, lat, h, yaw, pitch, max_dist, seed):
+    """cast_distance(max_dist=...) casts on the triangles near the origin: every distance equals the whole
+    mesh's, bit for bit, where that is within max_dist, and is inf where it is not."""
+    c, _, n = italy.centreline.frame(s)
+    o = c[0] + lat * n[0] + np.array([0.0, 0.0, h])
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(500, 3)) + 2.0 * np.array([math.cos(yaw) * math.cos(pitch), math.sin(yaw) * math.cos(pitch),
+                                                    math.sin(pitch)])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    full = italy.cast_distance(o[None], d, nthreads=1)
+    near = italy.cast_distance(o[None], d, nthreads=1, max_dist=max_dist)
+    inside = full <= max_dist
+    np.testing.assert_array_equal(near[inside], full[inside])
+    assert np.isinf(near[~inside]).all()
+    assert italy._near.scene(o[None].astype(np.float32), max_dist) is not None  # the near path was taken
+
+
+def test_near_scenes_fall_back_to_the_whole_mesh_and_stay_bounded(italy):
+    """Origins in two cells (or not finite) use the whole mesh; at most ``keep`` scenes are kept."""
+    near = italy._near
+    o2 = np.array([[10.0, 0.0, 2.0], [10.0 + 2 * near.cell_m, 0.0, 2.0]], np.float32)
+    assert near.scene(o2, 8.0) is None
+    assert near.scene(np.array([[np.nan, 0.0, 2.0]], np.float32), 8.0) is None
+    d = np.array([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])
+    t = italy.cast_distance(o2, d, nthreads=1, max_dist=8.0)
+    np.testing.assert_array_equal(t, np.where(italy.cast_distance(o2, d, nthreads=1) <= 8.0,
+                                              italy.cast_distance(o2, d, nthreads=1), np.inf))
+    for x in np.arange(0.0, 20 * near.cell_m, near.cell_m):
+        near.scene(np.array([[x, 0.0, 2.0]], np.float32), 8.0)
+    assert len(near._scenes) <= near.keep

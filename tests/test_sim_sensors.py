@@ -132,3 +132,35 @@ def test_drift_kernel_matches_reference():
         assert d == pytest.approx(ref_yaw[-1])
 
     check()
+
+
+def _capture_reference(cam, tunnel, T_map_from_base, rng):
+    """The depth frame as the whole-mesh cast gives it (the capture's definition, without its shortcuts)."""
+    T = T_map_from_base @ cam.T_base_from_optical
+    dirs = cam.rays_optical @ T[:3, :3].T
+    z = tunnel.cast_distance(T[:3, 3][None], dirs, nthreads=1) * cam.rays_optical[:, 2]
+    s = cam.spec
+    ok = np.isfinite(z) & (z >= s.min_range_m) & (z <= s.max_range_m)
+    far = ~ok & ~(z < s.min_range_m)
+    zr = z[ok]
+    z_noisy = zr + rng.standard_normal(zr.size) * s.noise_a_per_m * zr * zr
+    pts = cam.rays_optical[ok] / cam.rays_optical[ok, 2:3] * z_noisy[:, None]
+    pts_far = cam.rays_optical[far] / cam.rays_optical[far, 2:3] * s.far_clip_m
+    return np.vstack([pts, pts_far]).astype(np.float32)
+
+
+def test_depth_capture_equals_the_whole_mesh_reference():
+    """The capture casts on the mesh near the camera (Tunnel.cast_distance max_dist): the frames are those of
+    the whole-mesh cast, bit for bit, in a curved tunnel with catenary, tags and an uneven floor."""
+    tunnel = Tunnel.from_preset("italy-real")
+    cam = DepthCamera(load_rig().depth, 64, 48)
+    rng = np.random.default_rng(4)
+    for _ in range(25):
+        s = rng.uniform(0.0, 60.0)
+        c, t, n = tunnel.centreline.frame(s)
+        p = c[0] + rng.uniform(-2.0, 2.0) * n[0] + np.array([0.0, 0.0, rng.uniform(1.0, 5.0)])
+        T = _pose(p, math.atan2(t[0, 1], t[0, 0]) + rng.uniform(-2.0, 2.0))
+        a = _capture_reference(cam, tunnel, T, np.random.default_rng(7))
+        b = cam.capture(tunnel, T, np.random.default_rng(7))
+        assert a.dtype == b.dtype == np.float32
+        np.testing.assert_array_equal(a, b)

@@ -138,6 +138,16 @@ def rpy_to_quat_xyzw(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np
     )
 
 
+def rpy_to_quat_xyzw_one(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """:func:`rpy_to_quat_xyzw` of one attitude in scalar arithmetic (the same operations in the same order;
+    per-tick callers would spend most of the time in numpy's per-call overhead)."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy)
+
+
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """4x4 homogeneous transform from rotation and translation."""
     T = np.eye(4)

@@ -403,6 +403,66 @@ class RayHits:
         return np.isfinite(self.t)
 
 
+
+def _raycasting_scene(vertices: np.ndarray, triangles: np.ndarray):
+    """An Open3D (Embree) raycasting scene of one triangle mesh."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    tm = o3d.t.geometry.TriangleMesh()
+    tm.vertex.positions = o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32))
+    tm.triangle.indices = o3d.core.Tensor(np.ascontiguousarray(triangles, np.int32))
+    scene.add_triangles(tm)
+    return scene
+
+
+class _NearScenes:
+    """Raycasting scenes of the triangles near a cell of space, for casts that need hits within a distance.
+
+    A ray from a point in cell C whose hit is within ``max_dist`` hits a triangle whose centroid is within
+    ``max_dist + r_tri + h`` of C's centre (``r_tri``: the largest centroid-to-vertex distance of the
+    mesh, ``h``: the cell's half diagonal). The scene of those triangles gives that ray the hit of the whole
+    mesh (the nearest hit among the triangles that can be nearest). Scenes are built on first use and the
+    most recently used ``keep`` are kept (a flight moves through the cells in order).
+    """
+
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, cell_m: float = 4.0, keep: int = 8):
+        self.vertices = np.asarray(vertices, np.float64)
+        self.triangles = np.asarray(triangles, np.int64)
+        corners = self.vertices[self.triangles]
+        self.centroids = corners.mean(axis=1)
+        self.r_tri = float(np.linalg.norm(corners - self.centroids[:, None], axis=2).max(initial=0.0))
+        self.cell_m = float(cell_m)
+        self.keep = int(keep)
+        self._scenes: dict[tuple[int, int, int, int], object] = {}
+
+    def scene(self, origins: np.ndarray, max_dist: float):
+        """The scene for rays from ``origins`` (N, 3) with hits needed within ``max_dist`` (m), or None when
+        the origins are not all in one cell (or not finite): the caller casts on the whole mesh."""
+        if len(origins) == 0 or not math.isfinite(max_dist):
+            return None
+        x, y, z = (float(v) for v in origins[0])
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return None
+        cm = self.cell_m
+        c = (math.floor(x / cm), math.floor(y / cm), math.floor(z / cm))
+        if len(origins) > 1 and not (np.floor(np.asarray(origins, np.float64) / cm) == c).all():
+            return None
+        key = (*c, math.ceil(max_dist))  # the distance rounded up to the metre
+        sc = self._scenes.pop(key, None)
+        if sc is None:
+            centre = (np.array(c, np.float64) + 0.5) * cm
+            reach = key[3] + self.r_tri + 0.5 * math.sqrt(3.0) * self.cell_m + 1e-6
+            near = np.einsum("ij,ij->i", self.centroids - centre, self.centroids - centre) <= reach * reach
+            tris = self.triangles[near]
+            used, inv = np.unique(tris, return_inverse=True)
+            sc = _raycasting_scene(self.vertices[used], inv.reshape(tris.shape))
+            if len(self._scenes) >= self.keep:
+                self._scenes.pop(next(iter(self._scenes)))
+        self._scenes[key] = sc  # most recent last
+        return sc
+
+
 class Tunnel:
     """A built tunnel: geometry queries, a triangle mesh and an Open3D raycasting scene."""
 
@@ -562,15 +622,13 @@ class Tunnel:
     # -- raycasting -------------------------------------------------------------------------
     @cached_property
     def _scene(self):
-        import open3d as o3d
-
         m = self.mesh
-        scene = o3d.t.geometry.RaycastingScene()
-        tm = o3d.t.geometry.TriangleMesh()
-        tm.vertex.positions = o3d.core.Tensor(m.vertices.astype(np.float32))
-        tm.triangle.indices = o3d.core.Tensor(m.triangles.astype(np.int32))
-        scene.add_triangles(tm)
-        return scene
+        return _raycasting_scene(m.vertices, m.triangles)
+
+    @cached_property
+    def _near(self) -> _NearScenes:
+        m = self.mesh
+        return _NearScenes(m.vertices, m.triangles)
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray, want_su: bool = True) -> RayHits:
         """Cast rays (N,3 origins, N,3 unit directions) against the mesh (Open3D, multithreaded)."""
@@ -608,16 +666,27 @@ class Tunnel:
         ans = self._scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays, dtype=np.float32)), nthreads=nthreads)
         return {k: v.numpy() for k, v in ans.items()}
 
-    def cast_distance(self, origins: np.ndarray, dirs: np.ndarray, nthreads: int = 0) -> np.ndarray:
+    def cast_distance(self, origins: np.ndarray, dirs: np.ndarray, nthreads: int = 0,
+                      max_dist: float | None = None) -> np.ndarray:
         """Only the hit distance (N,) along unit rays, inf for no hit: the cheap path for depth sensors.
-        Small batches are faster with ``nthreads=1`` (no thread hand-off; measured on 2 busy cores)."""
+        Small batches are faster with ``nthreads=1`` (no thread hand-off; measured on 2 busy cores).
+
+        ``max_dist`` (m): hits farther than it are reported as no hit (inf). The rays are then cast
+        against the part of the mesh near their origins (``_NearScenes``): the same distances, without
+        the walk through the whole tunnel of the rays that leave along it."""
         import open3d as o3d
 
         o = np.asarray(origins, np.float32).reshape(-1, 3)
         d = np.asarray(dirs, np.float32).reshape(-1, 3)
-        o, d = np.broadcast_arrays(o, d)
-        rays = o3d.core.Tensor(np.ascontiguousarray(np.hstack([o, d])))
-        return self._scene.cast_rays(rays, nthreads=nthreads)["t_hit"].numpy()
+        n = max(len(o), len(d))
+        rays = np.empty((n, 6), np.float32)
+        rays[:, :3] = o
+        rays[:, 3:] = d
+        scene = self._scene if max_dist is None else self._near.scene(o, float(max_dist)) or self._scene
+        t = scene.cast_rays(o3d.core.Tensor(rays), nthreads=nthreads)["t_hit"].numpy()
+        if max_dist is not None:
+            t[t > max_dist] = np.inf
+        return t
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Unsigned distance (m) from points (N,3) to the nearest surface (lining, catenary, tags)."""

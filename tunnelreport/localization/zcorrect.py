@@ -31,7 +31,7 @@ import numpy as np
 
 from tunnelreport import messages as M
 from tunnelreport.errors import BadInput
-from tunnelreport.geometry.se3 import quat_xyzw_to_matrix
+from tunnelreport.geometry.se3 import quat_xyzw_to_matrix, quat_xyzw_z_row
 
 Z_MODES = ("range", "apriltag", "off")
 
@@ -169,15 +169,23 @@ class ZCorrector:
         each reading (n,), as n calls of :meth:`update_range_pose` would (the same kernel)."""
         r = np.asarray(range_m, np.float64).reshape(-1)
         n = len(r)
-        rows = quat_xyzw_to_matrix(np.asarray(q_xyzw, np.float64).reshape(n, 4))[:, 2]  # where z is, in the body
+        q = np.asarray(q_xyzw, np.float64).reshape(n, 4)
+        rows = None
+        if n <= 8:  # the same rows in scalar arithmetic: numpy's per-call overhead would be most of the time
+            try:
+                rows = np.array([quat_xyzw_z_row(qi) for qi in q.tolist()]).reshape(n, 3)
+            except ZeroDivisionError:  # a zero quaternion: numpy's nan rows, below
+                rows = None
+        if rows is None:
+            rows = quat_xyzw_to_matrix(q)[:, 2]  # where z is, in the body
         return self._run(r, rows, np.asarray(p, np.float64).reshape(n, 3)[:, 2], min_range_m, max_range_m)
 
     def _run(self, r: np.ndarray, rows: np.ndarray, pz: np.ndarray, lo: Any, hi: Any) -> np.ndarray:
         """Readings r (n,), the third rows (n, 3) of the estimated body rotations and the body heights pz (n,),
         through the kernel."""
         n = len(r)
-        lo = np.broadcast_to(np.asarray(lo, np.float64), (n,)).copy()
-        hi = np.broadcast_to(np.asarray(hi, np.float64), (n,)).copy()
+        lo = np.full(n, float(lo)) if np.ndim(lo) == 0 else np.broadcast_to(np.asarray(lo, np.float64), (n,)).copy()
+        hi = np.full(n, float(hi)) if np.ndim(hi) == 0 else np.broadcast_to(np.asarray(hi, np.float64), (n,)).copy()
         out = np.empty(n)
         self._fst[1] = self.offset_m  # (offset_m is a public field: a caller may have set it)
         c = np.ascontiguousarray

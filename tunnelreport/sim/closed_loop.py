@@ -23,7 +23,13 @@ from typing import Any, Protocol
 import numpy as np
 
 from tunnelreport import messages as M
-from tunnelreport.geometry.se3 import R_LINK_FROM_OPTICAL, quat_xyzw_to_matrix, rpy_to_quat_xyzw, yaw_to_quat_xyzw
+from tunnelreport.geometry.se3 import (
+    R_LINK_FROM_OPTICAL,
+    quat_xyzw_to_matrix,
+    rpy_to_quat_xyzw,
+    rpy_to_quat_xyzw_one,
+    yaw_to_quat_xyzw,
+)
 from tunnelreport.sim.sensors import DepthCamera, DriftingOdometry, Rangefinder
 from tunnelreport.sim.world import SimConfig
 
@@ -88,6 +94,15 @@ def _T_from(p: np.ndarray, R: np.ndarray) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = p
     return T
+
+
+def _R_one(roll: float, pitch: float, yaw: float) -> list[list[float]]:
+    """:func:`_R_batch` of one attitude in scalar arithmetic (the same operations in the same order)."""
+    cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr]]
 
 
 def _R_batch(roll, pitch, yaw) -> np.ndarray:
@@ -199,7 +214,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                              "render_s": 0.0}
     other: list[Any] = [static_transforms(rig, cfg)]  # camera_info goes out with every image
 
-    buf: dict[str, list] = {k: [] for k in ("ts", "tp", "ep", "ea", "cs", "cm", "rs", "rr")}
+    buf: dict[str, list] = {k: [] for k in ("ts", "tp", "ep", "eq", "cs", "cm", "rs", "rr")}
     crashed = False
     pending_pts: list[np.ndarray] = []
     done_at: int | None = None
@@ -211,11 +226,11 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         dyaw = odo.yaw_error
         if k % depth_every == 0:
             tic = time.perf_counter()
-            T_true = _T_from(state[:3], _R_batch(state[6], state[7], state[8]))
+            T_true = _T_from(state[:3], _R_one(state[6], state[7], state[8]))
             pts_opt = depth_cam.capture(tunnel, T_true, rng_depth)
             other.append(M.PointCloud(t_ns, pts_opt, frame_id="depth_optical_frame"))
             if mm is None:
-                T_est = _T_from(est_p + (0.0, 0.0, z_off), _R_batch(*est_att)) @ depth_cam.T_base_from_optical
+                T_est = _T_from(est_p + (0.0, 0.0, z_off), _R_one(*est_att)) @ depth_cam.T_base_from_optical
             else:
                 # the attitude exactly as /odometry carries it (quaternion), so that replay matches bit for bit
                 T_odom = _T_from(est_p + (0.0, 0.0, z_off), quat_xyzw_to_matrix(rpy_to_quat_xyzw(*est_att)))
@@ -284,16 +299,18 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         ea = np.column_stack([sub_states[:, 6] + na[:, 0], sub_states[:, 7] + na[:, 1], ey + na[:, 2]])
         est_p, est_att = ep[-1].copy(), ea[-1].copy()
         est_yaw = float(est_att[2])
+        # the attitude as /odometry carries it (its quaternion): logged, and what the z correction uses
+        eq = np.array([rpy_to_quat_xyzw_one(*a) for a in ea.tolist()])
         buf["ts"].append(stamps)
         buf["tp"].append(sub_states)
         buf["ep"].append(ep)
-        buf["ea"].append(ea)
+        buf["eq"].append(eq)
         # ---- rangefinder at its rate; online z correction from it ----
-        sel = np.flatnonzero((k * n_sub + np.arange(n_sub) + 1) % range_every == 0)
+        sel = [j for j in range(n_sub) if (k * n_sub + j + 1) % range_every == 0]
         z_hist = [(t_ns, z_off)]  # (stamp, offset after the ranges up to it): captures use the offset at their stamp
         if len(sel):
             Tr = np.zeros((len(sel), 4, 4))
-            Tr[:, :3, :3] = _R_batch(sub_states[sel, 6], sub_states[sel, 7], sub_states[sel, 8])
+            Tr[:, :3, :3] = [_R_one(*a) for a in sub_states[sel, 6:9].tolist()]
             Tr[:, :3, 3] = sub_states[sel, :3]
             Tr[:, 3, 3] = 1.0
             rr = rangefinder.measure_many(tunnel, Tr, rng_range)
@@ -301,9 +318,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             buf["rr"].append(rr)
             if zc is not None:
                 # the logged Range is float32: correct with exactly what the log carries, and the pose as the
-                # log carries it (its quaternion, as _flush computes it), so replay computes the same offsets
-                offs = zc.update_range_many(np.array([M.f32_decimal(r_i) for r_i in rr]), ep[sel],
-                                            _quat_batch(ea[sel, 0], ea[sel, 1], ea[sel, 2]),
+                # log carries it (the logged quaternion), so replay computes the same offsets
+                offs = zc.update_range_many(np.array([M.f32_decimal(r_i) for r_i in rr]), ep[sel], eq[sel],
                                             rig.rangefinder.min_range_m, rig.rangefinder.max_range_m)
                 z_hist.extend(zip(stamps[sel].tolist(), offs.tolist(), strict=True))
                 z_off = zc.offset_m
@@ -321,11 +337,11 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                 st_j, ep_j, ea_j = tick_state, tick_est_p, tick_est_att
             else:
                 st_j, ep_j, ea_j = sub_states[j], ep[j], ea[j]
-            R_j = _R_batch(st_j[6], st_j[7], st_j[8])
+            R_j = _R_one(st_j[6], st_j[7], st_j[8])
             T_true_j = _T_from(st_j[:3], R_j)
             z_j = next(z for t_z, z in reversed(z_hist) if t_z <= ts_i) if ts_i >= z_hist[0][0] else z_hist[0][1]
             if mm is None:
-                T_est_j = _T_from(ep_j + (0.0, 0.0, z_j), _R_batch(*ea_j))
+                T_est_j = _T_from(ep_j + (0.0, 0.0, z_j), _R_one(*ea_j))
             else:  # the attitude as /odometry carries it, as for the clouds
                 T_est_j = mm.T @ _T_from(ep_j + (0.0, 0.0, z_j), quat_xyzw_to_matrix(rpy_to_quat_xyzw(*ea_j)))
             trig_log.append((ts_i, T_true_j, T_est_j, z_j, ep_j.copy()))
@@ -393,7 +409,6 @@ def _flush(cfg, tunnel, buf, other, odo_scale, rng_noise):
     ts = np.concatenate(buf["ts"])
     S = np.vstack(buf["tp"])
     ep = np.vstack(buf["ep"])
-    ea = np.vstack(buf["ea"])
     roll, pitch, yaw = S[:, 6], S[:, 7], S[:, 8]
     R = _R_batch(roll, pitch, yaw)
     v_body = np.einsum("nji,nj->ni", R, S[:, 3:6])  # R^T v
@@ -409,7 +424,7 @@ def _flush(cfg, tunnel, buf, other, odo_scale, rng_noise):
     dp = cfg.drift
     on = dp.enabled
     n = len(ts)
-    q_est = _quat_batch(ea[:, 0], ea[:, 1], ea[:, 2])  # the attitude the onboard stack used
+    q_est = np.vstack(buf["eq"])  # the attitude the onboard stack used
     w_est = w_body + rng_noise.standard_normal((n, 3)) * (dp.rate_noise_rad_s if on else 0.0)
     v_est = v_body * odo_scale + rng_noise.standard_normal((n, 3)) * (dp.velocity_noise_m_s if on else 0.0)
     # the VIO's velocity in its own (drifted) body frame equals the true one up to the scale error

@@ -45,24 +45,33 @@ class DepthCamera:
         self.K = np.array([[fx, 0, self.width / 2 - 0.5], [0, fy, self.height / 2 - 0.5], [0, 0, 1.0]])
         self.rays_optical = pixel_rays_optical(self.K, self.width, self.height)
         self.T_base_from_optical = spec.mount.T_base_from_optical()
+        self._rays_z = np.ascontiguousarray(self.rays_optical[:, 2])
+        self._rays_unit_z = self.rays_optical / self.rays_optical[:, 2:3]  # pixel rays scaled to z = 1
+        # No return: a point at the far clip along the pixel's ray (what a Gazebo depth camera publishes),
+        # beyond max_range, so the map clears free space up to max_range along it (Voxblox allow_clear);
+        # without these the open tunnel ahead is never observed free and tree planners cannot enter it.
+        self._far_pts = (self._rays_unit_z * spec.far_clip_m).astype(np.float32)
+        # the farthest hit along a pixel ray that is still within max_range in depth (z), with a margin:
+        # a ray cast against the mesh near the camera only (Tunnel.cast_distance max_dist)
+        self._cast_max_m = spec.max_range_m / float(self._rays_z.min()) + 0.05
 
     def capture(self, tunnel, T_map_from_base: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """One depth frame: (N, 3) float32 points in the optical frame (only valid returns)."""
         T = T_map_from_base @ self.T_base_from_optical
         dirs = self.rays_optical @ T[:3, :3].T
-        origin = np.broadcast_to(T[:3, 3], dirs.shape)
         nth = 1 if len(dirs) <= 20000 else 0
-        z = tunnel.cast_distance(origin, dirs, nthreads=nth) * self.rays_optical[:, 2]  # depth along the optical axis
+        t = tunnel.cast_distance(T[:3, 3][None], dirs, nthreads=nth, max_dist=self._cast_max_m)
+        z = t * self._rays_z  # depth along the optical axis
         ok = np.isfinite(z) & (z >= self.spec.min_range_m) & (z <= self.spec.max_range_m)
         far = ~ok & ~(z < self.spec.min_range_m)  # no return within range (open tunnel ahead, out of range)
         zr = z[ok]
         z_noisy = zr + rng.standard_normal(zr.size) * self.spec.noise_a_per_m * zr * zr
-        pts = self.rays_optical[ok] / self.rays_optical[ok, 2:3] * z_noisy[:, None]
-        # No return: a point at the far clip along the pixel's ray (what a Gazebo depth camera publishes),
-        # beyond max_range, so the map clears free space up to max_range along it (Voxblox allow_clear);
-        # without these the open tunnel ahead is never observed free and tree planners cannot enter it.
-        pts_far = self.rays_optical[far] / self.rays_optical[far, 2:3] * self.spec.far_clip_m
-        return np.vstack([pts, pts_far]).astype(np.float32)
+        n_ok = zr.size
+        far_pts = self._far_pts[far]
+        out = np.empty((n_ok + len(far_pts), 3), np.float32)
+        np.multiply(self._rays_unit_z[ok], z_noisy[:, None], out=out[:n_ok], casting="same_kind")
+        out[n_ok:] = far_pts
+        return out
 
 
 class Rangefinder:
