@@ -426,12 +426,17 @@ class _NearScenes:
     most recently used ``keep`` are kept (a flight moves through the cells in order).
     """
 
-    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, cell_m: float = 4.0, keep: int = 8):
-        self.vertices = np.asarray(vertices, np.float64)
-        self.triangles = np.asarray(triangles, np.int64)
-        corners = self.vertices[self.triangles]
-        self.centroids = corners.mean(axis=1)
-        self.r_tri = float(np.linalg.norm(corners - self.centroids[:, None], axis=2).max(initial=0.0))
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, cell_m: float = 4.0, keep: int = 16):
+        import open3d as o3d
+        from scipy.spatial import cKDTree
+
+        self.triangles = np.ascontiguousarray(triangles, np.int32)
+        corners = np.asarray(vertices, np.float64)[self.triangles]
+        centroids = corners.mean(axis=1)
+        self.r_tri = float(np.linalg.norm(corners - centroids[:, None], axis=2).max(initial=0.0))
+        self._tree = cKDTree(centroids)
+        # every scene indexes the whole vertex buffer (uploaded once); only its triangles differ
+        self._positions = o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32))
         self.cell_m = float(cell_m)
         self.keep = int(keep)
         self._scenes: dict[tuple[int, int, int, int], object] = {}
@@ -453,14 +458,22 @@ class _NearScenes:
         if sc is None:
             centre = (np.array(c, np.float64) + 0.5) * cm
             reach = key[3] + self.r_tri + 0.5 * math.sqrt(3.0) * self.cell_m + 1e-6
-            near = np.einsum("ij,ij->i", self.centroids - centre, self.centroids - centre) <= reach * reach
-            tris = self.triangles[near]
-            used, inv = np.unique(tris, return_inverse=True)
-            sc = _raycasting_scene(self.vertices[used], inv.reshape(tris.shape))
+            near = np.sort(np.asarray(self._tree.query_ball_point(centre, reach), np.int64))  # the mesh's order
+            sc = self._scene_of(self.triangles[near])
             if len(self._scenes) >= self.keep:
                 self._scenes.pop(next(iter(self._scenes)))
         self._scenes[key] = sc  # most recent last
         return sc
+
+    def _scene_of(self, triangles: np.ndarray):
+        import open3d as o3d
+
+        scene = o3d.t.geometry.RaycastingScene()
+        tm = o3d.t.geometry.TriangleMesh()
+        tm.vertex.positions = self._positions
+        tm.triangle.indices = o3d.core.Tensor(np.ascontiguousarray(triangles, np.int32))
+        scene.add_triangles(tm)
+        return scene
 
 
 class Tunnel:
