@@ -64,8 +64,18 @@ def closed_loop(duration_s: float) -> tuple[dict, object, object]:
            "planner_iteration_ms_p90": float(np.percentile(it, 90)),
            "planner_iterations": int(it.size), "planner_iterations_evaluated": n_eval,
            "gain_eval_in_loop_us_median": res.stats.get("gain_eval_us_median"),
-           "path_length_m": res.path_length_m, "collisions": res.collisions}
+           "path_length_m": res.path_length_m, "collisions": res.collisions,
+           "closed_loop_ms_per_sim_s": budget(res.stats, wall, res.duration_s)}
     return out, world, res
+
+
+def budget(stats: dict, wall_s: float, sim_s: float) -> dict:
+    """Where the closed loop's time goes, in ms of wall time per simulated second (the loop's own timers;
+    ``other``: the rest of the loop, its Python and numpy glue). RTF 50 allows 20 ms in all."""
+    parts = {k: stats.get(f"{k}_total_s", 0.0) for k in ("planner", "depth", "mpc_step", "coverage_mark",
+                                                         "map_integrate", "range", "physics")}
+    parts["other"] = wall_s - sum(parts.values())
+    return {k: 1e3 * v / sim_s for k, v in parts.items()}
 
 
 def expand_evaluated(planner, vmap, n: int = 300) -> float:
@@ -155,6 +165,9 @@ def main() -> None:
     print(f"closed loop: {loop['closed_loop_sim_s']:.0f} s simulated in {loop['closed_loop_wall_s']:.1f} s "
           f"(RTF {loop['closed_loop_rtf']:.2f}), {loop['planner_iterations']} iterations "
           f"({loop['planner_iterations_evaluated']} evaluated), path {loop['path_length_m']:.1f} m")
+    b = loop["closed_loop_ms_per_sim_s"]
+    parts = ", ".join(f"{k} {v:.1f}" for k, v in sorted(b.items(), key=lambda kv: -kv[1]))
+    print(f"closed loop, ms per simulated second (RTF 50 allows 20 in all): {parts}; total {sum(b.values()):.1f}")
     loop["planner_iteration_evaluated_ms_median"] = expand_evaluated(world.planner, world.onboard_map)
     gains = gain_timing(world, res)
     print(f"iteration median {loop['planner_iteration_ms_median']:.3f} ms (all), "
@@ -171,6 +184,7 @@ def main() -> None:
         **integ,
         "closed_loop_rtf": loop["closed_loop_rtf"],
         "closed_loop_sim_s": loop["closed_loop_sim_s"],
+        "closed_loop_ms_per_sim_s": {k: round(v, 2) for k, v in loop["closed_loop_ms_per_sim_s"].items()},
         "loadavg_before": load0[0], "loadavg_after": load1[0], "cores": os.cpu_count(),
     }
     print(json.dumps({k: (round(v, 4) if isinstance(v, float) and math.isfinite(v) else v)

@@ -211,7 +211,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     est_att = state[6:9].copy()
     att_sigma = cfg.drift.attitude_noise_rad if cfg.drift.enabled else 0.0
     stats: dict[str, Any] = {"mpc_step_s": [], "planner_s": [], "depth_s": [], "map_s": [], "mark_s": [],
-                             "render_s": 0.0}
+                             "physics_s": [], "range_s": [], "render_s": 0.0}
     other: list[Any] = [static_transforms(rig, cfg)]  # camera_info goes out with every image
 
     buf: dict[str, list] = {k: [] for k in ("ts", "tp", "ep", "eq", "cs", "cm", "rs", "rr")}
@@ -290,6 +290,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         buf["cs"].append(t_ns)
         buf["cm"].append(np.asarray(cmd, float).copy())
         # ---- physics at the odometry rate ----
+        tic = time.perf_counter()
         tick_state, tick_est_p, tick_est_att = state.copy(), est_p.copy(), est_att.copy()
         sub_states = veh.step_samples(state, cmd, dt_odom, n_sub, vp)  # (n_sub, 10) at the odometry rate
         state = sub_states[-1].copy()
@@ -305,6 +306,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         buf["tp"].append(sub_states)
         buf["ep"].append(ep)
         buf["eq"].append(eq)
+        toc = time.perf_counter()
+        stats["physics_s"].append(toc - tic)
         # ---- rangefinder at its rate; online z correction from it ----
         sel = [j for j in range(n_sub) if (k * n_sub + j + 1) % range_every == 0]
         z_hist = [(t_ns, z_off)]  # (stamp, offset after the ranges up to it): captures use the offset at their stamp
@@ -323,6 +326,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                                             rig.rangefinder.min_range_m, rig.rangefinder.max_range_m)
                 z_hist.extend(zip(stamps[sel].tolist(), offs.tolist(), strict=True))
                 z_off = zc.offset_m
+        stats["range_s"].append(time.perf_counter() - toc)
         seg = np.linalg.norm(np.diff(np.vstack([true_log[k], sub_states[:, :3]]), axis=0), axis=1).sum()
         path_len += float(seg)
         true_log[k + 1] = state[:3]
@@ -484,7 +488,8 @@ def _count(counts: dict[str, int], w: Window) -> None:
 def _summarise_stats(stats: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, name in (("mpc_step_s", "mpc_step"), ("planner_s", "planner"), ("depth_s", "depth"),
-                      ("map_s", "map_integrate"), ("mark_s", "coverage_mark")):
+                      ("map_s", "map_integrate"), ("mark_s", "coverage_mark"), ("physics_s", "physics"),
+                      ("range_s", "range")):
         a = np.asarray(stats[key])
         if a.size:
             out[f"{name}_ms_median"] = float(np.median(a) * 1e3)
