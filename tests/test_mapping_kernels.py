@@ -78,14 +78,18 @@ def test_bundle_points_matches_reference(seed, vs, n):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 2**32 - 1))
-def test_bundle_depth_matches_reference_of_backprojection(seed):
+@given(seed=st.integers(0, 2**32 - 1), W=st.sampled_from([1, 2, 7, 8, 9, 16, 17, 40]), wide_runs=st.booleans())
+def test_bundle_depth_matches_reference_of_backprojection(seed, W, wide_runs):
+    """Rows of any width (the key-change scan reads eight flags at a time), with runs and invalid pixels."""
     rng = np.random.default_rng(seed)
-    H, W = 12, 16
+    H = 12
     depth = rng.uniform(0.3, 5.0, (H, W)).astype(np.float32)
+    if wide_runs:  # long runs of one depth: runs of one voxel over several flag words
+        depth[:, : W // 2] = depth[:, :1]
     depth[rng.random((H, W)) < 0.2] = 0.0
     depth[0, 0] = np.nan
-    depth[:, 5] = depth[:, 4]  # runs
+    if W > 5:
+        depth[:, 5] = depth[:, 4]  # runs
     fx, fy, cx, cy = 12.0, 11.0, 7.3, 5.9
     ang = rng.uniform(-math.pi, math.pi)
     R = np.array([[math.cos(ang), 0, math.sin(ang)], [0, 1, 0], [-math.sin(ang), 0, math.cos(ang)]])
@@ -105,6 +109,13 @@ def test_bundle_depth_matches_reference_of_backprojection(seed):
                         R[2, 0] * xc + R[2, 1] * yc + R[2, 2] * zc + t[2]])
     re_, rh, rc = ref.bundle_ref(np.array(pts), t, 4.0, 5.0)
     assert np.array_equal(e, re_) and np.array_equal(h, rh) and np.array_equal(c, rc)
+
+
+def test_bundle_depth_of_an_empty_image():
+    for shape in ((3, 0), (0, 5)):
+        e, h, c = K.bundle_depth(np.zeros(shape, np.float32), 1.0, 10.0, 10.0, 0.0, 0.0, np.eye(3), np.zeros(3), 4.0,
+                                 5.0)
+        assert e.shape == (0, 3) and len(h) == len(c) == 0
 
 
 def _same(a: tuple, b: tuple) -> bool:

@@ -515,6 +515,13 @@ _REL_NONE = -5  # "no previous relative key" (the previous end was a max-range c
 _F32_EDGE = 1e-3  # voxel units
 _REL_TRUNC = 1 << 30  # flag of a relative key: the voxel of a point cut at max_range (a free-only end)
 
+# count trailing zeros of a one-bit uint64 by a de Bruijn multiply (the change-flag scan of bundle_depth)
+_DEBRUIJN64 = np.uint64(0x03F79D71B4CB0A89)
+_CTZ64 = np.zeros(64, np.int64)
+for _i in range(64):
+    _CTZ64[((1 << _i) * 0x03F79D71B4CB0A89 & 0xFFFFFFFFFFFFFFFF) >> 58] = _i
+del _i
+
 
 @njit(cache=True, inline="always")
 def _rel_fits(max_range, inv_vs):
@@ -853,11 +860,14 @@ def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
         xrf[u] = np.float32(xr[u])
     mr = np.float32(max_range * inv_vs)
     kb = np.empty(W, np.int32)
+    nw = (W + 7) // 8
+    ch64 = np.zeros(nw, np.uint64)  # key-change flags, one byte per pixel (bytes past W stay 0)
+    ch = ch64.view(np.uint8)
     xs = np.empty(W, np.float32)
     ys = np.empty(W, np.float32)
     zs = np.empty(W, np.float32)
     m, prev, prel, pe, run = 0, np.int64(-1), np.int32(_REL_NONE), -1, 0
-    for v in range(H):
+    for v in range(H if W > 0 else 0):  # (an empty row has no runs to scan)
         yr = (v - cy) / fy
         yrf = np.float32(yr)
         for u in range(W):  # branch-free: vectorised
@@ -881,22 +891,37 @@ def bundle_depth(depth, depth_scale, fx, fy, cx, cy, R, t, max_range, inv_vs):
         if 2 * (m + W) >= tkeys.shape[0]:
             tkeys, tidx, ends, ends_hit, ends_count, used = _bundle_grow(
                 tkeys, tidx, ends, ends_hit, ends_count, used, m, W)
-        for u in range(W):
-            key = kb[u]
-            if key == prel:
-                run += 1
-                continue
-            if key == _KEY_INVALID:
-                continue
-            zc = np.float64(depth[v, u]) * depth_scale
-            if not (zc > 0.0):  # a float64 depth too small for float32 (_REL_EXACT) whose product underflows
-                continue
-            xc = xr[u] * zc
-            yc = yr * zc
-            m, prev, prel, pe, run = _rel_step(
-                key, r00 * xc + r01 * yc + r02 * zc + ox, r10 * xc + r11 * yc + r12 * zc + oy,
-                r20 * xc + r21 * yc + r22 * zc + oz, io, jo, ko, ox, oy, oz, maxr2, max_range, inv_vs, tkeys, tidx,
-                ends, ends_hit, ends_count, used, m, prev, prel, pe, run)
+        # Runs of equal keys: one flag byte per key change (a vectorised compare), the changes found eight
+        # flags at a time (count trailing zeros of the flag word), then one step per run instead of a test
+        # per pixel. A run of key == prel only lengthens the open run; invalid pixels are skipped; a run of
+        # another key takes pixel steps until its first pixel is committed (an _REL_EXACT run: every pixel).
+        for u in range(1, W):
+            ch[u] = kb[u] != kb[u - 1]
+        s0 = 0
+        for wi in range(nw + 1):
+            word = ch64[wi] if wi < nw else np.uint64(1)  # the last word: the end of the row
+            while word != np.uint64(0):
+                low = word & (~word + np.uint64(1))
+                word ^= low
+                c = wi * 8 + (_CTZ64[np.int64((low * _DEBRUIJN64) >> np.uint64(58))] >> 3) if wi < nw else W
+                key = kb[s0]
+                if key == prel:
+                    run += c - s0
+                elif key != _KEY_INVALID:
+                    for u in range(s0, c):
+                        if key == prel:
+                            run += c - u
+                            break
+                        zc = np.float64(depth[v, u]) * depth_scale
+                        if not (zc > 0.0):  # a float64 depth too small for float32 (_REL_EXACT) that underflows
+                            continue
+                        xc = xr[u] * zc
+                        yc = yr * zc
+                        m, prev, prel, pe, run = _rel_step(
+                            key, r00 * xc + r01 * yc + r02 * zc + ox, r10 * xc + r11 * yc + r12 * zc + oy,
+                            r20 * xc + r21 * yc + r22 * zc + oz, io, jo, ko, ox, oy, oz, maxr2, max_range, inv_vs,
+                            tkeys, tidx, ends, ends_hit, ends_count, used, m, prev, prel, pe, run)
+                s0 = c
     if pe >= 0:
         ends_count[pe] += run
     return ends[:m].copy(), ends_hit[:m].copy(), ends_count[:m].copy()
