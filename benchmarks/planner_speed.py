@@ -43,15 +43,15 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def closed_loop(duration_s: float) -> tuple[dict, object, object]:
+def closed_loop(duration_s: float, map_matching: str = "on") -> tuple[dict, object, object]:
     from tunnelreport.evaluate.runner import NullSink, _load_planners
     from tunnelreport.sim.closed_loop import run_flight
     from tunnelreport.sim.world import SimConfig, build_world
 
     _load_planners()
-    warm = SimConfig(planner="ours", d_sensed_m=2.5, duration_s=3.0, images=False)  # JIT / caches
+    warm = SimConfig(planner="ours", d_sensed_m=2.5, duration_s=3.0, images=False, map_matching=map_matching)
     run_flight(warm, build_world(warm), NullSink())
-    cfg = SimConfig(planner="ours", d_sensed_m=2.5, duration_s=duration_s, images=False)
+    cfg = SimConfig(planner="ours", d_sensed_m=2.5, duration_s=duration_s, images=False, map_matching=map_matching)
     world = build_world(cfg)
     t0 = time.perf_counter()
     res = run_flight(cfg, world, NullSink())
@@ -73,7 +73,7 @@ def budget(stats: dict, wall_s: float, sim_s: float) -> dict:
     """Where the closed loop's time goes, in ms of wall time per simulated second (the loop's own timers;
     ``other``: the rest of the loop, its Python and numpy glue). RTF 50 allows 20 ms in all."""
     parts = {k: stats.get(f"{k}_total_s", 0.0) for k in ("planner", "depth", "mpc_step", "coverage_mark",
-                                                         "map_integrate", "range", "physics")}
+                                                         "map_integrate", "range", "physics", "mapmatch")}
     parts["other"] = wall_s - sum(parts.values())
     return {k: 1e3 * v / sim_s for k, v in parts.items()}
 
@@ -159,9 +159,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=120.0, help="simulated seconds of the closed loop")
     ap.add_argument("--reps", type=int, default=5, help="integration repetitions (mapping_speed protocol)")
+    ap.add_argument("--map-matching", default="on", choices=("on", "off"),
+                    help="the closed loop's onboard map matching (on: the simulator's default; off: the paper's stack)")
     args = ap.parse_args()
     load0 = os.getloadavg()
-    loop, world, res = closed_loop(args.duration)
+    loop, world, res = closed_loop(args.duration, args.map_matching)
     print(f"closed loop: {loop['closed_loop_sim_s']:.0f} s simulated in {loop['closed_loop_wall_s']:.1f} s "
           f"(RTF {loop['closed_loop_rtf']:.2f}), {loop['planner_iterations']} iterations "
           f"({loop['planner_iterations_evaluated']} evaluated), path {loop['path_length_m']:.1f} m")
@@ -184,6 +186,7 @@ def main() -> None:
         **integ,
         "closed_loop_rtf": loop["closed_loop_rtf"],
         "closed_loop_sim_s": loop["closed_loop_sim_s"],
+        "closed_loop_map_matching": args.map_matching,
         "closed_loop_ms_per_sim_s": {k: round(v, 2) for k, v in loop["closed_loop_ms_per_sim_s"].items()},
         "loadavg_before": load0[0], "loadavg_after": load1[0], "cores": os.cpu_count(),
     }

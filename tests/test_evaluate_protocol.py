@@ -139,7 +139,7 @@ def test_map_matching_runs_are_kept_apart_and_the_oracle_flies_without(tmp_path:
     import dataclasses
 
     base = dataclasses.replace(TINY, methods=("ours",), runs=1, duration_s=12.0, d_sensed=(1.5,), oracle_runs=1)
-    plain, matched = plan_runs(base), plan_runs(dataclasses.replace(base, map_matching=True))
+    plain, matched = plan_runs(dataclasses.replace(base, map_matching=False)), plan_runs(base)  # on by default
     ours_p = next(s for s in plain if s.method == "ours")
     ours_m = next(s for s in matched if s.method == "ours")
     oracle_m = next(s for s in matched if s.method == "oracle")

@@ -51,10 +51,11 @@ def evaluate(
                                         "localisation error. Runs are kept apart by their key (__nodrift).")]
     = True,
     map_matching: Annotated[bool, typer.Option("--map-matching/--no-map-matching", help="Fly every method but the "
-                                               "oracle with the onboard scan-to-map drift correction (each depth "
-                                               "cloud matched against the map corrects x, y and yaw; "
-                                               "localization/mapmatch.py). Runs are kept apart by their key (__mm).")]
-    = False,
+                                               "oracle with the onboard scan-to-map drift correction (default: each "
+                                               "depth cloud matched against the map corrects x, y and yaw; "
+                                               "localization/mapmatch.py), or without it (the paper's stack). Runs "
+                                               "are kept apart by their key (__mm).")]
+    = True,
     plots: Annotated[bool, typer.Option("--plots/--no-plots", help="Draw figure7.png.")] = True,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:

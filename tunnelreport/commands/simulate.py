@@ -67,7 +67,7 @@ def simulate(
                                               "flat floor; map -> odom on /tf).")] = "range",
     map_matching: Annotated[str, typer.Option(help="Online x, y and yaw drift correction: on (each depth cloud matched "
                                               "against the onboard map before it is integrated; map -> odom on "
-                                              "/tf) or off. Needs a planner with an onboard map.")] = "off",
+                                              "/tf; the default) or off (the paper's stack).")] = "on",
     planner_config: Annotated[str, typer.Option(help="Tree planner parameters: a planner preset name (ours) or a "
                                                 "TOML file with an \\[inspection] table (see "
                                                      "presets/planner/ours.toml).")] = "ours",

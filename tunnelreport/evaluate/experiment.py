@@ -47,7 +47,7 @@ class Protocol:
     oracle_runs: int = 1
     series_step_s: float = field(default=5.0)
     drift: bool = True  # the simulator's T265-like odometry drift; False: perfect odometry
-    map_matching: bool = False  # onboard scan-to-map x, y, yaw correction (localization/mapmatch.py); not the oracle's
+    map_matching: bool = True  # onboard scan-to-map x, y, yaw correction (localization/mapmatch.py); not the oracle's
 
 
 def validate(methods: Iterable[str], d_sensed: Iterable[float], tunnel: str | None = None) -> None:

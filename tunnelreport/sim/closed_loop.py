@@ -211,7 +211,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     est_att = state[6:9].copy()
     att_sigma = cfg.drift.attitude_noise_rad if cfg.drift.enabled else 0.0
     stats: dict[str, Any] = {"mpc_step_s": [], "planner_s": [], "depth_s": [], "map_s": [], "mark_s": [],
-                             "physics_s": [], "range_s": [], "render_s": 0.0}
+                             "physics_s": [], "range_s": [], "mapmatch_s": [], "render_s": 0.0}
     other: list[Any] = [static_transforms(rig, cfg)]  # camera_info goes out with every image
 
     buf: dict[str, list] = {k: [] for k in ("ts", "tp", "ep", "eq", "cs", "cm", "rs", "rr")}
@@ -234,7 +234,9 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             else:
                 # the attitude exactly as /odometry carries it (quaternion), so that replay matches bit for bit
                 T_odom = _T_from(est_p + (0.0, 0.0, z_off), quat_xyzw_to_matrix(rpy_to_quat_xyzw(*est_att)))
+                tic_mm = time.perf_counter()
                 mm.update(vmap, pts_opt, (mm.T @ T_odom) @ depth_cam.T_base_from_optical)
+                stats["mapmatch_s"].append(time.perf_counter() - tic_mm)
                 T_est = (mm.T @ T_odom) @ depth_cam.T_base_from_optical
             if zc is not None or mm is not None:
                 t_c = (mm.T[:3, 3] if mm is not None else np.zeros(3)) + (0.0, 0.0, z_off)
@@ -243,7 +245,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             pts_odom = pts_opt.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
             # the planner sees returns only; far-clip points (no return) just clear the map
             pending_pts.append(pts_odom[pts_opt[:, 2] <= rig.depth.max_range_m])
-            stats["depth_s"].append(time.perf_counter() - tic)
+            stats["depth_s"].append(time.perf_counter() - tic - (stats["mapmatch_s"][-1] if mm is not None else 0.0))
             if vmap is not None:
                 tic = time.perf_counter()
                 # moved to the map inside the kernel (replay maps the logged cloud the same way)
@@ -489,7 +491,7 @@ def _summarise_stats(stats: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, name in (("mpc_step_s", "mpc_step"), ("planner_s", "planner"), ("depth_s", "depth"),
                       ("map_s", "map_integrate"), ("mark_s", "coverage_mark"), ("physics_s", "physics"),
-                      ("range_s", "range")):
+                      ("range_s", "range"), ("mapmatch_s", "mapmatch")):
         a = np.asarray(stats[key])
         if a.size:
             out[f"{name}_ms_median"] = float(np.median(a) * 1e3)

@@ -42,7 +42,7 @@ class SimConfig:
     start_height_m: float = 1.0
     goal_distance_m: float = 25.0
     z_correction: str = "range"  # off | range (localization/): without it VIO z drift reaches metres in 1750 s
-    map_matching: str = "off"  # on | off: x, y, yaw drift correction of each depth cloud against the onboard map
+    map_matching: str = "on"  # on | off: x, y, yaw drift correction of each depth cloud against the onboard map
     planner_preset: str = "ours"  # tree planner parameters: presets/planner/<name>.toml or a TOML path
     initial_turn: bool = False  # a 360 deg turn after take-off so both walls are mapped early (paper's future work)
     body_radius_m: float = 0.45  # DJI Matrice 100: about 90 cm across
