@@ -124,7 +124,8 @@ def test_no_drift_runs_are_kept_apart_and_fly_on_perfect_odometry(tmp_path: Path
 
     drifting = plan_runs(dataclasses.replace(TINY, runs=1, duration_s=20.0))
     perfect = plan_runs(dataclasses.replace(TINY, runs=1, duration_s=20.0, drift=False))
-    assert drifting[0].key + "__nodrift" == perfect[0].key and not perfect[0].drift
+    assert "__nodrift" in perfect[0].key and "__nodrift" not in drifting[0].key and not perfect[0].drift
+    assert perfect[0].key.replace("__nodrift", "") == drifting[0].key
     assert execute(drifting + perfect, tmp_path, processes=2) == []
     a, b = collect(tmp_path, drifting)[0], collect(tmp_path, perfect)[0]
     assert a["drift"] is True and b["drift"] is False

@@ -52,7 +52,9 @@ def _fly(tunnel: str, planner: str, d_sensed: float, duration: float):
 
 
 def test_inspection_planner_approaches_the_wall(straight):
-    w, r = _fly(straight, "ours", 2.5, 16.0)
+    # with map matching (the default) it comes within 2 m at about 20 s; without, within 8 s, to 0.87 m: inside
+    # the 1 m collision radius, on an estimate that had drifted
+    w, r = _fly(straight, "ours", 2.5, 22.0)
     _, y, _ = w.tunnel.local_coordinates(r.true_positions)
     wall_dist = 3.5 - np.abs(y)  # take-off on the centreline: 3.5 m from both walls
     assert r.collisions == 0

@@ -67,8 +67,7 @@ def test_replay_reproduces_the_onboard_map_and_coverage(sim_log):
     # the poses the replay used at the triggers are the simulator's estimates
     i = np.searchsorted(r.poses.stamp_ns, res.trigger_stamps[-1])
     if i < len(r.poses.stamp_ns) and r.poses.stamp_ns[i] == res.trigger_stamps[-1]:
-        raw = res.trigger_T_est[-1][:3, 3] - (0.0, 0.0, res.trigger_z_offset[-1])
-        np.testing.assert_allclose(r.poses.raw_position[i], raw, atol=1e-12)
+        np.testing.assert_allclose(r.poses.raw_position[i], res.trigger_p_raw[-1], atol=1e-12)  # the odometry's
         # the reported pose table samples the z offset as odometry arrives (not at the exact stamp): the map,
         # checked above, is exact; the table's corrected z is within a millimetre
         np.testing.assert_allclose(r.poses.corrected_position[i], res.trigger_T_est[-1][:3, 3], atol=1e-3)
