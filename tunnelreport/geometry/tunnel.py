@@ -403,14 +403,15 @@ class RayHits:
         return np.isfinite(self.t)
 
 
-
-def _raycasting_scene(vertices: np.ndarray, triangles: np.ndarray):
-    """An Open3D (Embree) raycasting scene of one triangle mesh."""
+def _raycasting_scene(vertices, triangles: np.ndarray):
+    """An Open3D (Embree) raycasting scene of one triangle mesh; ``vertices`` (V, 3) or an Open3D float32
+    tensor of them (a buffer several scenes share: only the triangles that index it differ)."""
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
     tm = o3d.t.geometry.TriangleMesh()
-    tm.vertex.positions = o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32))
+    tm.vertex.positions = (vertices if isinstance(vertices, o3d.core.Tensor)
+                           else o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)))
     tm.triangle.indices = o3d.core.Tensor(np.ascontiguousarray(triangles, np.int32))
     scene.add_triangles(tm)
     return scene
@@ -459,21 +460,11 @@ class _NearScenes:
             centre = (np.array(c, np.float64) + 0.5) * cm
             reach = key[3] + self.r_tri + 0.5 * math.sqrt(3.0) * self.cell_m + 1e-6
             near = np.sort(np.asarray(self._tree.query_ball_point(centre, reach), np.int64))  # the mesh's order
-            sc = self._scene_of(self.triangles[near])
+            sc = _raycasting_scene(self._positions, self.triangles[near])
             if len(self._scenes) >= self.keep:
                 self._scenes.pop(next(iter(self._scenes)))
         self._scenes[key] = sc  # most recent last
         return sc
-
-    def _scene_of(self, triangles: np.ndarray):
-        import open3d as o3d
-
-        scene = o3d.t.geometry.RaycastingScene()
-        tm = o3d.t.geometry.TriangleMesh()
-        tm.vertex.positions = self._positions
-        tm.triangle.indices = o3d.core.Tensor(np.ascontiguousarray(triangles, np.int32))
-        scene.add_triangles(tm)
-        return scene
 
 
 class Tunnel:
