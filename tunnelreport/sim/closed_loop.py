@@ -209,6 +209,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
     # the estimated attitude (roll, pitch, yaw) the onboard stack uses: exactly what /odometry logs, VIO
     # jitter included, so that replaying the log rebuilds the onboard map bit for bit
     est_att = state[6:9].copy()
+    est_q = np.array(rpy_to_quat_xyzw_one(*est_att))  # its quaternion, as /odometry logs it
     att_sigma = cfg.drift.attitude_noise_rad if cfg.drift.enabled else 0.0
     stats: dict[str, Any] = {"mpc_step_s": [], "planner_s": [], "depth_s": [], "map_s": [], "mark_s": [],
                              "physics_s": [], "range_s": [], "mapmatch_s": [], "render_s": 0.0}
@@ -233,7 +234,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                 T_est = _T_from(est_p + (0.0, 0.0, z_off), _R_one(*est_att)) @ depth_cam.T_base_from_optical
             else:
                 # the attitude exactly as /odometry carries it (quaternion), so that replay matches bit for bit
-                T_odom = _T_from(est_p + (0.0, 0.0, z_off), quat_xyzw_to_matrix(rpy_to_quat_xyzw(*est_att)))
+                T_odom = _T_from(est_p + (0.0, 0.0, z_off), quat_xyzw_to_matrix(est_q))
                 tic_mm = time.perf_counter()
                 mm.update(vmap, pts_opt, (mm.T @ T_odom) @ depth_cam.T_base_from_optical)
                 stats["mapmatch_s"].append(time.perf_counter() - tic_mm)
@@ -293,7 +294,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         buf["cm"].append(np.asarray(cmd, float).copy())
         # ---- physics at the odometry rate ----
         tic = time.perf_counter()
-        tick_state, tick_est_p, tick_est_att = state.copy(), est_p.copy(), est_att.copy()
+        tick_state, tick_est_p, tick_est_att, tick_est_q = state.copy(), est_p.copy(), est_att.copy(), est_q
         sub_states = veh.step_samples(state, cmd, dt_odom, n_sub, vp)  # (n_sub, 10) at the odometry rate
         state = sub_states[-1].copy()
         stamps = t_ns + np.round(np.arange(1, n_sub + 1) * dt_odom * 1e9).astype(np.int64)
@@ -304,6 +305,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
         est_yaw = float(est_att[2])
         # the attitude as /odometry carries it (its quaternion): logged, and what the z correction uses
         eq = np.array([rpy_to_quat_xyzw_one(*a) for a in ea.tolist()])
+        est_q = eq[-1].copy()
         buf["ts"].append(stamps)
         buf["tp"].append(sub_states)
         buf["ep"].append(ep)
@@ -340,16 +342,16 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             ts_i = trig_stamp(n_trig)
             j = int(np.searchsorted(stamps, ts_i))  # stamps[j] == ts_i, or ts_i == t_ns (the tick's start)
             if ts_i < stamps[0]:
-                st_j, ep_j, ea_j = tick_state, tick_est_p, tick_est_att
+                st_j, ep_j, ea_j, eq_j = tick_state, tick_est_p, tick_est_att, tick_est_q
             else:
-                st_j, ep_j, ea_j = sub_states[j], ep[j], ea[j]
+                st_j, ep_j, ea_j, eq_j = sub_states[j], ep[j], ea[j], eq[j]
             R_j = _R_one(st_j[6], st_j[7], st_j[8])
             T_true_j = _T_from(st_j[:3], R_j)
             z_j = next(z for t_z, z in reversed(z_hist) if t_z <= ts_i) if ts_i >= z_hist[0][0] else z_hist[0][1]
             if mm is None:
                 T_est_j = _T_from(ep_j + (0.0, 0.0, z_j), _R_one(*ea_j))
             else:  # the attitude as /odometry carries it, as for the clouds
-                T_est_j = mm.T @ _T_from(ep_j + (0.0, 0.0, z_j), quat_xyzw_to_matrix(rpy_to_quat_xyzw(*ea_j)))
+                T_est_j = mm.T @ _T_from(ep_j + (0.0, 0.0, z_j), quat_xyzw_to_matrix(eq_j))
             trig_log.append((ts_i, T_true_j, T_est_j, z_j, ep_j.copy()))
             if vmap is not None and world.inspection_gain is not None:
                 tic = time.perf_counter()
