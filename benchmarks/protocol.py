@@ -54,10 +54,13 @@ def main() -> None:
     checks = {}
     for d in sorted({r["d_sensed"] for r in rows}):
         ours, wf, rc = (by.get((m, d)) for m in ("ours", "wall-following", "reconstruction"))
-        if ours and wf:
-            checks[f"ours_ge_wall_following_{d:g}"] = ours["voxels_sensed_mean"] >= wf["voxels_sensed_mean"]
-        if ours and rc:
-            checks[f"ours_gt_reconstruction_{d:g}"] = ours["voxels_sensed_mean"] > rc["voxels_sensed_mean"]
+        # the onboard count (the paper's) and the true-surface one: on drifting odometry a wall flown again is
+        # mapped again as an offset layer, and wall following flies its walls for 3 km (docs/metrics.md)
+        for suffix, key in (("", "voxels_sensed_mean"), ("_true", "voxels_sensed_true_mean")):
+            if ours and wf and ours.get(key) is not None and wf.get(key) is not None:
+                checks[f"ours_ge_wall_following{suffix}_{d:g}"] = ours[key] >= wf[key]
+            if ours and rc and ours.get(key) is not None and rc.get(key) is not None:
+                checks[f"ours_gt_reconstruction{suffix}_{d:g}"] = ours[key] > rc[key]
         if ours and ours.get("paper_pct") is not None:
             checks[f"ours_exploration_ge_paper_{d:g}"] = ours["exploration_pct_mean"] >= ours["paper_pct"]
         if ours and ours.get("oracle_ratio_mean") is not None:
