@@ -456,7 +456,7 @@ def _context(log, opt: ReplayOptions, warnings: list[str]) -> _Ctx:
 def _takeoff_pose(cfg: dict[str, Any], tunnel) -> tuple[np.ndarray, np.ndarray]:
     """The simulator's initial (estimated == true) pose: hover at start_s (sim/closed_loop.run_flight)."""
     from tunnelreport.control.vehicle import hover_state
-    from tunnelreport.sim.closed_loop import _R_batch
+    from tunnelreport.sim.closed_loop import _R_one
 
     s0 = float(cfg.get("start_s", 2.0))
     c0, t0v, n0 = tunnel.centreline.frame(s0)
@@ -464,7 +464,7 @@ def _takeoff_pose(cfg: dict[str, Any], tunnel) -> tuple[np.ndarray, np.ndarray]:
     p0 = c0[0] + float(cfg.get("start_lateral_m", 0.0)) * n0[0] + np.array(
         [0.0, 0.0, float(cfg.get("start_height_m", 1.0))])
     state = hover_state(p0, yaw0)
-    return state[:3].copy(), _R_batch(state[6], state[7], state[8])
+    return state[:3].copy(), np.array(_R_one(state[6], state[7], state[8]))  # as the simulator's first frame
 
 
 def _trigger_stamp_fn(cfg: dict[str, Any], rig) -> Callable[[int], int]:

@@ -229,6 +229,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             tic = time.perf_counter()
             T_true = _T_from(state[:3], _R_one(state[6], state[7], state[8]))
             pts_opt = depth_cam.capture(tunnel, T_true, rng_depth)
+            mm_s = 0.0  # the matcher's share of this block (timed on its own)
             other.append(M.PointCloud(t_ns, pts_opt, frame_id="depth_optical_frame"))
             if mm is None:
                 T_est = _T_from(est_p + (0.0, 0.0, z_off), _R_one(*est_att)) @ depth_cam.T_base_from_optical
@@ -237,7 +238,8 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
                 T_odom = _T_from(est_p + (0.0, 0.0, z_off), quat_xyzw_to_matrix(est_q))
                 tic_mm = time.perf_counter()
                 mm.update(vmap, pts_opt, (mm.T @ T_odom) @ depth_cam.T_base_from_optical)
-                stats["mapmatch_s"].append(time.perf_counter() - tic_mm)
+                mm_s = time.perf_counter() - tic_mm
+                stats["mapmatch_s"].append(mm_s)
                 T_est = (mm.T @ T_odom) @ depth_cam.T_base_from_optical
             if zc is not None or mm is not None:
                 t_c = (mm.T[:3, 3] if mm is not None else np.zeros(3)) + (0.0, 0.0, z_off)
@@ -246,7 +248,7 @@ def run_flight(cfg: SimConfig, world: Any, sink: Sink,
             pts_odom = pts_opt.astype(np.float64) @ T_est[:3, :3].T + T_est[:3, 3]
             # the planner sees returns only; far-clip points (no return) just clear the map
             pending_pts.append(pts_odom[pts_opt[:, 2] <= rig.depth.max_range_m])
-            stats["depth_s"].append(time.perf_counter() - tic - (stats["mapmatch_s"][-1] if mm is not None else 0.0))
+            stats["depth_s"].append(time.perf_counter() - tic - mm_s)
             if vmap is not None:
                 tic = time.perf_counter()
                 # moved to the map inside the kernel (replay maps the logged cloud the same way)
